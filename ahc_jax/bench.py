@@ -1,0 +1,210 @@
+"""`ahc bench`: throughput of the PD workload against a vectorised NumPy RK4 of the same work.
+
+Workload (issue 2): N members, each a regular wave a·sin(ωt + φ), a ~ U(0.4, 0.6) m,
+ω ~ U(4.5, 5.5) rad/s, φ ~ U(0, 2π); thesis plant, linear rope; PD u = −(0.5 z_m + 0.1 ż_m) on
+payload heave and rate measured with the delay; RK4, dt = 1 ms. Timings are after a warm-up
+call, with ``block_until_ready``; ratios are against the baseline run in the same call.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metrics as mt
+from . import plant as pl
+from . import rollout as ro
+from . import waves as wv
+from .controllers import PD
+
+
+def workload(n_traj: int, dtype, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(0.4, 0.6, n_traj)
+    om = rng.uniform(4.5, 5.5, n_traj)
+    ph = rng.uniform(0, 2 * np.pi, n_traj)
+    return a, om, ph
+
+
+def numpy_baseline(a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=np.float64):
+    """Vectorised NumPy RK4 of the same closed loop (ring buffer of payload heave and rate)."""
+    v = pl.thesis_values()
+    c = v["youngs_modulus"] * v["rope_area"]
+    l0, m, tw, rw, kw, dr = (v[k] for k in ("rope_length0", "equivalent_mass", "winch_time_constant",
+                                            "winch_radius", "winch_gain", "rope_damping"))
+    cd = 0.5 * v["water_density"] * v["drag_coefficient"] * v["payload_area"]
+    a, om, ph = (np.asarray(q, dtype) for q in (a, om, ph))
+    n = a.size
+    x = np.zeros((4, n), dtype)
+    ring = np.zeros((max(delay_steps, 1), 2, n), dtype)
+    ring[:] = np.stack([np.zeros(n, dtype), a * om * np.cos(ph)])  # the reading at t = 0
+    sum_dl2 = np.zeros(n, dtype)
+
+    def f(x, u, wd, wdd):
+        zd = rw * x[3] + x[1] + wd
+        psidd = (kw * u - x[3]) / tw
+        k = c / (l0 + rw * x[2])
+        fd = cd * zd * np.abs(zd)
+        dldd = -(k * x[0] + dr * x[1] + fd) / m - rw * psidd - wdd
+        return np.stack([x[1], dldd, x[3], psidd])
+
+    def wave(t):
+        s, co = np.sin(om * t + ph), np.cos(om * t + ph)
+        return a * s, a * om * co, -a * om * om * s
+
+    for k in range(n_steps):
+        t = k * dt
+        w0, wd0, _ = wave(t)
+        z = rw * x[2] + x[0] + w0
+        zd = rw * x[3] + x[1] + wd0
+        i = k % max(delay_steps, 1)
+        zm, zdm = (ring[i, 0], ring[i, 1]) if delay_steps else (z, zd)
+        ring[i, 0], ring[i, 1] = z, zd
+        u = -(0.5 * zm + 0.1 * zdm)
+        _, wd1, wdd1 = wave(t)
+        _, wd2, wdd2 = wave(t + 0.5 * dt)
+        _, wd3, wdd3 = wave(t + dt)
+        k1 = f(x, u, wd1, wdd1)
+        k2 = f(x + 0.5 * dt * k1, u, wd2, wdd2)
+        k3 = f(x + 0.5 * dt * k2, u, wd2, wdd2)
+        k4 = f(x + dt * k3, u, wd3, wdd3)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        sum_dl2 += x[0] ** 2
+    return x
+
+
+def _jax_setup(n_traj, t_final, delay, dtype, controller_name="pd"):
+    dt = 1e-3
+    a, om, ph = workload(n_traj, dtype)
+    spec, frac = ro.make_spec(dt, t_final, {g: delay for g in ("payload", "rope", "winch", "crane")},
+                              record=False)
+    plant = pl.make_params(dtype=dtype)
+    ctrl = PD(output="payload")
+    cp = ctrl.default_params(plant, dt)
+    waves = wv.SineWave(jnp.asarray(a, dtype)[:, None], jnp.asarray(om, dtype)[:, None],
+                        jnp.asarray(ph, dtype)[:, None])
+    sens = ro.sensor_params(frac, dtype=dtype)
+    win = mt.window(dtype=dtype)
+    keys = jax.random.split(jax.random.key(0), n_traj)
+    return ctrl, spec, plant, cp, waves, sens, win, keys
+
+
+def time_forward(n_traj, t_final, delay, dtype):
+    args = _jax_setup(n_traj, t_final, delay, dtype)
+    t0 = time.perf_counter()
+    lowered = ro.simulate_ensemble.lower(*args)
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args[2:]) if False else ro.simulate_ensemble(*args))  # warm-up
+    t0 = time.perf_counter()
+    res = ro.simulate_ensemble(*args)
+    jax.block_until_ready(res)
+    run_s = time.perf_counter() - t0
+    return args[1].n_steps, compile_s, run_s, res
+
+
+def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
+    """Reverse-mode gradient of mean RMS Δl w.r.t. the PD gains, against the forward pass."""
+    ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, dtype)
+
+    def loss(cp, plant):
+        r = ro._ensemble(ctrl, spec, plant, cp, waves, sens, win, keys)
+        return jnp.mean(r.metrics["rms_rope_extension"])
+
+    fwd = jax.jit(loss)
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    out = {}
+    for name, fn in (("forward", fwd), ("gradient", grad)):
+        t0 = time.perf_counter()
+        compiled = fn.lower(cp, plant).compile()
+        c_s = time.perf_counter() - t0
+        jax.block_until_ready(compiled(cp, plant))
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(cp, plant))
+        out[f"{name}_s"] = time.perf_counter() - t0
+        out[f"{name}_compile_s"] = c_s
+        mem = compiled.memory_analysis()
+        if mem is not None:
+            out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0))
+    out["gradient_over_forward"] = out["gradient_s"] / out["forward_s"]
+    n_steps = spec.n_steps
+    out["naive_storage_bytes"] = int(n_traj * n_steps * (4 * 4 + 9) * np.dtype(dtype).itemsize)
+    return out
+
+
+def run(n_traj=1024, t_final=10.0, delay=1.0, dtype="float64", baseline_steps=2000,
+        gradient=True, grad_members=256, grad_t_final=100.0, progress=print):
+    dt_np = np.float64 if dtype == "float64" else np.float32
+    jdtype = jnp.float64 if dtype == "float64" else jnp.float32
+    progress(f"[bench] JAX forward: {n_traj} members x {t_final} s, delay {delay} s, {dtype}")
+    n_steps, compile_s, run_s, res = time_forward(n_traj, t_final, delay, jdtype)
+    # A second call with new parameter values must not recompile: measured, not assumed.
+    ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, jdtype)
+    before = ro.simulate_ensemble._cache_size()
+    cp2 = cp._replace(kp=cp.kp * 1.1)
+    jax.block_until_ready(ro.simulate_ensemble(ctrl, spec, plant, cp2, waves, sens, win, keys))
+    recompiled = ro.simulate_ensemble._cache_size() != before
+
+    progress(f"[bench] NumPy baseline: {n_traj} members x {baseline_steps} steps")
+    a, om, ph = workload(n_traj, dt_np)
+    numpy_baseline(a, om, ph, 50, 1e-3, int(round(delay / 1e-3)), dt_np)  # warm-up
+    t0 = time.perf_counter()
+    numpy_baseline(a, om, ph, baseline_steps, 1e-3, int(round(delay / 1e-3)), dt_np)
+    np_s = time.perf_counter() - t0
+    rate = n_traj * n_steps / run_s
+    np_rate = n_traj * baseline_steps / np_s
+    # RK4 step cost: ≈ 4 stages × ~40 flops of plant + ~30 for the wave/PD/metrics per step.
+    flops_per_step = 190
+    peak = peak_flops(dtype)
+    out = {
+        "traj_steps_per_s": rate,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "n_traj": n_traj,
+        "n_steps": n_steps,
+        "dtype": dtype,
+        "device": str(jax.devices()[0].device_kind),
+        "baseline_numpy_traj_steps_per_s": np_rate,
+        "speedup_vs_numpy": rate / np_rate,
+        "recompiled_on_new_params": recompiled,
+        "status_ok_fraction": float(np.mean(np.asarray(res.status) == 0)),
+        "est_flops_per_traj_step": flops_per_step,
+        "est_peak_flops": peak,
+        "est_fraction_of_peak": rate * flops_per_step / peak,
+        "platform": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+    }
+    if gradient:
+        progress(f"[bench] gradient: {grad_members} members x {grad_t_final} s")
+        out["gradient"] = time_gradient(grad_members, grad_t_final, delay, jdtype)
+    return out
+
+
+def peak_flops(dtype: str) -> float:
+    """Rough FP peak of this CPU: cores × 3 GHz × FMA-SIMD lanes × 2 (AVX2: 4 f64 / 8 f32 lanes)."""
+    lanes = 4 if dtype == "float64" else 8
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            flags = fh.read()
+    except OSError:
+        pass
+    if "avx512f" in flags:
+        lanes *= 2
+    return float((os.cpu_count() or 1) * 3.0e9 * lanes * 2 * 2)  # 2 FMA units
+
+
+def main(args) -> int:
+    out = run(args.n_traj, args.t_final, args.delay, args.dtype, gradient=not args.no_gradient)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:>34}: {v}")
+    return 0

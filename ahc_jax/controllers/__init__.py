@@ -1,0 +1,12 @@
+"""Control laws behind one interface (see :mod:`ahc_jax.controllers.base`)."""
+
+from .base import Controller as Controller
+from .base import Measurement as Measurement
+from .basic import PD as PD
+from .basic import Feedforward as Feedforward
+from .basic import NoControl as NoControl
+from .basic import OpenLoop as OpenLoop
+
+REGISTRY: dict[str, type[Controller]] = {
+    c.name: c for c in (NoControl, OpenLoop, PD, Feedforward)
+}

@@ -1,0 +1,193 @@
+"""Metrics of SPEC §7, accumulated block by block inside the rollout (memory independent of
+the run length) and finalised into a dict of scalars.
+
+Smooth maxima for tuning (accumulated only when ``SimSpec.smooth_max``, as they cost two exp
+per step; otherwise NaN): ``smooth_max_abs_*`` is a streaming log-mean-exp with temperature τ
+[m] (``Window.softmax_temp``): τ·log mean exp(|x|/τ), which approaches the max from below as τ→0
+and has a gradient spread over the samples near the peak (the hard max has one sample's).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+#: keys written to metrics.json, in this order (SPEC §9), then the extra ones
+METRIC_KEYS = (
+    "max_abs_rope_extension",
+    "rms_rope_extension",
+    "max_abs_payload_heave",
+    "rms_payload_heave",
+    "compensation_efficiency",
+    "min_tension",
+    "slack_fraction",
+    "max_abs_u",
+    "rms_u",
+    "chattering_index",
+)
+EXTRA_KEYS = (
+    "rms_crane_heave",
+    "max_tension",
+    "max_winch_speed",
+    "saturation_fraction",
+    "smooth_max_abs_rope_extension",
+    "smooth_max_abs_payload_heave",
+)
+ALL_KEYS = METRIC_KEYS + EXTRA_KEYS
+
+
+class Window(NamedTuple):
+    """Evaluation window [t_start, t_end] in s, and the smooth-max temperature τ [m]."""
+
+    t_start: jax.Array
+    t_end: jax.Array
+    softmax_temp: jax.Array
+
+
+def window(t_start=0.0, t_end=jnp.inf, softmax_temp=1e-3, dtype=jnp.float64) -> Window:
+    return Window(*(jnp.asarray(v, dtype) for v in (t_start, t_end, softmax_temp)))
+
+
+class StepRows(NamedTuple):
+    """One block of per-step records [B]: what the metrics need."""
+
+    dl: jax.Array
+    z: jax.Array
+    w: jax.Array
+    winch_speed: jax.Array  # r_w |ψ̇| [m/s]
+    tension: jax.Array  # unclipped T (M9) [N]
+    u: jax.Array
+    du: jax.Array  # |u_k − u_{k−1}|
+    saturated: jax.Array  # bool
+
+
+class Acc(NamedTuple):
+    n: jax.Array
+    sum_dl2: jax.Array
+    max_dl: jax.Array
+    sum_z2: jax.Array
+    max_z: jax.Array
+    sum_w2: jax.Array
+    min_t: jax.Array
+    max_t: jax.Array
+    n_slack: jax.Array
+    sum_u2: jax.Array
+    max_u: jax.Array
+    max_speed: jax.Array
+    n_sat: jax.Array
+    tv_u: jax.Array
+    lse_dl: jax.Array  # streaming log Σ exp(|Δl|/τ)
+    lse_z: jax.Array
+
+
+def init(dtype) -> Acc:
+    z = jnp.zeros((), dtype)
+    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
+    return Acc(z, z, z, z, z, z, big, -big, z, z, z, z, z, z, -big, -big)
+
+
+def _lse_update(lse, v, mask):
+    """log(e^lse + Σ_mask e^v), stable, with a gradient that ignores the shift."""
+    neg = jnp.asarray(jnp.finfo(v.dtype).min, v.dtype)
+    vm = jnp.where(mask, v, neg)
+    m = jax.lax.stop_gradient(jnp.maximum(lse, jnp.max(vm)))
+    total = jnp.exp(lse - m) + jnp.sum(jnp.where(mask, jnp.exp(vm - m), 0.0))
+    return m + jnp.log(total)
+
+
+def update(acc: Acc, r: StepRows, mask, tau, smooth: bool = True) -> Acc:
+    """Fold one block of rows into the accumulators; ``mask`` [B] selects counted steps.
+
+    Sums and maxima are stacked into one reduction each (16 separate reductions over the
+    block cost more than the rest of the metric work).
+    """
+    f = mask.astype(r.dl.dtype)
+    adl, az = jnp.abs(r.dl), jnp.abs(r.z)
+    sums = jnp.sum(
+        jnp.stack([f, r.dl**2, r.z**2, r.w**2, (r.tension <= 0).astype(f.dtype), r.u**2,
+                   r.saturated.astype(f.dtype), r.du]) * f,
+        axis=-1,
+    )
+    big = jnp.finfo(r.dl.dtype).max
+    maxs = jnp.max(
+        jnp.where(mask, jnp.stack([adl, az, jnp.abs(r.u), r.winch_speed, r.tension, -r.tension]),
+                  -big),
+        axis=-1,
+    )
+    return Acc(
+        n=acc.n + sums[0],
+        sum_dl2=acc.sum_dl2 + sums[1],
+        max_dl=jnp.maximum(acc.max_dl, maxs[0]),
+        sum_z2=acc.sum_z2 + sums[2],
+        max_z=jnp.maximum(acc.max_z, maxs[1]),
+        sum_w2=acc.sum_w2 + sums[3],
+        min_t=jnp.minimum(acc.min_t, -maxs[5]),
+        max_t=jnp.maximum(acc.max_t, maxs[4]),
+        n_slack=acc.n_slack + sums[4],
+        sum_u2=acc.sum_u2 + sums[5],
+        max_u=jnp.maximum(acc.max_u, maxs[2]),
+        max_speed=jnp.maximum(acc.max_speed, maxs[3]),
+        n_sat=acc.n_sat + sums[6],
+        tv_u=acc.tv_u + sums[7],
+        lse_dl=_lse_update(acc.lse_dl, adl / tau, mask) if smooth else acc.lse_dl,
+        lse_z=_lse_update(acc.lse_z, az / tau, mask) if smooth else acc.lse_z,
+    )
+
+
+def _safe_sqrt(x):
+    """√x with a finite gradient at 0 (double-where)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _smooth(lse, n, tau):
+    unset = lse <= jnp.finfo(lse.dtype).min
+    return jnp.where(unset, jnp.nan, tau * (jnp.where(unset, 0.0, lse) - jnp.log(n)))
+
+
+def finalize(acc: Acc, dt: float, tau) -> dict[str, jax.Array]:
+    """Accumulators -> the metrics of SPEC §7 (dict of scalars)."""
+    n = jnp.maximum(acc.n, 1.0)
+    rms_z = _safe_sqrt(acc.sum_z2 / n)
+    rms_w = _safe_sqrt(acc.sum_w2 / n)
+    return {
+        "max_abs_rope_extension": acc.max_dl,
+        "rms_rope_extension": _safe_sqrt(acc.sum_dl2 / n),
+        "max_abs_payload_heave": acc.max_z,
+        "rms_payload_heave": rms_z,
+        "compensation_efficiency": 1.0 - rms_z / jnp.where(rms_w > 0, rms_w, 1.0),
+        "min_tension": acc.min_t,
+        "slack_fraction": acc.n_slack / n,
+        "max_abs_u": acc.max_u,
+        "rms_u": _safe_sqrt(acc.sum_u2 / n),
+        "chattering_index": acc.tv_u / (n * dt),
+        "rms_crane_heave": rms_w,
+        "max_tension": acc.max_t,
+        "max_winch_speed": acc.max_speed,
+        "saturation_fraction": acc.n_sat / n,
+        "smooth_max_abs_rope_extension": _smooth(acc.lse_dl, n, tau),
+        "smooth_max_abs_payload_heave": _smooth(acc.lse_z, n, tau),
+    }
+
+
+def from_trajectory(t, x, u, w, z, tension, dt, t_start=0.0, t_end=float("inf")):
+    """The same metrics from a stored trajectory (NumPy-side checks and tests)."""
+    import numpy as np
+
+    m = (t >= t_start) & (t <= t_end)
+    du = np.abs(np.diff(u, prepend=0.0))
+    out = {
+        "max_abs_rope_extension": np.max(np.abs(x[m, 0])),
+        "rms_rope_extension": np.sqrt(np.mean(x[m, 0] ** 2)),
+        "max_abs_payload_heave": np.max(np.abs(z[m])),
+        "rms_payload_heave": np.sqrt(np.mean(z[m] ** 2)),
+        "min_tension": np.min(tension[m]),
+        "slack_fraction": np.mean(tension[m] <= 0),
+        "max_abs_u": np.max(np.abs(u[m])),
+        "rms_u": np.sqrt(np.mean(u[m] ** 2)),
+        "chattering_index": np.sum(du[m]) / (m.sum() * dt),
+    }
+    out["compensation_efficiency"] = 1 - out["rms_payload_heave"] / np.sqrt(np.mean(w[m, 0] ** 2))
+    return out

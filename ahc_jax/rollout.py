@@ -1,0 +1,286 @@
+"""Closed-loop rollouts: fixed-step RK4 in a nested ``lax.scan`` (SPEC §6).
+
+Layout (see :mod:`ahc_jax.delay`): an outer scan over blocks of B steps carries the plant and
+controller state, the sensor history and the metric accumulators; per block it evaluates the
+crane tip on the block's RK4 grid (t_k, t_k + dt/2, t_k + dt) in one vectorised call, slices
+the delayed readings out of the history, runs the inner scan over the B steps, appends the
+block's readings to the history and folds the block into the metrics. Blocks are
+``jax.checkpoint``-ed and grouped √-wise into super-blocks, so reverse-mode memory grows with
+√(number of blocks), not with the number of steps.
+
+Entry points (each jitted once; the controller and :class:`SimSpec` are static, everything
+numeric is an argument, so new parameter values never recompile):
+
+- :func:`simulate` — one trajectory, with the time history if ``spec.record``.
+- :func:`simulate_ensemble` — ``vmap`` over members (wave, key) for shared plant/controller.
+- :func:`simulate_grid` — ``vmap`` over members and over a batch of parameter sets.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import delay as dl
+from . import metrics as mt
+from . import plant as pl
+from . import waves as wv
+from .controllers.base import Controller, Measurement
+
+STATUS = {0: "ok", 1: "nonfinite", 2: "diverged"}
+
+
+class SensorParams(NamedTuple):
+    """Numeric sensor/actuator settings (array leaves)."""
+
+    frac: jax.Array  # [4] fractional delay per group, in steps
+    noise_std: jax.Array  # [9] noise standard deviation per signal (units of the signal)
+    u_max: jax.Array  # |u| limit [rad/s] (inf: none)
+    rate_max: jax.Array  # |du/dt| limit [rad/s²] (inf: none)
+
+
+def sensor_params(frac=None, noise_std=None, u_max=jnp.inf, rate_max=jnp.inf, dtype=jnp.float64):
+    frac = jnp.zeros(4, dtype) if frac is None else jnp.asarray(frac, dtype)
+    noise = jnp.zeros(dl.N_SIGNALS, dtype) if noise_std is None else jnp.asarray(noise_std, dtype)
+    return SensorParams(frac, noise, jnp.asarray(u_max, dtype), jnp.asarray(rate_max, dtype))
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    """Static settings: shapes and structural choices only."""
+
+    dt: float
+    n_steps: int
+    layout: dl.DelayLayout = field(default_factory=lambda: dl.DelayLayout((0, 0, 0, 0), 1000, 0))
+    rope_model: str = "linear"
+    noise: bool = False
+    record: bool = True
+    control_every: int = 1
+    fail_bound: float = 1e3  # |Δl| [m] beyond which a run counts as diverged
+    limits: bool = False  # actuator limits (|u| <= u_max, rate limit) applied
+    needs_prev: bool = False  # a group has a fractional delay below one step
+    smooth_max: bool = False  # accumulate the smooth maxima (two exp per step) for tuning
+
+
+    @property
+    def n_blocks(self) -> int:
+        return math.ceil(self.n_steps / self.layout.block)
+
+
+def make_spec(dt, t_final, delays_s=None, interpolate=True, max_block=1000, **kw) -> tuple[SimSpec, Any]:
+    """SimSpec and the fractional delays [4] from per-group delays in seconds."""
+    n_steps = int(round(t_final / dt))
+    max_block = min(max_block, n_steps)
+    layout, frac = dl.plan(delays_s or {}, dt, interpolate, max_block)
+    kw.setdefault("needs_prev", any(n == 0 and f > 0 for n, f in zip(layout.steps, frac, strict=True)))
+    return SimSpec(dt=dt, n_steps=n_steps, layout=layout, **kw), frac
+
+
+class Trajectory(NamedTuple):
+    """Time history (SPEC §9): row k is the state at t[k] and the input held over [t_k, t_k+dt)."""
+
+    t: jax.Array  # [n]
+    x: jax.Array  # [n, 4]  Δl, Δl̇, ψ, ψ̇
+    u: jax.Array  # [n]
+    w: jax.Array  # [n, 3]  w, ẇ, ẅ
+    z: jax.Array  # [n]
+    tension: jax.Array  # [n]
+
+
+class Result(NamedTuple):
+    metrics: dict[str, jax.Array]
+    status: jax.Array  # int32: 0 ok, 1 nonfinite, 2 diverged (see STATUS)
+    t_fail: jax.Array  # s; inf when status == 0
+    traj: Trajectory | None
+
+
+def signals(p: pl.PlantParams, x, w, wd, wdd) -> tuple:
+    """The measurable signals (9 scalars, order of delay.SIGNALS) at one instant."""
+    z, zd = pl.payload_heave(p, x, w, wd)
+    return (z, zd, x[0], x[1], x[2], x[3], w, wd, wdd)
+
+
+def _rollout(
+    controller: Controller,
+    spec: SimSpec,
+    plant: pl.PlantParams,
+    ctrl_params,
+    wave: wv.Wave,
+    sensors: SensorParams,
+    win: mt.Window,
+    key,
+) -> Result:
+    dtype = plant.equivalent_mass.dtype
+    dt = spec.dt
+    lay = spec.layout
+    B, H = lay.block, lay.history
+    nb = spec.n_blocks
+    never = jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32)
+
+    x0 = pl.rest_state(dtype)
+    s0 = signals(plant, x0, *wv.crane_tip(wave, jnp.zeros((), dtype)))
+    hist0 = tuple(jnp.full((H,), v, dtype) for v in s0)
+    cstate0 = controller.init(ctrl_params, plant, dt)
+    zero = jnp.zeros((), dtype)
+    # inner carry: plant state, controller state, held input, previous reading (when needed)
+    inner0 = (x0, cstate0, zero, s0 if not all(lay.delayed) and spec.needs_prev else ())
+    # outer carry adds: history, metric accumulators, failure code, first failed step
+    carry0 = (inner0, hist0, mt.init(dtype), jnp.zeros((), jnp.int32), never)
+
+    keep_prev = not all(lay.delayed) and spec.needs_prev
+    rotating = isinstance(wave, wv.SineWave)
+    if rotating:
+        rot = wv.phasor_at(wave._replace(phases=jnp.zeros_like(wave.phases)), 0.5 * dt)
+
+    def crane_in_step(ph, wave_xs):
+        """Crane tip at t, t+dt/2, t+dt for the step, and the phasor for the next step."""
+        if not rotating:
+            return ph, wave_xs
+        p1 = wv.phasor_rotate(ph, rot)
+        p2 = wv.phasor_rotate(p1, rot)
+        e0, e1, e2 = (wv.phasor_eval(wave, q) for q in (ph, p1, p2))
+        return p2, (e0[0], ((e0[1], e0[2]), (e1[1], e1[2]), (e2[1], e2[2])))
+
+    def step(c, xs):
+        x, cs, u_prev, s_prev, ph = c
+        wave_xs, delayed, noise, k = xs
+        ph, (w0, wave3) = crane_in_step(ph, wave_xs)
+        s_now = signals(plant, x, w0, *wave3[0])
+        reading = dl.fill_undelayed(delayed, s_now, s_prev if keep_prev else s_now, lay, sensors.frac)
+        if spec.noise:
+            reading = tuple(r + n for r, n in zip(reading, noise, strict=True))
+        u_cmd, cs_new = controller.step(ctrl_params, cs, Measurement(*reading), plant, k * dt, dt)
+        if spec.control_every > 1:
+            sample = (k % spec.control_every) == 0
+            u_cmd = jnp.where(sample, u_cmd, u_prev)
+            cs_new = jax.tree.map(lambda a, b: jnp.where(sample, a, b), cs_new, cs)
+        u = u_cmd
+        if spec.limits:
+            u = jnp.clip(u, -sensors.u_max, sensors.u_max)
+            du_lim = sensors.rate_max * dt
+            u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
+        x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)
+        out = (x, u, u_cmd) if spec.limits else (x, u)
+        out = out + ((w0, wave3[0][0], wave3[0][1]),)
+        return (x_new, cs_new, u, s_now if keep_prev else (), ph), out
+
+    def block(carry, b):
+        inner, hist, acc, fail, k_fail = carry
+        u_last = inner[2]
+        k = b * B + jnp.arange(B, dtype=jnp.int32)
+        t_b = (b * B).astype(dtype) * dt
+        if rotating:
+            ph0 = wv.phasor_at(wave, t_b)
+            wave_xs = ()
+        else:
+            ph0 = ()
+            w, wd, wdd = wv.crane_tip_grid(wave, t_b, 0.5 * dt, 2 * B + 1)  # each [2B+1]
+            wave_xs = (w[0:-1:2], tuple((wd[i : 2 * B + i : 2], wdd[i : 2 * B + i : 2]) for i in range(3)))
+        if H:
+            delayed = dl.read_block(hist, lay, sensors.frac)
+        else:
+            delayed = tuple(jnp.zeros((B,), dtype) for _ in range(dl.N_SIGNALS))
+        if spec.noise:
+            z = jax.random.normal(jax.random.fold_in(key, b), (dl.N_SIGNALS, B), dtype)
+            noise = tuple(z[i] * sensors.noise_std[i] for i in range(dl.N_SIGNALS))
+        else:
+            noise = ()
+        inner_new, out = jax.lax.scan(step, inner + (ph0,), (wave_xs, delayed, noise, k))
+        inner_new = inner_new[:-1]
+        xr, u = out[0], out[1]
+        u_cmd = out[2] if spec.limits else u
+        w_r, wd_r, wdd_r = out[-1]
+        # Failure is checked once per block: a block that ends non-finite or beyond the bound is
+        # undone (the run stays frozen at its last good block) and its steps are not counted.
+        x_end = inner_new[0]
+        finite = jnp.isfinite(x_end[0] + x_end[1] + x_end[2] + x_end[3])
+        bad = (~finite) | (jnp.abs(x_end[0]) >= spec.fail_bound)
+        code = jnp.where(finite, 2, 1)
+        newly = (fail == 0) & bad
+        fail = jnp.where(newly, code, fail).astype(jnp.int32)
+        k_fail = jnp.where(newly, b * B, k_fail).astype(jnp.int32)
+        inner = jax.tree.map(lambda a, o: jnp.where(fail > 0, o, a), inner_new, inner)
+        # readings and per-step quantities that need no sequence: vectorised, once per block
+        s = signals(plant, xr, w_r, wd_r, wdd_r)
+        hist = dl.push_block(hist, s)
+        tens = pl.tension(plant, xr)
+        if spec.rope_model == "slack":
+            tens = jnp.maximum(tens, 0.0)
+        du = jnp.abs(u - jnp.concatenate([u_last[None], u[:-1]]))
+        t = k.astype(dtype) * dt
+        valid = (k < spec.n_steps) & (fail == 0)
+        mask = valid & (t >= win.t_start) & (t <= win.t_end)
+        rows = mt.StepRows(
+            dl=xr[0], z=s[0], w=s[6], winch_speed=plant.winch_radius * jnp.abs(xr[3]),
+            tension=tens, u=u, du=du, saturated=jnp.abs(u_cmd) > sensors.u_max,
+        )
+        acc = mt.update(acc, rows, mask, win.softmax_temp, spec.smooth_max)
+        out = (jnp.stack(s, -1), u, tens) if spec.record else None
+        return (inner, hist, acc, fail, k_fail), out
+
+    carry, out = _scan_checkpointed(jax.checkpoint(block), carry0, nb)
+    _, _, acc, status, k_fail = carry
+    t_fail = jnp.where(status > 0, k_fail.astype(dtype) * dt, jnp.inf)
+    m = mt.finalize(acc, dt, win.softmax_temp)
+    traj = None
+    if spec.record:
+        s, u, tens = (a.reshape((-1,) + a.shape[2:])[: spec.n_steps] for a in out)
+        t = jnp.arange(spec.n_steps, dtype=dtype) * dt
+        traj = Trajectory(t=t, x=s[:, 2:6], u=u, w=s[:, 6:9], z=s[:, 0], tension=tens)
+    return Result(m, status, t_fail, traj)
+
+
+def _scan_checkpointed(block, carry, nb: int):
+    """scan(block, carry, arange(nb)) as √nb super-blocks of √nb checkpointed blocks.
+
+    Extra padded blocks (when nb is not a product) run past n_steps and are masked out.
+    """
+    per = max(1, math.isqrt(nb))
+    if per * per < nb:
+        per += 1
+    n_super = math.ceil(nb / per)
+    if n_super <= 1:
+        return jax.lax.scan(block, carry, jnp.arange(nb))
+
+    @jax.checkpoint
+    def super_block(c, sb):
+        return jax.lax.scan(block, c, sb * per + jnp.arange(per))
+
+    carry, out = jax.lax.scan(super_block, carry, jnp.arange(n_super))
+    if out is not None:
+        out = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:nb], out)
+    return carry, out
+
+
+simulate = jax.jit(_rollout, static_argnums=(0, 1))
+simulate.__doc__ = """simulate(controller, spec, plant, ctrl_params, wave, sensors, window, key) -> Result
+
+One closed-loop rollout (jitted; controller and spec static)."""
+
+
+def _ensemble(controller, spec, plant, ctrl_params, waves, sensors, win, keys):
+    f = lambda w, k: _rollout(controller, spec, plant, ctrl_params, w, sensors, win, k)  # noqa: E731
+    return jax.vmap(f)(waves, keys)
+
+
+simulate_ensemble = jax.jit(_ensemble, static_argnums=(0, 1))
+simulate_ensemble.__doc__ = """Members stacked on the leading axis of ``waves`` and ``keys``."""
+
+
+def _grid(controller, spec, plants, ctrl_params, waves, sensors, win, keys):
+    f = lambda p, c: _ensemble(controller, spec, p, c, waves, sensors, win, keys)  # noqa: E731
+    return jax.vmap(f)(plants, ctrl_params)
+
+
+simulate_grid = jax.jit(_grid, static_argnums=(0, 1))
+simulate_grid.__doc__ = """vmap over parameter sets (leading axis of plants and ctrl_params) × members."""
+
+
+def status_names(status) -> list[str]:
+    import numpy as np
+
+    return [STATUS[int(s)] for s in np.ravel(np.asarray(status))]
