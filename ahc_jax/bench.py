@@ -36,14 +36,23 @@ def numpy_baseline(a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=n
     """Vectorised NumPy RK4 of the same closed loop (ring buffer of payload heave and rate)."""
     v = pl.thesis_values()
     c = v["youngs_modulus"] * v["rope_area"]
-    l0, m, tw, rw, kw, dr = (v[k] for k in ("rope_length0", "equivalent_mass", "winch_time_constant",
-                                            "winch_radius", "winch_gain", "rope_damping"))
+    l0, m, tw, rw, kw, dr = (
+        v[k]
+        for k in (
+            "rope_length0",
+            "equivalent_mass",
+            "winch_time_constant",
+            "winch_radius",
+            "winch_gain",
+            "rope_damping",
+        )
+    )
     cd = 0.5 * v["water_density"] * v["drag_coefficient"] * v["payload_area"]
     a, om, ph = (np.asarray(q, dtype) for q in (a, om, ph))
     n = a.size
     x = np.zeros((4, n), dtype)
     ring = np.zeros((max(delay_steps, 1), 2, n), dtype)
-    ring[:] = np.stack([np.zeros(n, dtype), a * om * np.cos(ph)])  # the reading at t = 0
+    ring[:] = np.stack([a * np.sin(ph), a * om * np.cos(ph)])  # the reading at t = 0
     sum_dl2 = np.zeros(n, dtype)
 
     def f(x, u, wd, wdd):
@@ -64,7 +73,7 @@ def numpy_baseline(a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=n
         z = rw * x[2] + x[0] + w0
         zd = rw * x[3] + x[1] + wd0
         i = k % max(delay_steps, 1)
-        zm, zdm = (ring[i, 0], ring[i, 1]) if delay_steps else (z, zd)
+        zm, zdm = (ring[i, 0].copy(), ring[i, 1].copy()) if delay_steps else (z, zd)
         ring[i, 0], ring[i, 1] = z, zd
         u = -(0.5 * zm + 0.1 * zdm)
         _, wd1, wdd1 = wave(t)
@@ -82,13 +91,17 @@ def numpy_baseline(a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=n
 def _jax_setup(n_traj, t_final, delay, dtype, controller_name="pd"):
     dt = 1e-3
     a, om, ph = workload(n_traj, dtype)
-    spec, frac = ro.make_spec(dt, t_final, {g: delay for g in ("payload", "rope", "winch", "crane")},
-                              record=False)
+    spec, frac = ro.make_spec(
+        dt, t_final, {g: delay for g in ("payload", "rope", "winch", "crane")}, record=False
+    )
     plant = pl.make_params(dtype=dtype)
     ctrl = PD(output="payload")
     cp = ctrl.default_params(plant, dt)
-    waves = wv.SineWave(jnp.asarray(a, dtype)[:, None], jnp.asarray(om, dtype)[:, None],
-                        jnp.asarray(ph, dtype)[:, None])
+    waves = wv.SineWave(
+        jnp.asarray(a, dtype)[:, None],
+        jnp.asarray(om, dtype)[:, None],
+        jnp.asarray(ph, dtype)[:, None],
+    )
     sens = ro.sensor_params(frac, dtype=dtype)
     win = mt.window(dtype=dtype)
     keys = jax.random.split(jax.random.key(0), n_traj)
@@ -138,8 +151,17 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
     return out
 
 
-def run(n_traj=1024, t_final=10.0, delay=1.0, dtype="float64", baseline_steps=2000,
-        gradient=True, grad_members=256, grad_t_final=100.0, progress=print):
+def run(
+    n_traj=1024,
+    t_final=10.0,
+    delay=1.0,
+    dtype="float64",
+    baseline_steps=2000,
+    gradient=True,
+    grad_members=256,
+    grad_t_final=100.0,
+    progress=print,
+):
     dt_np = np.float64 if dtype == "float64" else np.float32
     jdtype = jnp.float64 if dtype == "float64" else jnp.float32
     progress(f"[bench] JAX forward: {n_traj} members x {t_final} s, delay {delay} s, {dtype}")

@@ -115,7 +115,7 @@ def push_block(hist, rows):
     """Append a block's readings (9 arrays [B]) to the history (9 arrays [H]), oldest out."""
     if not hist or hist[0].shape[0] == 0:
         return hist
-    return tuple(jnp.concatenate([h[r.shape[0]:], r]) for h, r in zip(hist, rows, strict=True))
+    return tuple(jnp.concatenate([h[r.shape[0] :], r]) for h, r in zip(hist, rows, strict=True))
 
 
 def delay_signal(signal, n: int, frac=0.0):

@@ -106,14 +106,26 @@ def update(acc: Acc, r: StepRows, mask, tau, smooth: bool = True) -> Acc:
     f = mask.astype(r.dl.dtype)
     adl, az = jnp.abs(r.dl), jnp.abs(r.z)
     sums = jnp.sum(
-        jnp.stack([f, r.dl**2, r.z**2, r.w**2, (r.tension <= 0).astype(f.dtype), r.u**2,
-                   r.saturated.astype(f.dtype), r.du]) * f,
+        jnp.stack(
+            [
+                f,
+                r.dl**2,
+                r.z**2,
+                r.w**2,
+                (r.tension <= 0).astype(f.dtype),
+                r.u**2,
+                r.saturated.astype(f.dtype),
+                r.du,
+            ]
+        )
+        * f,
         axis=-1,
     )
     big = jnp.finfo(r.dl.dtype).max
     maxs = jnp.max(
-        jnp.where(mask, jnp.stack([adl, az, jnp.abs(r.u), r.winch_speed, r.tension, -r.tension]),
-                  -big),
+        jnp.where(
+            mask, jnp.stack([adl, az, jnp.abs(r.u), r.winch_speed, r.tension, -r.tension]), -big
+        ),
         axis=-1,
     )
     return Acc(

@@ -201,10 +201,12 @@ def rk4_step(p: PlantParams, x: State, u, wave3, dt, rope_model: str = "linear")
     k2 = dynamics(p, _axpy(0.5 * dt, x, k1), u, wd1, wdd1, rope_model)
     k3 = dynamics(p, _axpy(0.5 * dt, x, k2), u, wd1, wdd1, rope_model)
     k4 = dynamics(p, _axpy(dt, x, k3), u, wd2, wdd2, rope_model)
-    return State(*(
-        xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d)
-        for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
-    ))
+    return State(
+        *(
+            xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d)
+            for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
+        )
+    )
 
 
 def validate(values: dict[str, float], dt: float | None = None) -> None:

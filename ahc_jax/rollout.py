@@ -65,18 +65,21 @@ class SimSpec:
     needs_prev: bool = False  # a group has a fractional delay below one step
     smooth_max: bool = False  # accumulate the smooth maxima (two exp per step) for tuning
 
-
     @property
     def n_blocks(self) -> int:
         return math.ceil(self.n_steps / self.layout.block)
 
 
-def make_spec(dt, t_final, delays_s=None, interpolate=True, max_block=1000, **kw) -> tuple[SimSpec, Any]:
+def make_spec(
+    dt, t_final, delays_s=None, interpolate=True, max_block=1000, **kw
+) -> tuple[SimSpec, Any]:
     """SimSpec and the fractional delays [4] from per-group delays in seconds."""
     n_steps = int(round(t_final / dt))
     max_block = min(max_block, n_steps)
     layout, frac = dl.plan(delays_s or {}, dt, interpolate, max_block)
-    kw.setdefault("needs_prev", any(n == 0 and f > 0 for n, f in zip(layout.steps, frac, strict=True)))
+    kw.setdefault(
+        "needs_prev", any(n == 0 and f > 0 for n, f in zip(layout.steps, frac, strict=True))
+    )
     return SimSpec(dt=dt, n_steps=n_steps, layout=layout, **kw), frac
 
 
@@ -150,7 +153,9 @@ def _rollout(
         wave_xs, delayed, noise, k = xs
         ph, (w0, wave3) = crane_in_step(ph, wave_xs)
         s_now = signals(plant, x, w0, *wave3[0])
-        reading = dl.fill_undelayed(delayed, s_now, s_prev if keep_prev else s_now, lay, sensors.frac)
+        reading = dl.fill_undelayed(
+            delayed, s_now, s_prev if keep_prev else s_now, lay, sensors.frac
+        )
         if spec.noise:
             reading = tuple(r + n for r, n in zip(reading, noise, strict=True))
         u_cmd, cs_new = controller.step(ctrl_params, cs, Measurement(*reading), plant, k * dt, dt)
@@ -179,7 +184,10 @@ def _rollout(
         else:
             ph0 = ()
             w, wd, wdd = wv.crane_tip_grid(wave, t_b, 0.5 * dt, 2 * B + 1)  # each [2B+1]
-            wave_xs = (w[0:-1:2], tuple((wd[i : 2 * B + i : 2], wdd[i : 2 * B + i : 2]) for i in range(3)))
+            wave_xs = (
+                w[0:-1:2],
+                tuple((wd[i : 2 * B + i : 2], wdd[i : 2 * B + i : 2]) for i in range(3)),
+            )
         if H:
             delayed = dl.read_block(hist, lay, sensors.frac)
         else:
@@ -215,8 +223,14 @@ def _rollout(
         valid = (k < spec.n_steps) & (fail == 0)
         mask = valid & (t >= win.t_start) & (t <= win.t_end)
         rows = mt.StepRows(
-            dl=xr[0], z=s[0], w=s[6], winch_speed=plant.winch_radius * jnp.abs(xr[3]),
-            tension=tens, u=u, du=du, saturated=jnp.abs(u_cmd) > sensors.u_max,
+            dl=xr[0],
+            z=s[0],
+            w=s[6],
+            winch_speed=plant.winch_radius * jnp.abs(xr[3]),
+            tension=tens,
+            u=u,
+            du=du,
+            saturated=jnp.abs(u_cmd) > sensors.u_max,
         )
         acc = mt.update(acc, rows, mask, win.softmax_temp, spec.smooth_max)
         out = (jnp.stack(s, -1), u, tens) if spec.record else None
@@ -256,10 +270,31 @@ def _scan_checkpointed(block, carry, nb: int):
     return carry, out
 
 
-simulate = jax.jit(_rollout, static_argnums=(0, 1))
-simulate.__doc__ = """simulate(controller, spec, plant, ctrl_params, wave, sensors, window, key) -> Result
+def _canonical(controller, spec, plant, *trees):
+    """Cast every floating leaf to the plant's dtype (strongly typed), so a Python float or a
+    weakly-typed array passed by a user does not trigger a recompilation."""
+    dtype = jnp.asarray(plant.equivalent_mass).dtype
 
-One closed-loop rollout (jitted; controller and spec static)."""
+    def cast(x):
+        a = jnp.asarray(x)
+        return jnp.asarray(a, dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return (controller, spec, jax.tree.map(cast, plant)) + tuple(
+        jax.tree.map(cast, t) if i < 4 else t for i, t in enumerate(trees)
+    )
+
+
+def _entry(fn, doc):
+    jitted = jax.jit(fn, static_argnums=(0, 1))
+
+    def entry(controller, spec, plant, ctrl_params, wave, sensors, win, key):
+        return jitted(*_canonical(controller, spec, plant, ctrl_params, wave, sensors, win, key))
+
+    entry.__doc__ = doc
+    entry.jitted = jitted
+    entry.lower = lambda *a: jitted.lower(*_canonical(*a))
+    entry._cache_size = jitted._cache_size
+    return entry
 
 
 def _ensemble(controller, spec, plant, ctrl_params, waves, sensors, win, keys):
@@ -267,17 +302,23 @@ def _ensemble(controller, spec, plant, ctrl_params, waves, sensors, win, keys):
     return jax.vmap(f)(waves, keys)
 
 
-simulate_ensemble = jax.jit(_ensemble, static_argnums=(0, 1))
-simulate_ensemble.__doc__ = """Members stacked on the leading axis of ``waves`` and ``keys``."""
-
-
 def _grid(controller, spec, plants, ctrl_params, waves, sensors, win, keys):
     f = lambda p, c: _ensemble(controller, spec, p, c, waves, sensors, win, keys)  # noqa: E731
     return jax.vmap(f)(plants, ctrl_params)
 
 
-simulate_grid = jax.jit(_grid, static_argnums=(0, 1))
-simulate_grid.__doc__ = """vmap over parameter sets (leading axis of plants and ctrl_params) × members."""
+simulate = _entry(
+    _rollout,
+    """simulate(controller, spec, plant, ctrl_params, wave, sensors, window, key) -> Result
+
+One closed-loop rollout (jitted once per controller/spec; numeric arguments never recompile).""",
+)
+simulate_ensemble = _entry(
+    _ensemble, """Members stacked on the leading axis of ``waves`` and ``keys``."""
+)
+simulate_grid = _entry(
+    _grid, """vmap over parameter sets (leading axis of plants and ctrl_params) × members."""
+)
 
 
 def status_names(status) -> list[str]:

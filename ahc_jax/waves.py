@@ -10,7 +10,7 @@ Two representations reach the simulator, both pytrees of arrays:
 - :class:`TableWave` — a quintic Hermite spline through (w, ẇ, ẅ) at nodes spaced ``h`` apart.
   Irregular seas are synthesised onto the nodes by one inverse FFT per member; inside the scan a
   step then costs one polynomial evaluation instead of hundreds of sines per RK4 stage (with the
-  spectrum cut at ω_max ≈ 3.5 rad/s and h = 0.05 s the interpolation error is below 1e-9 m).
+  spectrum cut at ω_max = 6 rad/s and h = 0.05 s the interpolation error is ~1e-8 of w).
 
 ``crane_tip(wave, t)`` gives (w, ẇ, ẅ) [m, m/s, m/s²], positive down, at any array of times.
 """
@@ -74,8 +74,12 @@ def crane_tip(wave: Wave, t) -> tuple[jax.Array, jax.Array, jax.Array]:
         j = jnp.clip(jnp.floor(u), 0, n - 1).astype(jnp.int32)
         s = u - j
         c = wave.coeffs[j]  # [..., 6]
-        w = c[..., 0] + s * (c[..., 1] + s * (c[..., 2] + s * (c[..., 3] + s * (c[..., 4] + s * c[..., 5]))))
-        d1 = c[..., 1] + s * (2 * c[..., 2] + s * (3 * c[..., 3] + s * (4 * c[..., 4] + s * 5 * c[..., 5])))
+        w = c[..., 0] + s * (
+            c[..., 1] + s * (c[..., 2] + s * (c[..., 3] + s * (c[..., 4] + s * c[..., 5])))
+        )
+        d1 = c[..., 1] + s * (
+            2 * c[..., 2] + s * (3 * c[..., 3] + s * (4 * c[..., 4] + s * 5 * c[..., 5]))
+        )
         d2 = 2 * c[..., 2] + s * (6 * c[..., 3] + s * (12 * c[..., 4] + s * 20 * c[..., 5]))
         return w, d1 / wave.h, d2 / wave.h**2
     raise TypeError(f"unknown wave type {type(wave).__name__}")
@@ -197,14 +201,16 @@ class SynthesisGrid(NamedTuple):
         return 2 * math.pi / (self.n_fft * self.h)
 
 
-def synthesis_grid(t_final: float, omega_max: float = 3.5, h: float = 0.05) -> SynthesisGrid:
+def synthesis_grid(t_final: float, omega_max: float = 6.0, h: float = 0.05) -> SynthesisGrid:
     """Frequencies k·Δω, k = 1..K ≤ ω_max, with a repeat period ≥ 2 t_final (no visible periodicity)."""
     n_fft = 1 << max(4, math.ceil(math.log2(2 * (t_final + 1.0) / h)))
     d_omega = 2 * math.pi / (n_fft * h)
     return SynthesisGrid(h, n_fft, max(1, int(omega_max / d_omega)))
 
 
-def synthesize(key, sea: SeaState, grid: SynthesisGrid, amplitudes: str = "random_phase") -> TableWave:
+def synthesize(
+    key, sea: SeaState, grid: SynthesisGrid, amplitudes: str = "random_phase"
+) -> TableWave:
     """One member's crane-tip heave on the node grid by inverse FFT.
 
     ``random_phase``: a_k = √(2 S Δω), φ_k ~ U(0, 2π). ``rayleigh``: complex Gaussian

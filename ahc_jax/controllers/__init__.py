@@ -7,6 +7,4 @@ from .basic import Feedforward as Feedforward
 from .basic import NoControl as NoControl
 from .basic import OpenLoop as OpenLoop
 
-REGISTRY: dict[str, type[Controller]] = {
-    c.name: c for c in (NoControl, OpenLoop, PD, Feedforward)
-}
+REGISTRY: dict[str, type[Controller]] = {c.name: c for c in (NoControl, OpenLoop, PD, Feedforward)}

@@ -1,0 +1,59 @@
+"""The `ahc` command line (SPEC §9)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ahc", description="Active heave compensation simulator (JAX)")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("simulate", help="simulate one scenario (TOML file or built-in name)")
+    s.add_argument("scenario")
+    s.add_argument("--controller", default=None, help="override [controller] type")
+    s.add_argument("--out", default="out/simulate")
+
+    b = sub.add_parser("bench", help="throughput against a vectorised NumPy baseline")
+    b.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
+    b.add_argument("--n-traj", type=int, default=1024)
+    b.add_argument("--t-final", type=float, default=10.0)
+    b.add_argument("--controller", default="pd", choices=["pd"])
+    b.add_argument("--delay", type=float, default=1.0)
+    b.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    b.add_argument("--no-gradient", action="store_true", help="skip the gradient timing")
+
+    r = sub.add_parser("reproduce", help="the thesis's cases, figures and table")
+    r.add_argument("--out", default="out/reproduce")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from .scenario import ScenarioError
+
+    try:
+        if args.cmd == "simulate":
+            from . import simulate_cmd as simulate
+
+            return simulate.main(args)
+        if args.cmd == "bench":
+            from . import bench
+
+            return bench.main(args)
+        if args.cmd == "reproduce":
+            from . import reproduce
+
+            return reproduce.main(args)
+    except ScenarioError as e:
+        print(f"ahc {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"ahc {args.cmd}: interrupted", file=sys.stderr)
+        return 130
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

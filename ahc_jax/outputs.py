@@ -1,0 +1,109 @@
+"""Writing results: self-describing (config, seeds, package versions) and atomic (a file is
+written to a temporary name and renamed, so a failed run never leaves a half-written file or
+clobbers a good one)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import platform
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    for pkg in ("ahc-jax", "jax", "jaxlib", "optax", "numpy", "matplotlib"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def meta(config: dict[str, Any] | None = None, **extra) -> dict[str, Any]:
+    import jax
+
+    return {
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "command": " ".join(sys.argv),
+        "config": config or {},
+        "versions": versions(),
+        "device": str(jax.devices()[0]),
+        **extra,
+    }
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def to_jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [to_jsonable(v) for v in x]
+    if hasattr(x, "shape") or isinstance(x, np.generic):
+        a = np.asarray(x)
+        if a.ndim == 0:
+            v = a.item()
+            return None if isinstance(v, float) and not np.isfinite(v) else v
+        return to_jsonable(a.tolist())
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+def write_json(path: Path, obj) -> None:
+    _atomic_bytes(Path(path), (json.dumps(to_jsonable(obj), indent=2) + "\n").encode())
+
+
+def write_text(path: Path, text: str) -> None:
+    _atomic_bytes(Path(path), text.encode())
+
+
+def write_npz(path: Path, **arrays) -> None:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    _atomic_bytes(Path(path), buf.getvalue())
+
+
+def save_figure(fig, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=110, bbox_inches="tight")
+    _atomic_bytes(Path(path), buf.getvalue())
+
+
+def toml_dumps(d: dict) -> str:
+    """Minimal TOML writer for scenario dicts (tables of scalars, lists and inline tables)."""
+
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, float):
+            return repr(v) if np.isfinite(v) else ("inf" if v > 0 else "-inf")
+        return str(v)
+
+    lines = []
+    for sec, body in d.items():
+        if not isinstance(body, dict):
+            continue
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {val(v)}" for k, v in body.items()]
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,440 @@
+"""Scenario files (SPEC §9): TOML with [plant], [wave], [sensors], [controller], [sim] (and
+[tune], [sweep] read by their tools), validated into the pytrees a rollout takes.
+
+Every bad input raises :class:`ScenarioError` whose message names the section and key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import delay as dl
+from . import metrics as mt
+from . import plant as pl
+from . import rollout as ro
+from . import waves as wv
+from .controllers import REGISTRY
+
+
+class ScenarioError(ValueError):
+    """Bad scenario input; the message is one line naming the key."""
+
+
+SECTIONS = ("plant", "wave", "sensors", "controller", "sim", "tune", "sweep", "meta")
+PLANT_KEYS = set(pl.PARAM_NAMES) | {
+    "preset",
+    "rope_model",
+    "max_winch_speed",
+    "mass_model",
+    "payload_mass",
+    "added_mass",
+    "rope_mass_per_length",
+}
+WAVE_KEYS = {
+    "regular": {"type", "amplitudes", "omegas", "phases"},
+    "jonswap": {"type", "hs", "tp", "gamma", "seed", "amplitudes", "rao", "omega_max", "node_dt"},
+    "pm": {"type", "hs", "tp", "seed", "amplitudes", "rao", "omega_max", "node_dt"},
+    "record": {"type", "path", "node_dt"},
+}
+SENSOR_KEYS = (
+    {"delay", "interpolate", "rate_limit"}
+    | {f"delay_{g}" for g in dl.GROUPS}
+    | {f"noise_{g}" for g in dl.GROUPS}
+)
+SIM_KEYS = {
+    "dt",
+    "t_final",
+    "dtype",
+    "t_eval_start",
+    "t_eval_end",
+    "control_period",
+    "softmax_temp",
+    "block",
+}
+BUILTIN = ("thesis-w1", "thesis-w2", "jonswap-hs3-tp9")
+
+
+def _check_keys(section: str, given: dict, allowed: set) -> None:
+    for k in given:
+        if k not in allowed:
+            hint = difflib.get_close_matches(k, sorted(allowed), n=1)
+            tip = f" (did you mean '{hint[0]}'?)" if hint else ""
+            raise ScenarioError(f"[{section}] unknown key '{k}'{tip}")
+
+
+def _num(section: str, key: str, v, positive=False, nonneg=False) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ScenarioError(f"[{section}] {key} = {v!r}: must be a number")
+    v = float(v)
+    if not math.isfinite(v):
+        raise ScenarioError(f"[{section}] {key} = {v}: must be finite")
+    if positive and v <= 0:
+        raise ScenarioError(f"[{section}] {key} = {v}: must be > 0")
+    if nonneg and v < 0:
+        raise ScenarioError(f"[{section}] {key} = {v}: must be >= 0")
+    return v
+
+
+@dataclass
+class Scenario:
+    """A validated scenario; ``raw`` is the TOML as a dict (recorded in every output)."""
+
+    name: str
+    raw: dict[str, Any]
+    base_dir: Path = field(default_factory=Path.cwd)
+
+    def section(self, s: str) -> dict:
+        return dict(self.raw.get(s, {}))
+
+    @property
+    def dtype(self):
+        return (
+            jnp.float32 if self.section("sim").get("dtype", "float64") == "float32" else jnp.float64
+        )
+
+    @property
+    def dt(self) -> float:
+        return float(self.section("sim").get("dt", 1e-3))
+
+    @property
+    def t_final(self) -> float:
+        return float(self.section("sim").get("t_final", 100.0))
+
+    def with_overrides(self, **sections) -> Scenario:
+        raw = {k: dict(v) if isinstance(v, dict) else v for k, v in self.raw.items()}
+        for s, kv in sections.items():
+            raw.setdefault(s, {}).update(kv)
+        return Scenario(self.name, raw, self.base_dir)
+
+
+def load(source: str | Path) -> Scenario:
+    """A built-in scenario by name, or a TOML file path."""
+    src = str(source)
+    if src in BUILTIN:
+        text = resources.files("ahc_jax.scenarios").joinpath(f"{src}.toml").read_text()
+        base = Path.cwd()
+        name = src
+    else:
+        path = Path(src)
+        if not path.exists():
+            raise ScenarioError(
+                f"scenario '{src}': no such file or built-in scenario (built-ins: {', '.join(BUILTIN)})"
+            )
+        text = path.read_text()
+        base = path.resolve().parent
+        name = path.stem
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"scenario '{src}': invalid TOML: {e}") from None
+    sc = Scenario(name, raw, base)
+    validate(sc)
+    return sc
+
+
+def validate(sc: Scenario) -> None:
+    for s in sc.raw:
+        if s not in SECTIONS:
+            hint = difflib.get_close_matches(s, SECTIONS, n=1)
+            raise ScenarioError(
+                f"unknown section [{s}]" + (f" (did you mean [{hint[0]}]?)" if hint else "")
+            )
+    sim = sc.section("sim")
+    _check_keys("sim", sim, SIM_KEYS)
+    dt = _num("sim", "dt", sim.get("dt", 1e-3), positive=True)
+    t_final = _num("sim", "t_final", sim.get("t_final", 100.0), positive=True)
+    if t_final < dt:
+        raise ScenarioError(f"[sim] t_final = {t_final}: shorter than one step dt = {dt}")
+    if sim.get("dtype", "float64") not in ("float64", "float32"):
+        raise ScenarioError(f"[sim] dtype = {sim['dtype']!r}: use 'float64' or 'float32'")
+    plant_values(sc)  # validates [plant], including dt against T_w
+    _check_keys("sensors", sc.section("sensors"), SENSOR_KEYS)
+    delays(sc)
+    sens = sc.section("sensors")
+    for g in dl.GROUPS:
+        if f"noise_{g}" in sens:
+            _num("sensors", f"noise_{g}", sens[f"noise_{g}"], nonneg=True)
+    if "rate_limit" in sens:
+        _num("sensors", "rate_limit", sens["rate_limit"], positive=True)
+    make_wave(sc, check_only=True)
+    make_controller(sc)
+
+
+def plant_values(sc: Scenario) -> dict[str, float]:
+    p = sc.section("plant")
+    _check_keys("plant", p, PLANT_KEYS)
+    preset = p.pop("preset", "thesis")
+    if preset not in pl.PRESETS:
+        raise ScenarioError(
+            f"[plant] preset = {preset!r}: unknown (use one of {sorted(pl.PRESETS)})"
+        )
+    p.pop("rope_model", None)
+    p.pop("max_winch_speed", None)
+    values = pl.PRESETS[preset]()
+    mass_model = p.pop("mass_model", "given")
+    composite = {
+        k: p.pop(k) for k in ("payload_mass", "added_mass", "rope_mass_per_length") if k in p
+    }
+    for k, v in p.items():
+        values[k] = _num("plant", k, v)
+    if mass_model == "composite":  # M10
+        missing = {"payload_mass", "added_mass", "rope_mass_per_length"} - set(composite)
+        if missing:
+            raise ScenarioError(f"[plant] mass_model = 'composite' needs {sorted(missing)[0]}")
+        vals = {k: _num("plant", k, v, nonneg=True) for k, v in composite.items()}
+        values["equivalent_mass"] = pl.composite_mass(
+            vals["payload_mass"],
+            vals["added_mass"],
+            vals["rope_mass_per_length"],
+            values["rope_length0"],
+        )
+    elif mass_model != "given":
+        raise ScenarioError(f"[plant] mass_model = {mass_model!r}: use 'given' or 'composite'")
+    try:
+        pl.validate(values, sc.dt)
+    except ValueError as e:
+        msg = str(e)
+        raise ScenarioError(
+            msg if msg.startswith("sim.") else f"[plant] {msg.removeprefix('plant.')}"
+        ) from None
+    return values
+
+
+def rope_model(sc: Scenario) -> str:
+    m = sc.section("plant").get("rope_model", "linear")
+    if m not in pl.ROPE_MODELS:
+        raise ScenarioError(f"[plant] rope_model = {m!r}: use one of {list(pl.ROPE_MODELS)}")
+    return m
+
+
+def delays(sc: Scenario) -> dict[str, float]:
+    s = sc.section("sensors")
+    base = _num("sensors", "delay", s.get("delay", 0.0), nonneg=True)
+    out = {}
+    for g in dl.GROUPS:
+        out[g] = _num("sensors", f"delay_{g}", s.get(f"delay_{g}", base), nonneg=True)
+    try:
+        dl.plan(out, sc.dt, bool(s.get("interpolate", True)))
+    except ValueError as e:
+        raise ScenarioError("[sensors] " + str(e).removeprefix("sensors.")) from None
+    return out
+
+
+def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int | None = None):
+    """The crane-tip wave for one member (or ``n_members`` stacked, from one key)."""
+    w = sc.section("wave") or {"type": "regular", "amplitudes": [0.5], "omegas": [5.0]}  # W1
+    typ = w.get("type", "regular")
+    if typ not in WAVE_KEYS:
+        raise ScenarioError(f"[wave] type = {typ!r}: use one of {sorted(WAVE_KEYS)}")
+    _check_keys("wave", w, WAVE_KEYS[typ])
+    dtype = sc.dtype
+    if typ == "regular":
+        arrs = []
+        for k in ("amplitudes", "omegas", "phases"):
+            v = w.get(k, [0.0] if k == "phases" else None)
+            if v is None:
+                raise ScenarioError(f"[wave] {k}: required for type = 'regular'")
+            if not isinstance(v, list) or not v:
+                raise ScenarioError(f"[wave] {k} = {v!r}: must be a non-empty list of numbers")
+            arrs.append([_num("wave", k, x) for x in v])
+        if len({len(a) for a in arrs}) != 1:
+            raise ScenarioError("[wave] amplitudes, omegas, phases: must have the same length")
+        wave = wv.sine_wave(*arrs, dtype=dtype)
+        if n_members:
+            wave = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_members,) + a.shape), wave)
+        return wave
+    if typ == "record":
+        path = w.get("path")
+        if not isinstance(path, str):
+            raise ScenarioError(
+                "[wave] path: required for type = 'record' (a CSV with columns t, w)"
+            )
+        p = Path(path) if Path(path).is_absolute() else sc.base_dir / path
+        if not p.exists():
+            raise ScenarioError(f"[wave] path = '{path}': no such file")
+        try:
+            data = np.genfromtxt(p, delimiter=",", names=True)
+            t, x = np.asarray(data["t"], float), np.asarray(data["w"], float)
+        except (ValueError, KeyError) as e:
+            raise ScenarioError(f"[wave] path = '{path}': cannot read columns t, w ({e})") from None
+        try:
+            table = wv.record_table(t, x, w.get("node_dt"))
+        except ValueError as e:
+            raise ScenarioError(f"[wave] {str(e).removeprefix('wave.')}") from None
+        if wv.table_duration(table) < sc.t_final + sc.dt:
+            raise ScenarioError(
+                f"[wave] path = '{path}': record lasts {t[-1] - t[0]:.4g} s, "
+                f"shorter than sim.t_final = {sc.t_final}"
+            )
+        table = jax.tree.map(lambda a: a.astype(dtype), table)
+        if n_members:
+            table = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_members,) + a.shape), table)
+        return table
+    sea = sea_state(sc)
+    amp = w.get("amplitudes", "random_phase")
+    if amp not in ("random_phase", "rayleigh"):
+        raise ScenarioError(f"[wave] amplitudes = {amp!r}: use 'random_phase' or 'rayleigh'")
+    grid = wv.synthesis_grid(
+        sc.t_final,
+        _num("wave", "omega_max", w.get("omega_max", 6.0), positive=True),
+        _num("wave", "node_dt", w.get("node_dt", 0.05), positive=True),
+    )
+    if check_only:
+        return None
+    if key is None:
+        key = jax.random.key(int(w.get("seed", 0)))
+    if n_members:
+        keys = jax.random.split(key, n_members)
+        return jax.vmap(lambda k: wv.synthesize(k, sea, grid, amp))(keys)
+    return wv.synthesize(key, sea, grid, amp)
+
+
+def sea_state(sc: Scenario) -> wv.SeaState:
+    w = sc.section("wave")
+    typ = w.get("type")
+    hs = _num("wave", "hs", w.get("hs", 3.0), positive=True)
+    tp = _num("wave", "tp", w.get("tp", 9.0), positive=True)
+    gamma = w.get("gamma", "dnv") if typ == "jonswap" else 1.0
+    if gamma == "dnv":
+        gamma = None
+    else:
+        gamma = _num("wave", "gamma", gamma)
+        if gamma < 1:
+            raise ScenarioError(f"[wave] gamma = {gamma}: must be >= 1 (or 'dnv')")
+    rao = w.get("rao")
+    if rao is not None:
+        if not isinstance(rao, dict) or set(rao) - {"omega_n", "zeta"}:
+            raise ScenarioError("[wave] rao: must be a table {omega_n = ..., zeta = ...}")
+        rao = (
+            _num("wave", "rao.omega_n", rao.get("omega_n", 0.8), positive=True),
+            _num("wave", "rao.zeta", rao.get("zeta", 0.2), positive=True),
+        )
+    return wv.sea_state(hs, tp, gamma, rao, dtype=sc.dtype)
+
+
+def make_controller(sc: Scenario, override: str | None = None):
+    """(controller, params) from [controller]: ``type``, static options, and params leaves."""
+    c = sc.section("controller")
+    typ = override or c.get("type", "none")
+    if typ not in REGISTRY:
+        raise ScenarioError(f"[controller] type = {typ!r}: unknown (use one of {sorted(REGISTRY)})")
+    if override and override != c.get("type", "none"):
+        c = {}  # another controller's gains would not fit
+    c.pop("type", None)
+    cls = REGISTRY[typ]
+    static_names = {f.name for f in dataclasses.fields(cls)}
+    param_names = set(cls.Params._fields)
+    _check_keys("controller", c, static_names | param_names | {"type"})
+    try:
+        ctrl = cls(**{k: v for k, v in c.items() if k in static_names})
+    except (ValueError, TypeError) as e:
+        raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
+    plant = pl.make_params(dtype=sc.dtype, **plant_values(sc))
+    params = ctrl.default_params(plant, sc.dt)
+    updates = {}
+    for k in param_names & set(c):
+        v = c[k]
+        ref = np.asarray(getattr(params, k))
+        try:
+            arr = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            raise ScenarioError(f"[controller] {k} = {v!r}: must be a number") from None
+        if not np.all(np.isfinite(arr)):
+            raise ScenarioError(f"[controller] {k} = {v!r}: must be finite")
+        if ref.ndim == 0 and arr.ndim != 0:
+            raise ScenarioError(f"[controller] {k} = {v!r}: must be a number")
+        updates[k] = jnp.asarray(arr, sc.dtype)
+    return ctrl, params._replace(**updates)
+
+
+@dataclass
+class Built:
+    """Everything a rollout takes, built from a scenario."""
+
+    controller: Any
+    spec: ro.SimSpec
+    plant: pl.PlantParams
+    ctrl_params: Any
+    wave: Any
+    sensors: ro.SensorParams
+    window: mt.Window
+    key: Any
+
+    def args(self):
+        return (
+            self.controller,
+            self.spec,
+            self.plant,
+            self.ctrl_params,
+            self.wave,
+            self.sensors,
+            self.window,
+            self.key,
+        )
+
+
+def build(
+    sc: Scenario,
+    controller: str | None = None,
+    record: bool = True,
+    n_members=None,
+    key=None,
+    smooth_max: bool = False,
+) -> Built:
+    dtype = sc.dtype
+    sim = sc.section("sim")
+    plant = pl.make_params(dtype=dtype, **plant_values(sc))
+    ctrl, cp = make_controller(sc, controller)
+    sens = sc.section("sensors")
+    dly = delays(sc)
+    control_period = _num("sim", "control_period", sim.get("control_period", sc.dt), positive=True)
+    every = int(round(control_period / sc.dt))
+    if abs(every * sc.dt - control_period) > 1e-9 or every < 1:
+        raise ScenarioError(
+            f"[sim] control_period = {control_period}: must be a multiple of dt = {sc.dt}"
+        )
+    u_max = sc.section("plant").get("max_winch_speed", math.inf)
+    rate = sens.get("rate_limit", math.inf)
+    noise_std = np.zeros(dl.N_SIGNALS)
+    for gi, g in enumerate(dl.GROUPS):
+        for i in range(dl.N_SIGNALS):
+            if dl.SIGNAL_GROUP[i] == gi:
+                noise_std[i] = float(sens.get(f"noise_{g}", 0.0))
+    spec, frac = ro.make_spec(
+        sc.dt,
+        sc.t_final,
+        dly,
+        bool(sens.get("interpolate", True)),
+        max_block=int(sim.get("block", 1000)),
+        rope_model=rope_model(sc),
+        noise=bool(np.any(noise_std > 0)),
+        record=record,
+        control_every=every,
+        limits=bool(math.isfinite(u_max) or math.isfinite(rate)),
+        smooth_max=smooth_max,
+    )
+    sensors = ro.sensor_params(frac, noise_std, u_max, rate, dtype)
+    win = mt.window(
+        sim.get("t_eval_start", 0.0),
+        sim.get("t_eval_end", math.inf),
+        sim.get("softmax_temp", 1e-3),
+        dtype,
+    )
+    seed = int(sc.section("wave").get("seed", 0))
+    base_key = jax.random.key(seed) if key is None else key
+    wave = make_wave(sc, base_key, n_members=n_members)
+    noise_key = jax.random.fold_in(base_key, 1)
+    if n_members:
+        noise_key = jax.random.split(noise_key, n_members)
+    return Built(ctrl, spec, plant, cp, wave, sensors, win, noise_key)

@@ -1,0 +1,140 @@
+"""`ahc simulate`: one scenario, one trajectory, its metrics and a plot (SPEC §9)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import outputs as io
+from . import rollout as ro
+from . import scenario as scn
+
+
+def run_scenario(sc: scn.Scenario, controller: str | None = None):
+    """Simulate a scenario: (Built, Result) with the trajectory recorded."""
+    b = scn.build(sc, controller)
+    return b, ro.simulate(*b.args())
+
+
+def metrics_dict(res, extra=None) -> dict:
+    m = {k: float(np.asarray(v)) for k, v in res.metrics.items()}
+    out = {k: m[k] for k in ro.mt.METRIC_KEYS}
+    out["status"] = ro.STATUS[int(res.status)]
+    out.update({k: m[k] for k in ro.mt.EXTRA_KEYS if np.isfinite(m[k])})
+    out["t_fail"] = float(res.t_fail) if int(res.status) else None
+    out["slack_rope"] = bool(m["slack_fraction"] > 0)
+    out.update(extra or {})
+    return out
+
+
+def trajectory_arrays(res) -> dict[str, np.ndarray]:
+    tr = res.traj
+    return {
+        "t": np.asarray(tr.t),
+        "x": np.asarray(tr.x),
+        "u": np.asarray(tr.u),
+        "w": np.asarray(tr.w),
+        "z": np.asarray(tr.z),
+        "tension": np.asarray(tr.tension),
+    }
+
+
+def write_run(
+    out: Path,
+    sc: scn.Scenario,
+    b,
+    res,
+    reference=None,
+    extra_metrics=None,
+    title: str | None = None,
+) -> dict:
+    """trajectory.npz, metrics.json and plot.png for one run; returns the metrics dict."""
+    out = Path(out)
+    meta = io.meta(
+        sc.raw,
+        scenario=sc.name,
+        controller=b.controller.name,
+        seed=int(sc.section("wave").get("seed", 0)),
+    )
+    arrays = trajectory_arrays(res)
+    m = metrics_dict(res, extra_metrics)
+    io.write_npz(
+        out / "trajectory.npz", **arrays, meta=np.asarray(io.json.dumps(io.to_jsonable(meta)))
+    )
+    io.write_json(out / "metrics.json", {**m, "meta": meta})
+    plot_run(out / "plot.png", arrays, reference, title or f"{sc.name}: {b.controller.name}")
+    return m
+
+
+def plot_run(path, arrays, reference=None, title=""):
+    """Δl and payload heave against time, controlled against uncontrolled (thesis Figs 4.4-4.11)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    t = arrays["t"]
+    if reference is not None:
+        axs[0].plot(reference["t"], reference["x"][:, 0], color="0.7", lw=0.7, label="uncontrolled")
+        axs[1].plot(reference["t"], reference["z"], color="0.7", lw=0.7, label="uncontrolled")
+    axs[0].plot(t, arrays["x"][:, 0], lw=0.8, label="controlled" if reference is not None else "Δl")
+    axs[0].set_ylabel("Δl [m]")
+    axs[1].plot(t, arrays["z"], lw=0.8, label="payload z")
+    axs[1].plot(t, arrays["w"][:, 0], lw=0.6, alpha=0.6, label="crane tip w")
+    axs[1].set_ylabel("heave [m]")
+    axs[2].plot(t, arrays["u"], lw=0.7)
+    axs[2].set_ylabel("u [rad/s]")
+    axs[2].set_xlabel("t [s]")
+    for a in axs[:2]:
+        a.legend(loc="upper right", fontsize=7)
+    axs[0].set_title(title)
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def main(args) -> int:
+    sc = scn.load(args.scenario)
+    b, res = run_scenario(sc, args.controller)
+    extra = {}
+    bound = efficiency_bound_for(sc)
+    if bound is not None:
+        extra["efficiency_bound"] = bound
+    out = Path(args.out)
+    m = write_run(out, sc, b, res, extra_metrics=extra)
+    print(f"[simulate] {sc.name} with {b.controller.name}: status {m['status']}")
+    for k in (
+        "max_abs_rope_extension",
+        "rms_rope_extension",
+        "max_abs_payload_heave",
+        "compensation_efficiency",
+        "min_tension",
+        "slack_fraction",
+        "max_abs_u",
+    ):
+        print(f"  {k:>26}: {m[k]:.6g}")
+    if "efficiency_bound" in m:
+        print(f"  {'efficiency_bound':>26}: {m['efficiency_bound']:.6g}")
+    if m["slack_fraction"] > 0:
+        print(
+            f"  note: the rope goes slack (tension <= 0) {100 * m['slack_fraction']:.1f} % of the time"
+            + (" — the linear rope model lets it push" if scn.rope_model(sc) == "linear" else "")
+        )
+    if m["status"] != "ok":
+        print(
+            f"  note: run failed ({m['status']}) at t = {m['t_fail']:.3f} s; metrics cover the part before"
+        )
+    print(f"  wrote {out}/trajectory.npz, metrics.json, plot.png")
+    return 0
+
+
+def efficiency_bound_for(sc: scn.Scenario):
+    """The prediction bound of an irregular-sea scenario (None for other waves)."""
+    if sc.section("wave").get("type") not in ("jonswap", "pm"):
+        return None
+    from . import prediction
+
+    d = scn.delays(sc)
+    om = float(sc.section("wave").get("omega_max", 6.0))
+    return float(prediction.efficiency_bound(scn.sea_state(sc), d["crane"], omega_max=om))

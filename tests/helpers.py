@@ -1,0 +1,36 @@
+"""Small builders shared by the tests."""
+
+import jax
+import jax.numpy as jnp
+
+import ahc_jax as A
+from ahc_jax import metrics as mt
+from ahc_jax import waves as wv
+
+
+def run(
+    controller,
+    t_final,
+    wave=None,
+    delays=None,
+    dtype=jnp.float64,
+    params=None,
+    plant=None,
+    record=True,
+    **spec_kw,
+):
+    plant = A.plant.make_params(dtype=dtype) if plant is None else plant
+    spec, frac = A.make_spec(1e-3, t_final, delays or {}, record=record, **spec_kw)
+    cp = controller.default_params(plant, 1e-3) if params is None else params
+    wave = wv.thesis_w1(dtype) if wave is None else wave
+    res = A.simulate(
+        controller,
+        spec,
+        plant,
+        cp,
+        wave,
+        A.sensor_params(frac, dtype=dtype),
+        mt.window(dtype=dtype),
+        jax.random.key(0),
+    )
+    return res

@@ -1,0 +1,94 @@
+"""`ahc simulate` contract (SPEC §9), the thesis's uncontrolled figure, bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ahc_jax import cli
+from ahc_jax import scenario as scn
+
+METRIC_KEYS = [
+    "max_abs_rope_extension",
+    "rms_rope_extension",
+    "max_abs_payload_heave",
+    "rms_payload_heave",
+    "compensation_efficiency",
+    "min_tension",
+    "slack_fraction",
+    "max_abs_u",
+    "rms_u",
+    "chattering_index",
+    "status",
+]
+
+
+def test_simulate_thesis_w1_uncontrolled(tmp_path):
+    assert cli.main(["simulate", "thesis-w1", "--out", str(tmp_path)]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    for k in METRIC_KEYS:
+        assert k in m
+    # thesis Fig. 4.4: 0.58 m; the assumed parameters give about 0.572 m
+    assert m["max_abs_rope_extension"] == pytest.approx(0.58, rel=0.05)
+    assert m["max_abs_rope_extension"] == pytest.approx(0.572, abs=0.002)
+    # the linear rope pushes: it goes slack for a good part of every wave, and the tool says so
+    assert m["slack_fraction"] > 0.2 and m["min_tension"] < 0 and m["slack_rope"] is True
+    assert m["status"] == "ok"
+    assert m["meta"]["config"]["wave"]["omegas"] == [5.0]
+    assert "jax" in m["meta"]["versions"]
+    tr = np.load(tmp_path / "trajectory.npz")
+    n = 100_000
+    assert tr["t"].shape == (n,) and tr["x"].shape == (n, 4) and tr["u"].shape == (n,)
+    assert tr["w"].shape == (n, 3) and tr["z"].shape == (n,) and tr["tension"].shape == (n,)
+    assert tr["t"][0] == 0 and np.all(tr["x"][0] == 0)
+    np.testing.assert_allclose(tr["z"], tr["x"][:, 2] + tr["x"][:, 0] + tr["w"][:, 0], atol=1e-12)
+    assert (tmp_path / "plot.png").stat().st_size > 1000
+
+
+def _toml(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+BAD = [
+    ("[plant]\nyoungs_modulos = 1.0\n", "youngs_modulos"),
+    ("[plant]\nequivalent_mass = -3.0\n", "equivalent_mass"),
+    ("[sim]\ndt = 0.05\n", "dt"),
+    ("[sensors]\ndelay = 0.0105\ninterpolate = false\n", "delay_payload"),
+    ("[sensors]\ndelay = -1.0\n", "delay"),
+    ('[wave]\ntype = "record"\npath = "rec.csv"\n', "non-finite"),
+    ('[wave]\ntype = "tsunami"\n', "type"),
+    ('[controller]\ntype = "pd"\nkp = "fast"\n', "kp"),
+    ('[controller]\ntype = "pid"\n', "type"),
+    ("[bogus]\nx = 1\n", "bogus"),
+]
+
+
+@pytest.mark.parametrize("text,key", BAD, ids=[k for _, k in BAD])
+def test_bad_input_one_line_naming_the_key(tmp_path, text, key):
+    (tmp_path / "rec.csv").write_text("t,w\n0,0\n0.1,0.1\n0.2,nan\n0.3,0.0\n0.4,0.1\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "metrics.json").write_text("precious")
+    path = _toml(tmp_path, text)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ahc_jax.cli", "simulate", path, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode != 0
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln]
+    assert len(lines) == 1, proc.stderr
+    assert key in lines[0] and "error" in lines[0]
+    assert (out / "metrics.json").read_text() == "precious"  # nothing already written is lost
+
+
+def test_scenario_overrides_and_builtins():
+    for name in scn.BUILTIN:
+        scn.load(name)
+    with pytest.raises(scn.ScenarioError, match="no such file"):
+        scn.load("nope.toml")

@@ -1,0 +1,246 @@
+"""Delay line, vmap == loop, dtypes, gradients against finite differences, recompilation,
+failure status, and the JAX rollout against the independent NumPy baseline of `ahc bench`."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import run
+
+import ahc_jax as A
+from ahc_jax import bench
+from ahc_jax import delay as dl
+from ahc_jax import plant as pl
+from ahc_jax import rollout as ro
+from ahc_jax import waves as wv
+from ahc_jax.controllers import PD, NoControl
+
+
+def _run_line(series, n, frac, block):
+    """Drive the block delay line with a signal and collect what it outputs."""
+    lay = dl.DelayLayout((n, n, n, n), block, block * -(-(n + 1) // block))
+    hist = tuple(jnp.full((lay.history,), series[0, i]) for i in range(dl.N_SIGNALS))
+    out = []
+    for b in range(series.shape[0] // block):
+        out.append(jnp.stack(dl.read_block(hist, lay, jnp.full(4, frac)), -1))
+        rows = tuple(series[b * block : (b + 1) * block, i] for i in range(dl.N_SIGNALS))
+        hist = dl.push_block(hist, rows)
+    return jnp.concatenate(out)
+
+
+@pytest.mark.parametrize("n,block", [(7, 7), (12, 5), (1000, 1000)])
+def test_delay_shifts_by_exactly_n_steps(n, block):
+    rng = np.random.default_rng(0)
+    s = jnp.asarray(rng.normal(size=(block * 40, dl.N_SIGNALS)))
+    got = _run_line(s, n, 0.0, block)
+    k = np.arange(s.shape[0])
+    ref = np.asarray(s)[np.maximum(k - n, 0)]
+    np.testing.assert_array_equal(np.asarray(got), ref)
+
+
+def test_fractional_delay_exact_for_linear_signals():
+    t = jnp.arange(400.0)[:, None] * jnp.ones(dl.N_SIGNALS)
+    s = 0.3 + 0.01 * t
+    got = _run_line(s, 10, 0.25, 10)
+    k = np.arange(400.0)
+    ref = 0.3 + 0.01 * np.maximum(k - 10.25, 0.0)  # clipped at the first reading
+    np.testing.assert_allclose(np.asarray(got[12:, 0]), ref[12:], rtol=0, atol=1e-12)
+
+
+def test_delay_refused_when_not_whole_steps():
+    with pytest.raises(ValueError, match="delay_payload"):
+        dl.plan({"payload": 0.0105}, 1e-3, interpolate=False)
+    lay, frac = dl.plan({"payload": 0.0105}, 1e-3, interpolate=True)
+    assert lay.steps[0] == 10 and frac[0] == pytest.approx(0.5)
+
+
+def test_rollout_matches_numpy_baseline():
+    """Same PD + 0.3 s delay workload: JAX rollout against the bench's NumPy RK4."""
+    a, om, ph = bench.workload(8, np.float64, seed=3)
+    x_np = bench.numpy_baseline(a, om, ph, 3000, 1e-3, 300)
+    plant = pl.make_params()
+    spec, frac = A.make_spec(1e-3, 3.0, {g: 0.3 for g in dl.GROUPS}, record=True)
+    waves = wv.SineWave(jnp.asarray(a)[:, None], jnp.asarray(om)[:, None], jnp.asarray(ph)[:, None])
+    ctrl = PD()
+    res = A.simulate_ensemble(
+        ctrl,
+        spec,
+        plant,
+        ctrl.default_params(plant, 1e-3),
+        waves,
+        A.sensor_params(frac),
+        A.metrics.window(),
+        jax.random.split(jax.random.key(0), 8),
+    )
+    # the trajectory's last row is the state at t = 2.999; step it once more with the NumPy
+    # state instead: compare the state one step earlier in both
+    x_jax_last = np.asarray(res.traj.x[:, -1, :])
+    x_np_prev = bench.numpy_baseline(a, om, ph, 2999, 1e-3, 300)
+    np.testing.assert_allclose(x_jax_last, x_np_prev.T, rtol=1e-9, atol=1e-12)
+    assert x_np.shape == (4, 8)
+
+
+def test_vmap_equals_loop():
+    plant = pl.make_params()
+    spec, frac = A.make_spec(1e-3, 2.0, {g: 0.2 for g in dl.GROUPS}, record=True)
+    ctrl = PD()
+    cp = ctrl.default_params(plant, 1e-3)
+    amps = jnp.asarray([[0.4], [0.5], [0.6]])
+    waves = wv.SineWave(
+        amps, jnp.asarray([[4.6], [5.0], [5.4]]), jnp.asarray([[0.0], [1.0], [2.0]])
+    )
+    keys = jax.random.split(jax.random.key(0), 3)
+    sens, win = A.sensor_params(frac), A.metrics.window()
+    ens = A.simulate_ensemble(ctrl, spec, plant, cp, waves, sens, win, keys)
+    for i in range(3):
+        one = A.simulate(
+            ctrl, spec, plant, cp, jax.tree.map(lambda x, i=i: x[i], waves), sens, win, keys[i]
+        )
+        np.testing.assert_allclose(
+            np.asarray(ens.traj.x[i]), np.asarray(one.traj.x), rtol=1e-12, atol=1e-14
+        )
+        for k in one.metrics:
+            np.testing.assert_allclose(
+                float(ens.metrics[k][i]), float(one.metrics[k]), rtol=1e-12, equal_nan=True
+            )
+
+
+def test_grid_over_parameter_sets():
+    plant = pl.make_params()
+    plants = jax.tree.map(lambda v: jnp.stack([v, v]), plant)
+    plants = plants._replace(equivalent_mass=jnp.asarray([3.8e3, 5.0e3]))
+    spec, frac = A.make_spec(1e-3, 1.0, record=False)
+    waves = jax.tree.map(lambda v: v[None], wv.thesis_w1())
+    out = A.simulate_grid(
+        NoControl(),
+        spec,
+        plants,
+        (),
+        waves,
+        A.sensor_params(frac),
+        A.metrics.window(),
+        jax.random.split(jax.random.key(0), 1),
+    )
+    single = run(NoControl(), 1.0, plant=plant._replace(equivalent_mass=jnp.asarray(5.0e3)))
+    assert float(out.metrics["rms_rope_extension"][1, 0]) == pytest.approx(
+        float(single.metrics["rms_rope_extension"]), rel=1e-12
+    )
+
+
+def test_float32_close_to_float64():
+    """Tolerance table: float32 metrics within 1e-3 relative (state rounding over 5000 steps)."""
+    r64 = run(PD(), 5.0, delays={g: 0.5 for g in dl.GROUPS}, dtype=jnp.float64)
+    r32 = run(PD(), 5.0, delays={g: 0.5 for g in dl.GROUPS}, dtype=jnp.float32)
+    assert r32.traj.x.dtype == jnp.float32
+    for k in ("max_abs_rope_extension", "rms_rope_extension", "rms_payload_heave", "rms_u"):
+        assert float(r32.metrics[k]) == pytest.approx(float(r64.metrics[k]), rel=1e-3), k
+
+
+def _metric(ctrl, spec, frac, key="rms_rope_extension"):
+    def f(cp, plant):
+        r = ro._rollout(
+            ctrl,
+            spec,
+            plant,
+            cp,
+            wv.thesis_w1(),
+            A.sensor_params(frac),
+            A.metrics.window(),
+            jax.random.key(0),
+        )
+        return r.metrics[key]
+
+    return f
+
+
+@pytest.mark.parametrize("key", ["rms_rope_extension", "rms_payload_heave"])
+def test_gradient_against_finite_differences(key):
+    ctrl = PD()
+    spec, frac = A.make_spec(1e-3, 4.0, {g: 0.25 for g in dl.GROUPS}, record=False)
+    plant = pl.make_params()
+    cp = ctrl.default_params(plant, 1e-3)
+    f = _metric(ctrl, spec, frac, key)
+    g_cp, g_pl = jax.jit(jax.grad(f, argnums=(0, 1)))(cp, plant)
+    fj = jax.jit(f)
+    checks = [("kp", cp, g_cp.kp), ("kd", cp, g_cp.kd)]
+    for name in ("equivalent_mass", "rope_damping", "winch_time_constant", "youngs_modulus"):
+        checks.append((name, plant, getattr(g_pl, name)))
+    for name, tree, g in checks:
+        v = float(getattr(tree, name))
+        h = 1e-5 * abs(v)
+        up = fj(
+            *(
+                (tree._replace(**{name: jnp.asarray(v + h)}), plant)
+                if tree is cp
+                else (cp, tree._replace(**{name: jnp.asarray(v + h)}))
+            )
+        )
+        dn = fj(
+            *(
+                (tree._replace(**{name: jnp.asarray(v - h)}), plant)
+                if tree is cp
+                else (cp, tree._replace(**{name: jnp.asarray(v - h)}))
+            )
+        )
+        fd = (float(up) - float(dn)) / (2 * h)
+        assert float(g) == pytest.approx(fd, rel=1e-4, abs=1e-12 * abs(v) ** -1), name
+
+
+def test_new_parameter_values_do_not_recompile():
+    ctrl = PD()
+    spec, frac = A.make_spec(1e-3, 0.5, {g: 0.1 for g in dl.GROUPS}, record=False)
+    plant = pl.make_params()
+    cp = ctrl.default_params(plant, 1e-3)
+    args = (
+        spec,
+        plant,
+        cp,
+        wv.thesis_w1(),
+        A.sensor_params(frac),
+        A.metrics.window(),
+        jax.random.key(0),
+    )
+    jax.block_until_ready(A.simulate(ctrl, *args))
+    n = A.simulate._cache_size()
+    args2 = (
+        spec,
+        plant._replace(equivalent_mass=jnp.asarray(4e3)),
+        cp._replace(kp=jnp.asarray(0.9)),
+        wv.sine_wave([0.3], [4.0], [0.1]),
+        A.sensor_params(frac * 0 + 0.5),
+        A.metrics.window(),
+        jax.random.key(1),
+    )
+    jax.block_until_ready(A.simulate(ctrl, *args2))
+    assert A.simulate._cache_size() == n
+
+
+def test_blow_up_is_a_status_not_a_nan():
+    ctrl = PD()
+    plant = pl.make_params()
+    cp = ctrl.default_params(plant, 1e-3)._replace(kp=jnp.asarray(-500.0), kd=jnp.asarray(-50.0))
+    res = run(ctrl, 10.0, params=cp, delays={g: 0.1 for g in dl.GROUPS}, record=True)
+    assert ro.STATUS[int(res.status)] in ("diverged", "nonfinite")
+    assert np.isfinite(float(res.t_fail)) and float(res.t_fail) < 10.0
+    assert all(np.isfinite(float(v)) for k, v in res.metrics.items() if not k.startswith("smooth"))
+    ok = run(ctrl, 2.0, delays={g: 0.1 for g in dl.GROUPS})
+    assert int(ok.status) == 0 and float(ok.t_fail) == np.inf
+
+
+def test_actuator_limit_is_honoured():
+    plant = pl.make_params()
+    spec, frac = A.make_spec(1e-3, 3.0, {g: 0.2 for g in dl.GROUPS}, limits=True)
+    ctrl = PD()
+    cp = ctrl.default_params(plant, 1e-3)._replace(kp=jnp.asarray(5.0))
+    res = A.simulate(
+        ctrl,
+        spec,
+        plant,
+        cp,
+        wv.thesis_w1(),
+        A.sensor_params(frac, u_max=0.2),
+        A.metrics.window(),
+        jax.random.key(0),
+    )
+    assert float(jnp.max(jnp.abs(res.traj.u))) <= 0.2 + 1e-12
+    assert float(res.metrics["saturation_fraction"]) > 0

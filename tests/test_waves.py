@@ -1,0 +1,110 @@
+"""Spectra, the DNV γ rule, synthesis statistics, Hermite tables and records."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ahc_jax import prediction
+from ahc_jax import waves as wv
+
+
+@pytest.mark.parametrize(
+    "hs,tp,gamma", [(3.0, 9.0, None), (2.0, 6.0, None), (3.0, 9.0, 1.0), (4.0, 7.0, 3.3)]
+)
+def test_jonswap_zeroth_moment(hs, tp, gamma):
+    om = np.linspace(1e-3, 40.0, 400_000)
+    m0 = np.trapezoid(np.asarray(wv.jonswap(om, hs, tp, gamma)), om)
+    # DNV's normalisation 1 − 0.287 ln γ is an approximation good to about 1 %
+    assert 4 * np.sqrt(m0) == pytest.approx(hs, rel=0.01)
+
+
+def test_pierson_moskowitz_is_exact():
+    om = np.linspace(1e-3, 60.0, 600_000)
+    m0 = np.trapezoid(np.asarray(wv.pierson_moskowitz(om, 3.0, 9.0)), om)
+    assert 4 * np.sqrt(m0) == pytest.approx(3.0, rel=1e-4)
+
+
+def test_dnv_gamma_rule_breakpoints():
+    hs = 4.0  # √Hs = 2: Tp/√Hs = Tp/2
+    assert float(wv.dnv_gamma(hs, 7.0)) == 5.0  # 3.5 ≤ 3.6
+    assert float(wv.dnv_gamma(hs, 7.2)) == pytest.approx(5.0)  # exactly 3.6
+    assert float(wv.dnv_gamma(hs, 10.0)) == 1.0  # exactly 5
+    assert float(wv.dnv_gamma(hs, 12.0)) == 1.0
+    assert float(wv.dnv_gamma(hs, 8.6)) == pytest.approx(np.exp(5.75 - 1.15 * 4.3))
+    # continuity at both breakpoints (up to the rule's own rounding of its constants)
+    assert np.exp(5.75 - 1.15 * 3.6) == pytest.approx(5.0, rel=0.01)
+    assert np.exp(5.75 - 1.15 * 5.0) == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("amplitudes", ["random_phase", "rayleigh"])
+def test_synthesis_variance_matches_m0(amplitudes):
+    sea = wv.sea_state(3.0, 9.0)
+    grid = wv.synthesis_grid(200.0)
+    keys = jax.random.split(jax.random.key(3), 64)
+    tabs = jax.vmap(lambda k: wv.synthesize(k, sea, grid, amplitudes))(keys)
+    w = np.asarray(tabs.coeffs[:, :, 0])  # node values w(t_j)
+    var = np.mean(w**2)
+    om = np.arange(1, grid.n_components + 1) * grid.d_omega
+    m0_grid = np.sum(np.asarray(wv.jonswap(om, 3.0, 9.0))) * grid.d_omega
+    # 64 members × ~400 s / ~9 s periods: the variance estimate's relative error is a few %
+    assert var == pytest.approx(m0_grid, rel=0.08)
+    assert 4 * np.sqrt(m0_grid) == pytest.approx(3.0, rel=0.02)
+
+
+def test_same_key_same_series_and_keys_differ():
+    sea = wv.sea_state(3.0, 9.0)
+    grid = wv.synthesis_grid(50.0)
+    a = wv.synthesize(jax.random.key(7), sea, grid)
+    b = wv.synthesize(jax.random.key(7), sea, grid)
+    c = wv.synthesize(jax.random.key(8), sea, grid)
+    np.testing.assert_array_equal(np.asarray(a.coeffs), np.asarray(b.coeffs))
+    assert np.max(np.abs(np.asarray(a.coeffs - c.coeffs))) > 0.1
+
+
+def test_table_derivatives_consistent_with_direct_sum():
+    """iFFT synthesis + quintic Hermite reproduce the sine sum and its derivatives."""
+    sea = wv.sea_state(3.0, 9.0, rao=(0.8, 0.2))
+    grid = wv.synthesis_grid(30.0)
+    key = jax.random.key(1)
+    tab = wv.synthesize(key, sea, grid)
+    om = np.arange(1, grid.n_components + 1) * grid.d_omega
+    ph = np.asarray(jax.random.uniform(key, om.shape, jnp.float64, 0.0, 2 * np.pi))
+    s = np.asarray(wv.jonswap(om, 3.0, 9.0))
+    coef = np.sqrt(2 * s * grid.d_omega) * np.exp(1j * ph) * np.asarray(wv.heave_rao(om, 0.8, 0.2))
+    t = np.linspace(0.0, 30.0, 777)
+    e = np.exp(1j * np.outer(t, om))
+    ref = [np.real(e @ coef), np.real(e @ (1j * om * coef)), np.real(e @ (-(om**2) * coef))]
+    got = wv.crane_tip(tab, jnp.asarray(t))
+    for r, g in zip(ref, got, strict=True):
+        assert np.max(np.abs(np.asarray(g) - r)) < 1e-6 * np.max(np.abs(r)) + 1e-9
+
+
+def test_heave_rao_limits():
+    assert abs(complex(wv.heave_rao(0.0, 0.8, 0.2))) == pytest.approx(1.0)
+    assert abs(complex(wv.heave_rao(0.8, 0.8, 0.2))) == pytest.approx(1 / (2 * 0.2))
+    assert abs(complex(wv.heave_rao(8.0, 0.8, 0.2))) < 0.011
+
+
+def test_record_spline_is_consistent(tmp_path):
+    t = np.linspace(0, 20, 2001)
+    w = 0.3 * np.sin(1.3 * t)
+    tab = wv.record_table(t, w, h=0.05)
+    tq = jnp.linspace(1.0, 19.0, 300)
+    g = wv.crane_tip(tab, tq)
+    assert np.max(np.abs(np.asarray(g[0]) - 0.3 * np.sin(1.3 * tq))) < 1e-6
+    assert np.max(np.abs(np.asarray(g[1]) - 0.39 * np.cos(1.3 * tq))) < 1e-4
+    assert np.max(np.abs(np.asarray(g[2]) + 0.507 * np.sin(1.3 * tq))) < 1e-3
+    with pytest.raises(ValueError, match="non-finite"):
+        wv.record_table(t, np.where(t > 5, np.nan, w))
+
+
+def test_prediction_bound_behaviour():
+    raw = wv.sea_state(3.0, 9.0)
+    rao = wv.sea_state(3.0, 9.0, rao=(0.8, 0.2))
+    e_raw = prediction.prediction_error(raw, 1.0, omega_max=40.0)
+    e_rao = prediction.prediction_error(rao, 1.0, omega_max=40.0)
+    assert 0.15 < e_raw < 0.35  # the ω⁻⁵ tail is unpredictable over a second
+    assert e_rao < e_raw / 5  # the RAO filters the tail away
+    assert prediction.prediction_error(raw, 0.1) < prediction.prediction_error(raw, 1.0)
+    assert prediction.prediction_error(raw, 0.0) == 0.0
