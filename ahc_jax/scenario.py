@@ -336,8 +336,17 @@ def make_controller(sc: Scenario, override: str | None = None):
     static_names = {f.name for f in dataclasses.fields(cls)}
     param_names = set(cls.Params._fields)
     _check_keys("controller", c, static_names | param_names | {"type"})
+    static = {k: v for k, v in c.items() if k in static_names}
+    if (
+        "delay_steps" in static_names
+        and static.get("predict", "none") != "none"
+        and "delay_steps" not in c
+    ):
+        # the predictor spans the delay of the state channels (rope / winch)
+        d = delays(sc)
+        static["delay_steps"] = int(round(max(d["rope"], d["winch"]) / sc.dt))
     try:
-        ctrl = cls(**{k: v for k, v in c.items() if k in static_names})
+        ctrl = cls(**static)
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
     plant = pl.make_params(dtype=sc.dtype, **plant_values(sc))

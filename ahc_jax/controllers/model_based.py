@@ -1,0 +1,307 @@
+"""Model-based controllers on a regulated output of relative degree ρ (SPEC §5, thesis ch. 3).
+
+All four share one mechanism: from the measured state x̂ and crane-tip motion, Lie derivatives
+of the output h along the model's drift f (nested ``jvp``, :mod:`ahc_jax.lie`) give
+e, ė, …, e^(ρ−1), L_f^ρ h and L_g L_f^(ρ−1) h; each law then picks the ρ-th derivative v it wants
+and inverts u = (v − L_f^ρ h + r^(ρ)) / (L_g L_f^(ρ−1) h):
+
+- ``fl_pd`` (thesis A.1): v = −Σ k_i e^(i), poles placed on the integrator chain.
+- ``smc`` (thesis 3.2): s = (d/dt + λ)^(ρ−1) e, equivalent control making ṡ = 0, plus the
+  switching term −k·sw(s/φ) with sw = sgn (fidelity), sat or tanh (smooth: gradients pass).
+- ``ngpc`` (thesis 3.3, Chen, Ballance & Gawthrop 2003): v = −K M_ρ with K from the T-matrix
+  of the Taylor-series prediction over the horizon T (a differentiable leaf).
+- ``smc+ngpc`` (thesis 4.3): the NGPC law plus SMC's switching term on s.
+
+Outputs: ``rope`` h = Δl (ρ = 2, reference 0 — the thesis's "relative motion"), ``payload``
+h = r_w ψ + Δl (payload heave relative to the crane tip, reference −w so that e = z;
+ρ = 3 when d_r > 0, 4 when d_r = 0). Crane-tip jerk for the payload output is taken from the
+controller's own finite difference of the measured ẅ (state).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import ClassVar, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .. import lie
+from .. import plant as pl
+from .base import Controller, Measurement
+
+SWITCHING = ("sgn", "sat", "tanh")
+
+
+def ngpc_gain(T, rho: int, order: int = 0):
+    """K (length ρ) of the NGPC law from the T-matrix, for any ρ and control order.
+
+    Minimising ∫_0^T e(t+τ)² dτ over the Taylor prediction e(t+τ) = Σ_i τ^i/i! e^(i) with
+    e^(ρ) … e^(ρ+order) free gives the normal equations Γ_uu û = −Γ_uk M_ρ, where
+    Γ_ab = T^(a+b+1)/((a+b+1) a! b!); K is the first row of Γ_uu⁻¹ Γ_uk.
+    ρ = 1: K = 3/(2T); ρ = 2: K = [10/(3T²), 5/(2T)].
+    """
+    n = rho + order + 1
+    a = jnp.arange(n)
+    fact = jnp.asarray([math.factorial(i) for i in range(n)], jnp.asarray(T).dtype)
+    s = a[:, None] + a[None, :]
+    gam = T ** (s + 1) / ((s + 1) * fact[:, None] * fact[None, :])
+    guu, guk = gam[rho:, rho:], gam[rho:, :rho]
+    return jnp.linalg.solve(guu, guk)[0]
+
+
+def sliding_coefficients(lam, rho: int):
+    """Coefficients c_i of s = Σ_{i<ρ} c_i e^(i) = (d/dt + λ)^(ρ−1) e (c_{ρ−1} = 1)."""
+    return jnp.stack([math.comb(rho - 1, i) * lam ** (rho - 1 - i) for i in range(rho)])
+
+
+def switch(s, phi, kind: str):
+    if kind == "sgn":
+        return jnp.sign(s)
+    if kind == "sat":
+        return jnp.clip(s / phi, -1.0, 1.0)
+    if kind == "tanh":
+        return jnp.tanh(s / phi)
+    raise ValueError(f"controller.switching = {kind!r}: use one of {SWITCHING}")
+
+
+PREDICTORS = ("none", "taylor", "harmonic")
+
+
+class ModelState(NamedTuple):
+    wdd_prev: jax.Array  # previous measured ẅ (crane-tip jerk by finite difference)
+    x_model: jax.Array  # [4] internal model's state now (delay compensation)
+    ring: jax.Array  # [n_delay, 4] the internal model's past states (ring buffer)
+    k: jax.Array  # step counter (ring index)
+    s_ww: jax.Array  # running Σ w² (harmonic predictor's frequency estimate)
+    s_wa: jax.Array  # running Σ w ẅ
+
+
+@dataclass(frozen=True)
+class ModelBased(Controller):
+    """Shared machinery; subclasses implement :meth:`law` (the wanted e^(ρ) given e-derivatives).
+
+    Delay compensation (``predict`` ≠ "none", ``delay_steps`` = n > 0): the controller runs its
+    own copy of the plant driven by the inputs it applied and by its prediction of the crane
+    tip, keeps the copy's last n states in a ring buffer, and estimates the present state as
+    x̂(t) = x_model(t) + (x_meas(t−τ) − x_model(t−τ)) (a Smith predictor on the nonlinear model).
+    The crane tip over the delay is extrapolated either by the thesis's Taylor series
+    (``taylor``: w + ẇτ + ẅτ²/2), or (``harmonic``) by a rotation at the dominant frequency
+    ω̂² = −Σ w ẅ / Σ w², estimated on line with a forgetting time ``forget_s``.
+    """
+
+    output: str = "rope"
+    rho: int = 0  # relative degree; 0: 2 for "rope", 3 for "payload" (set 4 when d_r = 0)
+    predict: str = "none"
+    delay_steps: int = 0
+    forget_s: float = 30.0
+
+    def __post_init__(self):
+        if self.output not in ("rope", "payload"):
+            raise ValueError(f"controller.output = {self.output!r}: use 'rope' or 'payload'")
+        if self.rho not in (0, 1, 2, 3, 4, 5, 6):
+            raise ValueError(f"controller.rho = {self.rho!r}: use 0 (automatic) or 1..6")
+        if self.predict not in PREDICTORS:
+            raise ValueError(
+                f"controller.predict = {self.predict!r}: use one of {list(PREDICTORS)}"
+            )
+
+    def relative_degree(self, plant=None) -> int:
+        """Static (shapes depend on it): the output's relative degree (tested in test_plant)."""
+        if self.rho:
+            return self.rho
+        return 2 if self.output == "rope" else 3
+
+    @property
+    def compensating(self) -> bool:
+        return self.predict != "none" and self.delay_steps > 0
+
+    def init(self, params, plant, dt):
+        z = jnp.zeros_like(plant.equivalent_mass)
+        n = max(self.delay_steps, 1) if self.compensating else 1
+        return ModelState(
+            z,
+            jnp.zeros(4, z.dtype),
+            jnp.zeros((n, 4), z.dtype),
+            jnp.zeros((), jnp.int32),
+            z + 1e-12,
+            z,
+        )
+
+    def output_fn(self, plant):
+        if self.output == "rope":
+            return lambda x: x[0]
+        return lambda x: plant.winch_radius * x[2] + x[0]
+
+    def errors(self, x, crane, plant, rho):
+        """(E [ρ] = e … e^(ρ−1), L_f^ρ h − r^(ρ), L_g L_f^(ρ−1) h) at state x, crane (w … w⃛)."""
+        w, wd, wdd, jerk = crane
+        f = lambda x: pl.drift(plant, x, wd, wdd)  # noqa: E731
+        vals, lg = lie.derivatives(self.output_fn(plant), f, pl.input_vector(plant), x, rho)
+        if self.output == "rope":
+            ref = jnp.zeros(rho + 1, x.dtype)
+        else:
+            # the drift holds ẇ, ẅ fixed: the crane tip's own derivatives enter via −r^(ρ)
+            ref = -jnp.stack([w, wd, wdd, jerk, jnp.zeros_like(jerk), jnp.zeros_like(jerk)])[
+                : rho + 1
+            ]
+        return vals[:rho] - ref[:rho], vals[rho] - ref[rho], lg
+
+    def crane_now(self, state: ModelState, meas: Measurement, dt):
+        """Crane tip (w, ẇ, ẅ, w⃛) now, predicted over the delay, and the updated statistics."""
+        decay = jnp.exp(-dt / self.forget_s)
+        s_ww = decay * state.s_ww + meas.w**2
+        s_wa = decay * state.s_wa + meas.w * meas.wdd
+        jerk = (meas.wdd - state.wdd_prev) / dt
+        tau = self.delay_steps * dt if self.compensating else 0.0
+        if self.predict == "harmonic" and self.compensating:
+            om2 = jnp.maximum(-s_wa / s_ww, 1e-4)
+            om = jnp.sqrt(om2)
+            c, s = jnp.cos(om * tau), jnp.sin(om * tau)
+            w = meas.w * c + meas.wd / om * s
+            wd = -meas.w * om * s + meas.wd * c
+            crane = (w, wd, -om2 * w, -om2 * wd)
+        elif self.predict == "taylor" and self.compensating:
+            crane = (
+                meas.w + meas.wd * tau + 0.5 * meas.wdd * tau**2 + jerk * tau**3 / 6,
+                meas.wd + meas.wdd * tau + 0.5 * jerk * tau**2,
+                meas.wdd + jerk * tau,
+                jerk,
+            )
+        else:
+            crane = (meas.w, meas.wd, meas.wdd, jerk)
+        return crane, s_ww, s_wa
+
+    def step(self, params, state: ModelState, meas, plant, t, dt):
+        rho = self.relative_degree(plant)
+        x_meas = jnp.stack([meas.dl, meas.dld, meas.psi, meas.psid])
+        crane, s_ww, s_wa = self.crane_now(state, meas, dt)
+        if self.compensating:
+            idx = state.k % self.delay_steps
+            x = state.x_model + (x_meas - state.ring[idx])
+        else:
+            x = x_meas
+        e, lfr, lg = self.errors(x, crane, plant, rho)
+        u = (self.law(params, e, rho) - lfr) / lg
+        if self.compensating:
+            ring = jax.lax.dynamic_update_slice(
+                state.ring, state.x_model[None], (idx, jnp.int32(0))
+            )
+            # advance the internal model one step with the predicted crane tip (held over dt)
+            wave3 = ((crane[1], crane[2]),) * 3
+            x_next = jnp.stack(pl.rk4_step(plant, pl.State(*state.x_model), u, wave3, dt))
+        else:
+            ring, x_next = state.ring, state.x_model
+        return u, ModelState(meas.wdd, x_next, ring, state.k + 1, s_ww, s_wa)
+
+    def law(self, params, e, rho):
+        raise NotImplementedError
+
+
+class FLPDParams(NamedTuple):
+    poles: jax.Array  # [ρ] real closed-loop poles [1/s] (negated: positive values)
+
+
+@dataclass(frozen=True)
+class FeedbackLinearisingPD(ModelBased):
+    """Input–output linearisation with a linear law on the integrator chain (thesis A.1)."""
+
+    name: ClassVar[str] = "fl_pd"
+    Params: ClassVar = FLPDParams
+
+    def default_params(self, plant, dt):
+        rho = self.relative_degree(plant)
+        return FLPDParams(jnp.full((rho,), 8.0, plant.equivalent_mass.dtype))
+
+    def law(self, params, e, rho):
+        # Π (s + p_i) = s^ρ + Σ k_i s^i ; v = −Σ k_i e^(i)
+        coeffs = jnp.ones((1,), e.dtype)
+        for i in range(rho):
+            coeffs = jnp.convolve(
+                coeffs, jnp.stack([jnp.ones_like(params.poles[i]), params.poles[i]])
+            )
+        k = coeffs[1:][::-1]  # k_0 … k_{ρ−1}
+        return -jnp.sum(k * e)
+
+
+class SMCParams(NamedTuple):
+    lam: jax.Array  # λ [1/s]
+    k: jax.Array  # switching gain [units of e^(ρ)]
+    phi: jax.Array  # boundary layer [units of s]
+    eta: jax.Array  # linear reaching gain [1/s]
+
+
+@dataclass(frozen=True)
+class SMC(ModelBased):
+    """Sliding mode: s = (d/dt + λ)^(ρ−1) e; ṡ = −η s − k·sw(s/φ)."""
+
+    switching: str = "tanh"
+    name: ClassVar[str] = "smc"
+    Params: ClassVar = SMCParams
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.switching not in SWITCHING:
+            raise ValueError(
+                f"controller.switching = {self.switching!r}: use one of {list(SWITCHING)}"
+            )
+
+    def default_params(self, plant, dt):
+        d = plant.equivalent_mass.dtype
+        return SMCParams(*(jnp.asarray(v, d) for v in (10.0, 0.5, 0.05, 5.0)))
+
+    def sliding(self, params, e, rho):
+        c = sliding_coefficients(params.lam, rho)
+        return jnp.sum(c * e), c
+
+    def law(self, params, e, rho):
+        s, c = self.sliding(params, e, rho)
+        # ṡ = Σ_{i<ρ−1} c_i e^(i+1) + e^(ρ)
+        eq = -jnp.sum(c[:-1] * e[1:])
+        return eq - params.eta * s - params.k * switch(s, params.phi, self.switching)
+
+
+class NGPCParams(NamedTuple):
+    horizon: jax.Array  # T [s]
+
+
+@dataclass(frozen=True)
+class NGPC(ModelBased):
+    """Nonlinear generalised predictive control, control order 0 or more (Chen et al. 2003)."""
+
+    order: int = 0
+    name: ClassVar[str] = "ngpc"
+    Params: ClassVar = NGPCParams
+
+    def default_params(self, plant, dt):
+        return NGPCParams(jnp.asarray(0.3, plant.equivalent_mass.dtype))
+
+    def law(self, params, e, rho):
+        return -jnp.sum(ngpc_gain(params.horizon, rho, self.order) * e)
+
+
+class SMCNGPCParams(NamedTuple):
+    horizon: jax.Array
+    lam: jax.Array
+    k: jax.Array
+    phi: jax.Array
+
+
+@dataclass(frozen=True)
+class SMCNGPC(ModelBased):
+    """NGPC plus the sliding-mode switching term for robustness (thesis 4.3)."""
+
+    switching: str = "tanh"
+    order: int = 0
+    name: ClassVar[str] = "smc+ngpc"
+    Params: ClassVar = SMCNGPCParams
+
+    def default_params(self, plant, dt):
+        d = plant.equivalent_mass.dtype
+        return SMCNGPCParams(*(jnp.asarray(v, d) for v in (0.3, 10.0, 0.5, 0.05)))
+
+    def law(self, params, e, rho):
+        s = jnp.sum(sliding_coefficients(params.lam, rho) * e)
+        v = -jnp.sum(ngpc_gain(params.horizon, rho, self.order) * e)
+        return v - params.k * switch(s, params.phi, self.switching)

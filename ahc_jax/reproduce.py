@@ -1,0 +1,197 @@
+"""`ahc reproduce`: the thesis's cases (SPEC §8), figures like its Figs. 4.4–4.11, and a table
+of the thesis's figure beside ours, plus rows the thesis lacks (irregular seas, bounds)."""
+
+from __future__ import annotations
+
+import csv
+import io as _io
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import outputs as io
+from . import scenario as scn
+from . import simulate_cmd as simc
+
+W1 = {"type": "regular", "amplitudes": [0.5], "omegas": [5.0], "phases": [0.0]}
+W2 = {"type": "regular", "amplitudes": [0.8, -0.8], "omegas": [0.5, 0.5], "phases": [0.0, -0.9]}
+
+
+def _js(tp):
+    return {
+        "type": "jonswap",
+        "hs": 3.0,
+        "tp": tp,
+        "gamma": "dnv",
+        "seed": 0,
+        "rao": {"omega_n": 0.8, "zeta": 0.2},
+    }
+
+
+# Gains: the package defaults (controllers/model_based.py), chosen by hand on W1 without delay;
+# not tuned by optimisation. "predict" compensates the delay (harmonic crane-tip predictor).
+_SMC = {"type": "smc", "output": "payload", "switching": "tanh"}
+_PRED = {"predict": "harmonic"}  # delay_steps follows [sensors] delay
+CASES = [
+    # name, wave, delay, controller table, thesis max|Δl| [m] (None: not quoted), figure
+    ("uncontrolled-w1", W1, 0.0, {"type": "none"}, 0.58, "4.4"),
+    ("pd-w1", W1, 0.0, {"type": "fl_pd", "output": "payload"}, 0.082, "4.6"),
+    ("smc-w1", W1, 0.0, _SMC, 0.0602, "4.7"),
+    ("smc-w1-delay", W1, 1.0, _SMC, None, "4.10"),
+    (
+        "smc+ngpc-w1-delay",
+        W1,
+        1.0,
+        {"type": "smc+ngpc", "output": "payload", **_PRED},
+        0.0524,
+        "4.11",
+    ),
+    ("smc-predict-w1-delay", W1, 1.0, {**_SMC, **_PRED}, None, "-"),
+    ("smc-taylor-w1-delay", W1, 1.0, {**_SMC, "predict": "taylor"}, None, "-"),
+    ("uncontrolled-w2", W2, 0.0, {"type": "none"}, None, "4.5"),
+    ("smc-w2", W2, 0.0, _SMC, None, "4.8"),
+    ("feedforward-js9-delay", _js(9.0), 1.0, {"type": "feedforward"}, None, "-"),
+    ("smc-predict-js9-delay", _js(9.0), 1.0, {**_SMC, **_PRED}, None, "-"),
+    ("feedforward-js6-delay", _js(6.0), 1.0, {"type": "feedforward"}, None, "-"),
+    ("smc-predict-js6-delay", _js(6.0), 1.0, {**_SMC, **_PRED}, None, "-"),
+]
+EXTRA_ROWS = (
+    "max_abs_payload_heave",
+    "compensation_efficiency",
+    "slack_fraction",
+    "max_abs_u",
+    "max_winch_speed",
+    "chattering_index",
+)
+
+
+def _scenario(wave, delay, controller) -> scn.Scenario:
+    raw = {
+        "plant": {"preset": "thesis"},
+        "wave": dict(wave),
+        "sensors": {"delay": delay},
+        "controller": dict(controller),
+        "sim": {"dt": 1e-3, "t_final": 100.0},
+    }
+    sc = scn.Scenario("reproduce", raw)
+    scn.validate(sc)
+    return sc
+
+
+def _gains(b) -> str:
+    p = b.ctrl_params
+    parts = [
+        f"{k}={float(v) if getattr(v, 'ndim', 0) == 0 else [round(float(x), 4) for x in v]}"
+        for k, v in zip(p._fields, p, strict=True)
+    ]
+    static = {k: v for k, v in vars(b.controller).items() if v not in (0, "none", 30.0)}
+    return "; ".join(parts + [f"{k}={v}" for k, v in static.items()]) + " (defaults, not tuned)"
+
+
+def run(out: Path, progress=print) -> list[dict]:
+    out = Path(out)
+    rows = []
+    refs = {}
+    t0 = time.perf_counter()
+    for i, (name, wave, delay, ctrl, thesis, fig) in enumerate(CASES):
+        sc = _scenario(wave, delay, ctrl)
+        key = str(wave)
+        if key not in refs:  # the uncontrolled run on the same wave, for the figures
+            refs[key] = simc.trajectory_arrays(
+                simc.run_scenario(_scenario(wave, 0.0, {"type": "none"}))[1]
+            )
+        b, res = simc.run_scenario(sc)
+        extra = {}
+        bound = simc.efficiency_bound_for(sc)
+        if bound is not None:
+            extra["efficiency_bound"] = bound
+        title = f"{name}: {b.controller.name}, delay {delay} s" + (
+            f" (cf. thesis Fig. {fig})" if fig != "-" else ""
+        )
+        m = simc.write_run(
+            out / name,
+            sc,
+            b,
+            res,
+            reference=refs[key] if ctrl["type"] != "none" else None,
+            extra_metrics=extra,
+            title=title,
+        )
+        wave_name = {str(W1): "W1", str(W2): "W2"}.get(key, f"JONSWAP Hs3 Tp{wave.get('tp')} RAO")
+        common = {
+            "case": name,
+            "controller": b.controller.name,
+            "wave": wave_name,
+            "delay_s": delay,
+            "gains": _gains(b) if ctrl["type"] != "none" else "-",
+        }
+        rows.append(
+            {
+                **common,
+                "metric": "max_abs_rope_extension",
+                "thesis": thesis,
+                "ours": m["max_abs_rope_extension"],
+            }
+        )
+        tr = simc.trajectory_arrays(res)
+        late = tr["t"] >= 10.0
+        after = float(np.max(np.abs(tr["x"][late, 0]))) if int(res.status) == 0 else float("nan")
+        rows.append(
+            {**common, "metric": "max_abs_rope_extension_after_10s", "thesis": None, "ours": after}
+        )
+        rows.append(
+            {
+                **common,
+                "metric": "max_abs_payload_heave_after_10s",
+                "thesis": None,
+                "ours": float(np.max(np.abs(tr["z"][late])))
+                if int(res.status) == 0
+                else float("nan"),
+            }
+        )
+        for k in EXTRA_ROWS:
+            rows.append({**common, "metric": k, "thesis": None, "ours": m[k]})
+        if bound is not None:
+            rows.append({**common, "metric": "efficiency_bound", "thesis": None, "ours": bound})
+        rows.append({**common, "metric": "status", "thesis": None, "ours": m["status"]})
+        progress(
+            f"[reproduce] {i + 1}/{len(CASES)} {name}: max|Δl| = {m['max_abs_rope_extension']:.4g} m"
+            + f" (after 10 s {after:.4g} m)"
+            + (f" (thesis {thesis})" if thesis is not None else "")
+            + f", η = {m['compensation_efficiency']:.3f}, status {m['status']}"
+            + f"  [{time.perf_counter() - t0:.0f} s]"
+        )
+    write_table(out, rows)
+    io.write_json(
+        out / "meta.json",
+        io.meta({"cases": [c[0] for c in CASES]}, wall_s=time.perf_counter() - t0),
+    )
+    return rows
+
+
+def _fmt(v):
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def write_table(out: Path, rows: list[dict]) -> None:
+    cols = ["case", "controller", "wave", "delay_s", "metric", "thesis", "ours", "gains"]
+    buf = _io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: _fmt(r[k]) for k in cols})
+    io.write_text(out / "table.csv", buf.getvalue())
+    md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    md += ["| " + " | ".join(_fmt(r[k]) for k in cols) + " |" for r in rows]
+    io.write_text(out / "table.md", "\n".join(md) + "\n")
+
+
+def main(args) -> int:
+    run(Path(args.out))
+    print(f"[reproduce] wrote {args.out}/<case>/, table.csv, table.md")
+    return 0
