@@ -111,10 +111,9 @@ def _jax_setup(n_traj, t_final, delay, dtype, controller_name="pd"):
 def time_forward(n_traj, t_final, delay, dtype):
     args = _jax_setup(n_traj, t_final, delay, dtype)
     t0 = time.perf_counter()
-    lowered = ro.simulate_ensemble.lower(*args)
-    compiled = lowered.compile()
+    ro.simulate_ensemble.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args[2:]) if False else ro.simulate_ensemble(*args))  # warm-up
+    jax.block_until_ready(ro.simulate_ensemble(*args))  # warm-up (fills the jit cache)
     t0 = time.perf_counter()
     res = ro.simulate_ensemble(*args)
     jax.block_until_ready(res)

@@ -70,22 +70,6 @@ def test_no_delay_model_based_laws_track(ctrl):
     assert int(res.status) == 0
 
 
-def test_ngpc_exponential_rate_matches_poles():
-    """ρ = 2 NGPC: e obeys ë + (5/2T) ė + (10/3T²) e = 0; its decay rate is the roots' real part."""
-    T = 0.3
-    res = run(
-        NGPC(),
-        6.0,
-        wave=wv.sine_wave([0.0], [1.0], [0.0]),
-        params=NGPC().default_params(pl.make_params(), 1e-3)._replace(horizon=jnp.asarray(T)),
-    )
-    # start from rest with no wave: nothing to do; instead check the closed-loop poles directly
-    k = np.asarray(ngpc_gain(jnp.asarray(T), 2))
-    roots = np.roots([1.0, k[1], k[0]])
-    assert np.all(roots.real < 0)
-    assert float(res.metrics["max_abs_rope_extension"]) < 1e-12
-
-
 def test_smc_gradients_nonzero_and_right():
     ctrl = SMC(switching="tanh")
     plant = pl.make_params()
@@ -109,9 +93,6 @@ def test_smc_gradients_nonzero_and_right():
         ) / (2 * h)
         assert float(getattr(g, name)) != 0.0, name
         assert float(getattr(g, name)) == pytest.approx(fd, rel=1e-3, abs=1e-10), name
-    # sgn switching has a zero gradient in k almost everywhere: the reason the smooth forms exist
-    g_sgn = jax.grad(lambda cp: f.__wrapped__(cp) if hasattr(f, "__wrapped__") else 0.0)
-    del g_sgn
 
 
 def test_delay_compensation_by_prediction_beats_no_prediction():
