@@ -182,24 +182,3 @@ def finalize(acc: Acc, dt: float, tau) -> dict[str, jax.Array]:
         "smooth_max_abs_rope_extension": _smooth(acc.lse_dl, n, tau),
         "smooth_max_abs_payload_heave": _smooth(acc.lse_z, n, tau),
     }
-
-
-def from_trajectory(t, x, u, w, z, tension, dt, t_start=0.0, t_end=float("inf")):
-    """The same metrics from a stored trajectory (NumPy-side checks and tests)."""
-    import numpy as np
-
-    m = (t >= t_start) & (t <= t_end)
-    du = np.abs(np.diff(u, prepend=0.0))
-    out = {
-        "max_abs_rope_extension": np.max(np.abs(x[m, 0])),
-        "rms_rope_extension": np.sqrt(np.mean(x[m, 0] ** 2)),
-        "max_abs_payload_heave": np.max(np.abs(z[m])),
-        "rms_payload_heave": np.sqrt(np.mean(z[m] ** 2)),
-        "min_tension": np.min(tension[m]),
-        "slack_fraction": np.mean(tension[m] <= 0),
-        "max_abs_u": np.max(np.abs(u[m])),
-        "rms_u": np.sqrt(np.mean(u[m] ** 2)),
-        "chattering_index": np.sum(du[m]) / (m.sum() * dt),
-    }
-    out["compensation_efficiency"] = 1 - out["rms_payload_heave"] / np.sqrt(np.mean(w[m, 0] ** 2))
-    return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,7 @@ def write_run(
     arrays = trajectory_arrays(res)
     m = metrics_dict(res, extra_metrics)
     io.write_npz(
-        out / "trajectory.npz", **arrays, meta=np.asarray(io.json.dumps(io.to_jsonable(meta)))
+        out / "trajectory.npz", **arrays, meta=np.asarray(json.dumps(io.to_jsonable(meta)))
     )
     io.write_json(out / "metrics.json", {**m, "meta": meta})
     plot_run(out / "plot.png", arrays, reference, title or f"{sc.name}: {b.controller.name}")
