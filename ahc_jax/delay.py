@@ -33,15 +33,41 @@ SIGNAL_GROUP = (0, 0, 1, 1, 2, 2, 3, 3, 3)  # group index of each signal
 
 @dataclass(frozen=True)
 class DelayLayout:
-    """Static part of the delay line: whole steps per group, block length B, history rows H."""
+    """Static part of the delay line: whole steps per group, block length B, history rows H.
+
+    ``aux_steps`` (> 0) is the delay of the controller's own delayed signals (its internal
+    model's state for a Smith predictor, :meth:`Controller.aux`), kept in the same block layout
+    with ``aux_history`` rows.
+    """
 
     steps: tuple[int, int, int, int]
     block: int
     history: int
+    aux_steps: int = 0
+    aux_history: int = 0
 
     @property
     def delayed(self) -> tuple[bool, ...]:
         return tuple(n >= 1 for n in self.steps)
+
+
+def _rows(n: int, block: int) -> int:
+    """History rows for a delay of n steps: a whole number of blocks holding n + 1 readings."""
+    return block * math.ceil((n + 1) / block) if n >= 1 else 0
+
+
+def with_aux(layout: DelayLayout, aux_steps: int) -> DelayLayout:
+    """The layout with a controller delay line of ``aux_steps`` (block shortened to fit)."""
+    if aux_steps < 1:
+        return layout
+    block = min(layout.block, aux_steps)
+    return DelayLayout(
+        layout.steps,
+        block,
+        _rows(max(layout.steps), block),
+        aux_steps,
+        _rows(aux_steps, block),
+    )
 
 
 def plan(
@@ -74,10 +100,7 @@ def plan(
         frac.append(max(f, 0.0))
     delayed = [n for n in steps if n >= 1]
     block = min(min(delayed), max_block) if delayed else max_block
-    history = 0
-    if delayed:
-        history = block * math.ceil((max(delayed) + 1) / block)
-    return DelayLayout(tuple(steps), block, history), np.asarray(frac)
+    return DelayLayout(tuple(steps), block, _rows(max(steps), block)), np.asarray(frac)
 
 
 def read_block(hist, layout: DelayLayout, frac) -> tuple[jax.Array, ...]:
@@ -97,6 +120,12 @@ def read_block(hist, layout: DelayLayout, frac) -> tuple[jax.Array, ...]:
         b = jax.lax.slice(h, (H - n - 1,), (H - n - 1 + B,))
         out.append(a + frac[g] * (b - a))
     return tuple(out)
+
+
+def read_aux(hist, layout: DelayLayout) -> tuple[jax.Array, ...]:
+    """The controller's delayed signals for one block (whole steps, no interpolation)."""
+    B, H, n = layout.block, layout.aux_history, layout.aux_steps
+    return tuple(jax.lax.slice(h, (H - n,), (H - n + B,)) for h in hist)
 
 
 def fill_undelayed(delayed, s_now, s_prev, layout: DelayLayout, frac) -> tuple:

@@ -65,10 +65,6 @@ class SimSpec:
     needs_prev: bool = False  # a group has a fractional delay below one step
     smooth_max: bool = False  # accumulate the smooth maxima (two exp per step) for tuning
 
-    @property
-    def n_blocks(self) -> int:
-        return math.ceil(self.n_steps / self.layout.block)
-
 
 def make_spec(
     dt, t_final, delays_s=None, interpolate=True, max_block=1000, **kw
@@ -119,20 +115,21 @@ def _rollout(
 ) -> Result:
     dtype = plant.equivalent_mass.dtype
     dt = spec.dt
-    lay = spec.layout
-    B, H = lay.block, lay.history
-    nb = spec.n_blocks
+    lay = dl.with_aux(spec.layout, controller.aux_delay())
+    B, H, Ha = lay.block, lay.history, lay.aux_history
+    nb = math.ceil(spec.n_steps / B)
     never = jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32)
 
     x0 = pl.rest_state(dtype)
     s0 = signals(plant, x0, *wv.crane_tip(wave, jnp.zeros((), dtype)))
     hist0 = tuple(jnp.full((H,), v, dtype) for v in s0)
     cstate0 = controller.init(ctrl_params, plant, dt)
+    aux0 = tuple(jnp.full((Ha,), v, dtype) for v in controller.aux(cstate0))
     zero = jnp.zeros((), dtype)
     # inner carry: plant state, controller state, held input, previous reading (when needed)
     inner0 = (x0, cstate0, zero, s0 if not all(lay.delayed) and spec.needs_prev else ())
     # outer carry adds: history, metric accumulators, failure code, first failed step
-    carry0 = (inner0, hist0, mt.init(dtype), jnp.zeros((), jnp.int32), never)
+    carry0 = (inner0, (hist0, aux0), mt.init(dtype), jnp.zeros((), jnp.int32), never)
 
     keep_prev = not all(lay.delayed) and spec.needs_prev
     rotating = isinstance(wave, wv.SineWave)
@@ -150,7 +147,7 @@ def _rollout(
 
     def step(c, xs):
         x, cs, u_prev, s_prev, ph = c
-        wave_xs, delayed, noise, k = xs
+        wave_xs, delayed, aux_in, noise, k = xs
         ph, (w0, wave3) = crane_in_step(ph, wave_xs)
         s_now = signals(plant, x, w0, *wave3[0])
         reading = dl.fill_undelayed(
@@ -158,7 +155,8 @@ def _rollout(
         )
         if spec.noise:
             reading = tuple(r + n for r, n in zip(reading, noise, strict=True))
-        u_cmd, cs_new = controller.step(ctrl_params, cs, Measurement(*reading), plant, k * dt, dt)
+        meas = Measurement(*reading, aux=aux_in)
+        u_cmd, cs_new = controller.step(ctrl_params, cs, meas, plant, k * dt, dt)
         if spec.control_every > 1:
             sample = (k % spec.control_every) == 0
             u_cmd = jnp.where(sample, u_cmd, u_prev)
@@ -170,11 +168,11 @@ def _rollout(
             u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
         x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)
         out = (x, u, u_cmd) if spec.limits else (x, u)
-        out = out + ((w0, wave3[0][0], wave3[0][1]),)
+        out = out + ((w0, wave3[0][0], wave3[0][1]), controller.aux(cs))
         return (x_new, cs_new, u, s_now if keep_prev else (), ph), out
 
     def block(carry, b):
-        inner, hist, acc, fail, k_fail = carry
+        inner, (hist, aux_hist), acc, fail, k_fail = carry
         u_last = inner[2]
         k = b * B + jnp.arange(B, dtype=jnp.int32)
         t_b = (b * B).astype(dtype) * dt
@@ -192,16 +190,18 @@ def _rollout(
             delayed = dl.read_block(hist, lay, sensors.frac)
         else:
             delayed = tuple(jnp.zeros((B,), dtype) for _ in range(dl.N_SIGNALS))
+        aux_in = dl.read_aux(aux_hist, lay) if Ha else ()
         if spec.noise:
             z = jax.random.normal(jax.random.fold_in(key, b), (dl.N_SIGNALS, B), dtype)
             noise = tuple(z[i] * sensors.noise_std[i] for i in range(dl.N_SIGNALS))
         else:
             noise = ()
-        inner_new, out = jax.lax.scan(step, inner + (ph0,), (wave_xs, delayed, noise, k))
+        inner_new, out = jax.lax.scan(step, inner + (ph0,), (wave_xs, delayed, aux_in, noise, k))
         inner_new = inner_new[:-1]
         xr, u = out[0], out[1]
         u_cmd = out[2] if spec.limits else u
-        w_r, wd_r, wdd_r = out[-1]
+        w_r, wd_r, wdd_r = out[-2]
+        aux_hist = dl.push_block(aux_hist, out[-1])
         # Failure is checked once per block: a block that ends non-finite or beyond the bound is
         # undone (the run stays frozen at its last good block) and its steps are not counted.
         x_end = inner_new[0]
@@ -234,7 +234,7 @@ def _rollout(
         )
         acc = mt.update(acc, rows, mask, win.softmax_temp, spec.smooth_max)
         out = (jnp.stack(s, -1), u, tens) if spec.record else None
-        return (inner, hist, acc, fail, k_fail), out
+        return (inner, (hist, aux_hist), acc, fail, k_fail), out
 
     carry, out = _scan_checkpointed(jax.checkpoint(block), carry0, nb)
     _, _, acc, status, k_fail = carry

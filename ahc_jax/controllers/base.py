@@ -34,6 +34,7 @@ class Measurement(NamedTuple):
     w: jax.Array  # crane-tip heave [m] (MRU)
     wd: jax.Array  # [m/s]
     wdd: jax.Array  # [m/s²]
+    aux: tuple = ()  # the controller's own signals (``Controller.aux``), ``aux_delay`` steps late
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,16 @@ class Controller:
 
     def step(self, params, state, meas: Measurement, plant, t, dt: float):
         raise NotImplementedError
+
+    def aux_delay(self) -> int:
+        """Steps by which the engine delays :meth:`aux` into ``Measurement.aux`` (0: unused)."""
+        return 0
+
+    def aux(self, state) -> tuple:
+        """Scalars of the state at step k that come back, ``aux_delay()`` steps later, as
+        ``Measurement.aux``: a delay line kept by the engine in its block layout (a per-step
+        ring-buffer update in the controller's state was the slowest part of the step)."""
+        return ()
 
     def tunable(self) -> tuple[str, ...]:
         """Names of the params leaves a tuner may change (default: all)."""

@@ -72,8 +72,6 @@ PREDICTORS = ("none", "taylor", "harmonic")
 class ModelState(NamedTuple):
     wdd_prev: jax.Array  # previous measured ẅ (crane-tip jerk by finite difference)
     x_model: jax.Array  # [4] internal model's state now (delay compensation)
-    ring: jax.Array  # [n_delay, 4] the internal model's past states (ring buffer)
-    k: jax.Array  # step counter (ring index)
     s_ww: jax.Array  # running Σ w² (harmonic predictor's frequency estimate)
     s_wa: jax.Array  # running Σ w ẅ
 
@@ -84,7 +82,8 @@ class ModelBased(Controller):
 
     Delay compensation (``predict`` ≠ "none", ``delay_steps`` = n > 0): the controller runs its
     own copy of the plant driven by the inputs it applied and by its prediction of the crane
-    tip, keeps the copy's last n states in a ring buffer, and estimates the present state as
+    tip, has the engine delay the copy's state by n steps (:meth:`aux`, returned in
+    ``Measurement.aux``), and estimates the present state as
     x̂(t) = x_model(t) + (x_meas(t−τ) − x_model(t−τ)) (a Smith predictor on the nonlinear model).
     The crane tip over the delay is extrapolated either by the thesis's Taylor series
     (``taylor``: w + ẇτ + ẅτ²/2), or (``harmonic``) by a rotation at the dominant frequency
@@ -119,15 +118,13 @@ class ModelBased(Controller):
 
     def init(self, params, plant, dt):
         z = jnp.zeros_like(plant.equivalent_mass)
-        n = max(self.delay_steps, 1) if self.compensating else 1
-        return ModelState(
-            z,
-            jnp.zeros(4, z.dtype),
-            jnp.zeros((n, 4), z.dtype),
-            jnp.zeros((), jnp.int32),
-            z + 1e-12,
-            z,
-        )
+        return ModelState(z, jnp.zeros(4, z.dtype), z + 1e-12, z)
+
+    def aux_delay(self) -> int:
+        return self.delay_steps if self.compensating else 0
+
+    def aux(self, state: ModelState) -> tuple:
+        return tuple(state.x_model[i] for i in range(4)) if self.compensating else ()
 
     def output_fn(self, plant):
         if self.output == "rope":
@@ -178,22 +175,18 @@ class ModelBased(Controller):
         x_meas = jnp.stack([meas.dl, meas.dld, meas.psi, meas.psid])
         crane, s_ww, s_wa = self.crane_now(state, meas, dt)
         if self.compensating:
-            idx = state.k % self.delay_steps
-            x = state.x_model + (x_meas - state.ring[idx])
+            x = state.x_model + (x_meas - jnp.stack(meas.aux))
         else:
             x = x_meas
         e, lfr, lg = self.errors(x, crane, plant, rho)
         u = (self.law(params, e, rho) - lfr) / lg
         if self.compensating:
-            ring = jax.lax.dynamic_update_slice(
-                state.ring, state.x_model[None], (idx, jnp.int32(0))
-            )
             # advance the internal model one step with the predicted crane tip (held over dt)
             wave3 = ((crane[1], crane[2]),) * 3
             x_next = jnp.stack(pl.rk4_step(plant, pl.State(*state.x_model), u, wave3, dt))
         else:
-            ring, x_next = state.ring, state.x_model
-        return u, ModelState(meas.wdd, x_next, ring, state.k + 1, s_ww, s_wa)
+            x_next = state.x_model
+        return u, ModelState(meas.wdd, x_next, s_ww, s_wa)
 
     def law(self, params, e, rho):
         raise NotImplementedError
