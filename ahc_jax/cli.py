@@ -24,6 +24,11 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     b.add_argument("--no-gradient", action="store_true", help="skip the gradient timing")
 
+    t = sub.add_parser("tune", help="tune controller parameters by gradient descent ([tune])")
+    t.add_argument("config", help="scenario TOML with a [tune] section")
+    t.add_argument("--out", default="out/tune")
+    t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
+
     r = sub.add_parser("reproduce", help="the thesis's cases, figures and table")
     r.add_argument("--out", default="out/reproduce")
     return p
@@ -42,6 +47,10 @@ def main(argv=None) -> int:
             from . import bench
 
             return bench.main(args)
+        if args.cmd == "tune":
+            from optimize import tune
+
+            return tune.main(args)
         if args.cmd == "reproduce":
             from . import reproduce
 

@@ -34,7 +34,11 @@ EXTRA_KEYS = (
     "saturation_fraction",
     "smooth_max_abs_rope_extension",
     "smooth_max_abs_payload_heave",
+    "rms_slack_tension",
+    "rms_saturation_excess",
 )
+#: differentiable stand-ins for counts (slack_fraction, saturation_fraction), for penalties:
+#: rms_slack_tension = √mean(max(−T, 0)²) [N], rms_saturation_excess = √mean(max(|u| − u_max, 0)²)
 ALL_KEYS = METRIC_KEYS + EXTRA_KEYS
 
 
@@ -61,6 +65,7 @@ class StepRows(NamedTuple):
     u: jax.Array
     du: jax.Array  # |u_k − u_{k−1}|
     saturated: jax.Array  # bool
+    excess: jax.Array  # max(|u_cmd| − u_max, 0)
 
 
 class Acc(NamedTuple):
@@ -80,12 +85,14 @@ class Acc(NamedTuple):
     tv_u: jax.Array
     lse_dl: jax.Array  # streaming log Σ exp(|Δl|/τ)
     lse_z: jax.Array
+    sum_slack2: jax.Array
+    sum_excess2: jax.Array
 
 
 def init(dtype) -> Acc:
     z = jnp.zeros((), dtype)
     big = jnp.asarray(jnp.finfo(dtype).max, dtype)
-    return Acc(z, z, z, z, z, z, big, -big, z, z, z, z, z, z, -big, -big)
+    return Acc(z, z, z, z, z, z, big, -big, z, z, z, z, z, z, -big, -big, z, z)
 
 
 def _lse_update(lse, v, mask):
@@ -116,6 +123,8 @@ def update(acc: Acc, r: StepRows, mask, tau, smooth: bool = True) -> Acc:
                 r.u**2,
                 r.saturated.astype(f.dtype),
                 r.du,
+                jnp.maximum(-r.tension, 0.0) ** 2,
+                r.excess**2,
             ]
         )
         * f,
@@ -145,6 +154,8 @@ def update(acc: Acc, r: StepRows, mask, tau, smooth: bool = True) -> Acc:
         tv_u=acc.tv_u + sums[7],
         lse_dl=_lse_update(acc.lse_dl, adl / tau, mask) if smooth else acc.lse_dl,
         lse_z=_lse_update(acc.lse_z, az / tau, mask) if smooth else acc.lse_z,
+        sum_slack2=acc.sum_slack2 + sums[8],
+        sum_excess2=acc.sum_excess2 + sums[9],
     )
 
 
@@ -181,4 +192,6 @@ def finalize(acc: Acc, dt: float, tau) -> dict[str, jax.Array]:
         "saturation_fraction": acc.n_sat / n,
         "smooth_max_abs_rope_extension": _smooth(acc.lse_dl, n, tau),
         "smooth_max_abs_payload_heave": _smooth(acc.lse_z, n, tau),
+        "rms_slack_tension": _safe_sqrt(acc.sum_slack2 / n),
+        "rms_saturation_excess": _safe_sqrt(acc.sum_excess2 / n),
     }

@@ -64,6 +64,10 @@ class SimSpec:
     limits: bool = False  # actuator limits (|u| <= u_max, rate limit) applied
     needs_prev: bool = False  # a group has a fractional delay below one step
     smooth_max: bool = False  # accumulate the smooth maxima (two exp per step) for tuning
+    # Truncated gradients: every `truncate_blocks` blocks the carried state is cut from the
+    # derivative (stop_gradient), so d(metric)/d(params) only follows the state over a window
+    # (bounded when the closed loop amplifies sensitivities over time); 0: exact gradients.
+    truncate_blocks: int = 0
 
 
 def make_spec(
@@ -173,6 +177,11 @@ def _rollout(
 
     def block(carry, b):
         inner, (hist, aux_hist), acc, fail, k_fail = carry
+        if spec.truncate_blocks:
+            cut = (b % spec.truncate_blocks) == 0
+            inner, hist, aux_hist = jax.tree.map(
+                lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), (inner, hist, aux_hist)
+            )
         u_last = inner[2]
         k = b * B + jnp.arange(B, dtype=jnp.int32)
         t_b = (b * B).astype(dtype) * dt
@@ -231,6 +240,7 @@ def _rollout(
             u=u,
             du=du,
             saturated=jnp.abs(u_cmd) > sensors.u_max,
+            excess=jnp.maximum(jnp.abs(u_cmd) - sensors.u_max, 0.0),
         )
         acc = mt.update(acc, rows, mask, win.softmax_temp, spec.smooth_max)
         out = (jnp.stack(s, -1), u, tens) if spec.record else None

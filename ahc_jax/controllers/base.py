@@ -63,6 +63,11 @@ class Controller:
         ring-buffer update in the controller's state was the slowest part of the step)."""
         return ()
 
+    def transforms(self) -> dict:
+        """How a tuner keeps each params leaf valid: "log" (positive, the default),
+        "identity", or ("bounded", lo, hi)."""
+        return {}
+
     def tunable(self) -> tuple[str, ...]:
         """Names of the params leaves a tuner may change (default: all)."""
         return tuple(self.Params._fields)

@@ -53,6 +53,9 @@ class OpenLoop(Controller):
         dtype = plant.equivalent_mass.dtype
         return OpenLoopParams(*(jnp.zeros(1, dtype) for _ in range(3)))
 
+    def transforms(self):
+        return {"amplitudes": "identity", "phases": "identity"}
+
     def step(self, params, state, meas, plant, t, dt):
         u = jnp.sum(params.amplitudes * jnp.sin(params.omegas * t + params.phases))
         return u, state

@@ -188,6 +188,10 @@ class ModelBased(Controller):
             x_next = state.x_model
         return u, ModelState(meas.wdd, x_next, s_ww, s_wa)
 
+    def transforms(self):
+        # NGPC's horizon: the Taylor prediction is only meaningful over a few seconds
+        return {"horizon": ("bounded", 0.01, 5.0)}
+
     def law(self, params, e, rho):
         raise NotImplementedError
 

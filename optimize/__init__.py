@@ -1,0 +1,20 @@
+"""Gradient-based autotuning of controller parameters over wave ensembles (issue 4).
+
+- :mod:`optimize.transforms` — unconstrained ↔ valid parameters (log, bounded, identity).
+- :mod:`optimize.objective` — a differentiable ensemble loss from the SPEC §7 metrics, and
+  its gradient by forward or reverse mode.
+- :mod:`optimize.cmaes` — a black-box CMA-ES baseline on the same objective.
+- :mod:`optimize.tune` — the optax loop with checkpoints and resume, ``ahc tune``.
+"""
+
+from .objective import LossSpec, Objective, make_objective, value_and_grad
+from .transforms import ParamMap, make_param_map
+
+__all__ = [
+    "LossSpec",
+    "Objective",
+    "ParamMap",
+    "make_objective",
+    "make_param_map",
+    "value_and_grad",
+]

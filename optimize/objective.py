@@ -1,0 +1,154 @@
+"""The tuning objective: a weighted sum of SPEC §7 metrics per member, averaged over an
+ensemble of crane-tip histories drawn from a key, as a function of the unconstrained θ.
+
+- Maxima are replaced by their smooth log-mean-exp forms (``smooth_max_abs_*``, temperature
+  ``[sim] softmax_temp``): the hard max has the gradient of a single sample.
+- Counts (slack fraction, saturation fraction) have zero gradient; use their differentiable
+  stand-ins ``rms_slack_tension`` and ``rms_saturation_excess`` as penalties.
+- A member whose run failed (diverged, non-finite) counts ``fail_loss``, a constant: its
+  metrics are over the steps before failure and would otherwise reward instability.
+
+Gradients (:func:`value_and_grad`): forward mode (one batched JVP with a tangent per θ entry)
+costs about one forward pass for the handful of gains a controller has and needs no
+checkpointing; reverse mode (checkpointed blocks) is used when θ is large.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+from ahc_jax import metrics as mt
+from ahc_jax import rollout as ro
+from ahc_jax import scenario as scn
+
+SMOOTH = {
+    "max_abs_rope_extension": "smooth_max_abs_rope_extension",
+    "max_abs_payload_heave": "smooth_max_abs_payload_heave",
+}
+NOT_A_LOSS = {
+    "compensation_efficiency": "it is maximised; minimise rms_payload_heave (η = 1 − rms z/rms w)",
+    "min_tension": "it is maximised; penalise rms_slack_tension instead",
+    "slack_fraction": "a count has zero gradient; use rms_slack_tension",
+    "saturation_fraction": "a count has zero gradient; use rms_saturation_excess",
+}
+
+
+@dataclass(frozen=True)
+class LossSpec:
+    """loss = Σ_i weight_i · metric_i per member; a failed member counts ``fail_loss`` (an
+    argument of the objective, so choosing it does not recompile)."""
+
+    terms: tuple[tuple[str, float], ...]
+
+    @property
+    def needs_smooth_max(self) -> bool:
+        return any(k.startswith("smooth_max") for k, _ in self.terms)
+
+    @staticmethod
+    def make(loss: str, weights: dict | None = None) -> LossSpec:
+        terms = {}
+        for name, w in [(loss, 1.0), *(weights or {}).items()]:
+            where = "loss" if name == loss and w == 1.0 and name not in terms else f"weights.{name}"
+            if name in NOT_A_LOSS:
+                raise ValueError(f"[tune] {where} = '{name}': {NOT_A_LOSS[name]}")
+            key = SMOOTH.get(name, name)
+            if key not in mt.ALL_KEYS:
+                raise ValueError(
+                    f"[tune] {where} = '{name}': not a metric (use one of {', '.join(mt.METRIC_KEYS)}, "
+                    "rms_slack_tension, rms_saturation_excess, max_winch_speed)"
+                )
+            if isinstance(w, bool) or not isinstance(w, int | float):
+                raise ValueError(f"[tune] weights.{name} = {w!r}: must be a number")
+            terms[key] = terms.get(key, 0.0) + float(w)
+        return LossSpec(tuple(terms.items()))
+
+    def member(self, metrics, status, fail_loss):
+        total = sum(w * metrics[k] for k, w in self.terms)
+        ok = (status == 0) & jnp.isfinite(total)
+        return jnp.where(ok, jnp.where(ok, total, 0.0), fail_loss)
+
+
+@dataclass(frozen=True)
+class Objective:
+    """f(θ, key, fail_loss) -> (mean loss, aux) over ``n_members`` members drawn from ``key``."""
+
+    sc: scn.Scenario = dataclasses.field(hash=False, compare=False)
+    built: scn.Built = dataclasses.field(hash=False, compare=False)
+    param_map: object
+    loss: LossSpec
+    n_members: int
+
+    def members(self, key, n):
+        """(waves, noise keys) for n members from one key (traceable)."""
+        wave = scn.make_wave(self.sc, key, n_members=n)
+        return wave, jax.random.split(jax.random.fold_in(key, 1), n)
+
+    def per_member(self, theta, key, fail_loss, n=None):
+        b = self.built
+        n = n or self.n_members
+        waves, keys = self.members(key, n)
+        cp = self.param_map.to_params(theta, b.ctrl_params)
+        res = ro._ensemble(b.controller, b.spec, b.plant, cp, waves, b.sensors, b.window, keys)
+        return self.loss.member(res.metrics, res.status, fail_loss), res
+
+    def __call__(self, theta, key, fail_loss, n=None):
+        losses, res = self.per_member(theta, key, fail_loss, n)
+        aux = {
+            "failed": jnp.mean((res.status != 0).astype(losses.dtype)),
+            **{k: jnp.mean(res.metrics[k]) for k, _ in self.loss.terms},
+        }
+        return jnp.mean(losses), aux
+
+
+def make_objective(
+    sc: scn.Scenario,
+    param_names=None,
+    loss: LossSpec | None = None,
+    n_members: int = 16,
+    bounds=None,
+    truncate_s: float = 0.0,
+) -> Objective:
+    from .transforms import make_param_map
+
+    loss = loss or LossSpec.make("rms_rope_extension")
+    b = scn.build(sc, record=False, smooth_max=loss.needs_smooth_max)
+    if truncate_s > 0:
+        blocks = max(1, int(round(truncate_s / (sc.dt * b.spec.layout.block))))
+        b.spec = dataclasses.replace(b.spec, truncate_blocks=blocks)
+    pm = make_param_map(b.controller, b.ctrl_params, param_names, bounds)
+    return Objective(sc, b, pm, loss, int(n_members))
+
+
+def value_and_grad(f, mode: str = "auto", max_forward: int = 16):
+    """(value, aux), grad of f(θ, *args) -> (scalar, aux) with respect to the flat vector θ.
+
+    ``forward``: a JVP per basis vector, vmapped (cost ≈ one forward pass of a wider state,
+    no stored history); ``reverse``: ``jax.value_and_grad`` through the checkpointed rollout;
+    ``auto``: forward when θ has at most ``max_forward`` entries.
+    """
+
+    def reverse(theta, *args):
+        return jax.value_and_grad(f, has_aux=True)(theta, *args)
+
+    def forward(theta, *args):
+        flat, unravel = ravel_pytree(theta)
+
+        def one(t):
+            (v, aux), (dv, _) = jax.jvp(lambda q: f(unravel(q), *args), (flat,), (t,))
+            return v, aux, dv
+
+        basis = jnp.eye(flat.size, dtype=flat.dtype)
+        v, aux, dv = jax.vmap(one, out_axes=(None, None, 0))(basis)
+        return (v, aux), unravel(dv)
+
+    def dispatch(theta, *args):
+        n = ravel_pytree(theta)[0].size
+        use = mode if mode != "auto" else ("forward" if n <= max_forward else "reverse")
+        return (forward if use == "forward" else reverse)(theta, *args)
+
+    return dispatch

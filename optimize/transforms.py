@@ -1,0 +1,102 @@
+"""Parameter transforms: the optimiser works on an unconstrained vector θ; the controller sees
+valid values. "log": p = exp(θ) (positive gains); ("bounded", lo, hi): p = lo + (hi − lo)·σ(θ)
+(horizons); "identity". Each controller declares its leaves' transforms
+(:meth:`Controller.transforms`, default "log"); ``[tune] bounds`` overrides them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _forward(kind, theta):
+    if kind == "log":
+        return jnp.exp(theta)
+    if kind == "identity":
+        return theta
+    _, lo, hi = kind
+    return lo + (hi - lo) * jax.nn.sigmoid(theta)
+
+
+def _inverse(kind, p):
+    p = np.asarray(p, float)
+    if kind == "log":
+        if np.any(p <= 0):
+            raise ValueError(f"must be > 0 to be tuned on a log scale (got {p.tolist()})")
+        return np.log(p)
+    if kind == "identity":
+        return p
+    _, lo, hi = kind
+    if np.any(p <= lo) or np.any(p >= hi):
+        raise ValueError(f"= {p.tolist()} must lie strictly inside its bounds ({lo}, {hi})")
+    q = (p - lo) / (hi - lo)
+    return np.log(q / (1 - q))
+
+
+@dataclass(frozen=True)
+class ParamMap:
+    """Which params leaves are tuned, their transforms, and the fixed rest."""
+
+    names: tuple[str, ...]
+    kinds: tuple  # per name: "log" | "identity" | ("bounded", lo, hi)
+    shapes: tuple[tuple[int, ...], ...]
+
+    @property
+    def size(self) -> int:
+        return int(sum(int(np.prod(s)) for s in self.shapes))
+
+    def to_theta(self, params) -> np.ndarray:
+        """Valid params -> unconstrained flat vector θ (NumPy)."""
+        parts = []
+        for n, k in zip(self.names, self.kinds, strict=True):
+            try:
+                parts.append(np.ravel(_inverse(k, getattr(params, n))))
+            except ValueError as e:
+                raise ValueError(f"[controller] {n} {e}") from None
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def to_params(self, theta, base):
+        """θ -> params (a NamedTuple like ``base``, untuned leaves from ``base``)."""
+        out, i = {}, 0
+        for n, k, s in zip(self.names, self.kinds, self.shapes, strict=True):
+            m = int(np.prod(s))
+            ref = getattr(base, n)
+            out[n] = _forward(k, theta[i : i + m]).reshape(s).astype(jnp.asarray(ref).dtype)
+            i += m
+        return base._replace(**out)
+
+    def describe(self, params) -> dict:
+        return {n: np.asarray(getattr(params, n)).tolist() for n in self.names}
+
+
+def make_param_map(controller, params, names=None, bounds=None) -> ParamMap:
+    """ParamMap for ``names`` (default: the controller's tunable leaves).
+
+    Raises ValueError naming ``[tune] params`` / ``[tune] bounds`` for unknown leaves.
+    """
+    tunable = controller.tunable()
+    names = tuple(names) if names else tunable
+    for n in names:
+        if n not in params._fields:
+            raise ValueError(
+                f"[tune] params: '{n}' is not a parameter of controller '{controller.name}' "
+                f"(its parameters: {', '.join(params._fields) or 'none'})"
+            )
+    if not names:
+        raise ValueError(f"[tune] params: controller '{controller.name}' has nothing to tune")
+    kinds = dict(controller.transforms())
+    for n, b in (bounds or {}).items():
+        if n not in names:
+            raise ValueError(f"[tune] bounds: '{n}' is not among the tuned params {list(names)}")
+        if not (isinstance(b, list | tuple) and len(b) == 2 and float(b[0]) < float(b[1])):
+            raise ValueError(f"[tune] bounds.{n} = {b!r}: must be [lo, hi] with lo < hi")
+        kinds[n] = ("bounded", float(b[0]), float(b[1]))
+    return ParamMap(
+        names,
+        tuple(kinds.get(n, "log") for n in names),
+        tuple(np.shape(getattr(params, n)) for n in names),
+    )

@@ -1,0 +1,496 @@
+"""`ahc tune CONFIG [--out DIR] [--resume]`: gradient descent (optax) on controller parameters
+through the whole closed loop, over fresh ensembles each step, judged on a held-out ensemble;
+optionally a CMA-ES baseline on the same objective, ensembles and budget.
+
+Outputs in DIR: ``result.json``, ``tuned.toml`` (runnable by ``ahc simulate``),
+``history.csv``, ``loss.png`` (loss curves, and held-out loss against rollouts for both
+methods), ``before_after.png`` (a held-out member's Δl and payload heave before and after).
+``checkpoint.npz`` (and ``baseline_checkpoint.npz``) are written as it goes; a killed run
+continues with ``--resume`` and ends where an uninterrupted run would (the per-step ensembles
+come from ``fold_in(seed, step)``, the optimiser state is saved exactly).
+
+Exploding gradients: a stable closed loop forgets its past, so d(metric)/dθ is bounded; gains
+near the stability edge (or beyond it with the delay) make sensitivities grow like e^{σt} over
+a long rollout. Three guards: gradient clipping by global norm (``clip``), failed runs counted
+as a constant ``fail_loss`` (zero gradient, so an unstable step is pulled back by the others),
+and optional truncation (``truncate_s``: the state is cut from the derivative every so many
+seconds, bounding the horizon over which sensitivities can grow).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io as _io
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ahc_jax import outputs as io
+from ahc_jax import scenario as scn
+from ahc_jax import simulate_cmd as simc
+from ahc_jax.progress import Progress
+
+from . import cmaes
+from .objective import LossSpec, make_objective, value_and_grad
+
+TUNE_KEYS = {
+    "params",
+    "loss",
+    "weights",
+    "n_members",
+    "steps",
+    "learning_rate",
+    "seed",
+    "heldout_members",
+    "heldout_seed",
+    "baseline",
+    "baseline_budget",
+    "baseline_sigma",
+    "bounds",
+    "truncate_s",
+    "clip",
+    "schedule",
+    "gradient",
+    "eval_every",
+    "checkpoint_every",
+    "fail_loss",
+}
+
+
+@dataclass
+class TuneConfig:
+    params: list | None = None
+    loss: str = "rms_rope_extension"
+    weights: dict = field(default_factory=dict)
+    n_members: int = 16
+    steps: int = 200
+    learning_rate: float = 0.05
+    seed: int = 0
+    heldout_members: int = 64
+    heldout_seed: int = 1
+    baseline: str | None = None
+    baseline_budget: float = 1.0  # × the gradient run's rollout-equivalents
+    baseline_sigma: float = 0.5  # initial step in θ (log-gains: a factor e^0.5)
+    bounds: dict = field(default_factory=dict)
+    truncate_s: float = 0.0
+    clip: float = 1.0
+    schedule: str = "cosine"
+    gradient: str = "auto"
+    eval_every: int = 0  # 0: steps // 10
+    checkpoint_every: int = 10
+    fail_loss: float | None = None  # None: 10 × the worst held-out member at the start
+
+    @staticmethod
+    def from_scenario(sc: scn.Scenario) -> TuneConfig:
+        t = sc.section("tune")
+        scn._check_keys("tune", t, TUNE_KEYS)
+        c = TuneConfig()
+        ints = ("n_members", "steps", "seed", "heldout_members", "heldout_seed", "eval_every")
+        for k in ints + ("checkpoint_every",):
+            if k in t:
+                v = t[k]
+                if isinstance(v, bool) or not isinstance(v, int):
+                    raise scn.ScenarioError(f"[tune] {k} = {v!r}: must be an integer")
+                lo = 0 if k in ("seed", "heldout_seed", "eval_every") else 1
+                if v < lo:
+                    raise scn.ScenarioError(f"[tune] {k} = {v}: must be >= {lo}")
+                setattr(c, k, v)
+        for k in ("learning_rate", "baseline_budget", "baseline_sigma", "clip"):
+            if k in t:
+                setattr(c, k, scn._num("tune", k, t[k], positive=True))
+        if "truncate_s" in t:
+            c.truncate_s = scn._num("tune", "truncate_s", t["truncate_s"], nonneg=True)
+        if "fail_loss" in t:
+            c.fail_loss = scn._num("tune", "fail_loss", t["fail_loss"], positive=True)
+        if "params" in t:
+            if not isinstance(t["params"], list) or not all(
+                isinstance(p, str) for p in t["params"]
+            ):
+                raise scn.ScenarioError(f"[tune] params = {t['params']!r}: must be a list of names")
+            c.params = list(t["params"])
+        if "loss" in t:
+            if not isinstance(t["loss"], str):
+                raise scn.ScenarioError(f"[tune] loss = {t['loss']!r}: must be a metric name")
+            c.loss = t["loss"]
+        for k in ("weights", "bounds"):
+            if k in t:
+                if not isinstance(t[k], dict):
+                    raise scn.ScenarioError(f"[tune] {k} = {t[k]!r}: must be a table")
+                setattr(c, k, dict(t[k]))
+        if "baseline" in t:
+            if t["baseline"] not in ("cma", "none"):
+                raise scn.ScenarioError(f"[tune] baseline = {t['baseline']!r}: use 'cma' or 'none'")
+            c.baseline = None if t["baseline"] == "none" else "cma"
+        for k, allowed in (
+            ("schedule", ("cosine", "constant")),
+            ("gradient", ("auto", "forward", "reverse")),
+        ):
+            if k in t:
+                if t[k] not in allowed:
+                    raise scn.ScenarioError(f"[tune] {k} = {t[k]!r}: use one of {list(allowed)}")
+                setattr(c, k, t[k])
+        if not c.eval_every:
+            c.eval_every = max(1, c.steps // 10)
+        return c
+
+
+def _digest(sc: scn.Scenario) -> str:
+    return hashlib.sha256(json.dumps(sc.raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _optimizer(c: TuneConfig):
+    if c.schedule == "cosine":
+        lr = optax.warmup_cosine_decay_schedule(
+            0.0, c.learning_rate, max(1, c.steps // 20), c.steps, c.learning_rate * 0.05
+        )
+    else:
+        lr = optax.constant_schedule(c.learning_rate)
+    return optax.chain(optax.zero_nans(), optax.clip_by_global_norm(c.clip), optax.adam(lr)), lr
+
+
+class _Timer:
+    def __init__(self):
+        self.t = time.perf_counter()
+
+    def lap(self) -> float:
+        now = time.perf_counter()
+        dt, self.t = now - self.t, now
+        return dt
+
+
+def _save(path: Path, **arrays) -> None:
+    io.write_npz(path, **{k: np.asarray(v) for k, v in arrays.items()})
+
+
+def tune(
+    sc: scn.Scenario, out: Path, resume: bool = False, progress=True, _stop_after=None
+) -> dict:
+    """Run the tuner (and the baseline) and write DIR's files; returns result.json's dict.
+
+    ``_stop_after`` (tests): raise KeyboardInterrupt after that many steps of this call, as a
+    kill would, after the step's checkpoint.
+    """
+    out = Path(out)
+    c = TuneConfig.from_scenario(sc)
+    try:
+        loss_spec = LossSpec.make(c.loss, c.weights)
+        obj = make_objective(sc, c.params, loss_spec, c.n_members, c.bounds, c.truncate_s)
+        theta0 = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params), sc.dtype)
+    except ValueError as e:
+        raise scn.ScenarioError(str(e)) from None
+    ck_path = out / "checkpoint.npz"
+    digest = _digest(sc)
+    if ck_path.exists() and not resume:
+        raise scn.ScenarioError(
+            f"--out {out}: holds a checkpoint of an earlier run; pass --resume to continue it "
+            "or choose another --out"
+        )
+
+    fwd = jax.jit(obj)
+    vg = jax.jit(value_and_grad(obj, c.gradient))
+    per_member = jax.jit(lambda th, k, fl: obj.per_member(th, k, fl, c.heldout_members)[0])
+    heldout_key = jax.random.key(c.heldout_seed)
+    train_key = jax.random.key(c.seed)
+    opt, lr_fn = _optimizer(c)
+    say = print if progress else (lambda *a, **k: None)
+
+    state = None
+    if resume and ck_path.exists():
+        ck = dict(np.load(ck_path, allow_pickle=False))
+        if str(ck["digest"]) != digest:
+            raise scn.ScenarioError(
+                f"--resume: {ck_path} was written for a different CONFIG; use another --out"
+            )
+        state = ck
+        say(f"[tune] resuming from step {int(ck['step'])} ({ck_path})")
+
+    if state is None:
+        timer = _Timer()
+        m0 = np.asarray(per_member(theta0, heldout_key, jnp.nan))
+        fail_loss = c.fail_loss or (10 * float(np.nanmax(m0)) if np.any(np.isfinite(m0)) else 1.0)
+        heldout0 = float(np.mean(np.where(np.isfinite(m0), m0, fail_loss)))
+        # measured cost of a gradient in forward passes (same ensemble, compiled, warm)
+        k0 = jax.random.fold_in(train_key, 0)
+        jax.block_until_ready(fwd(theta0, k0, fail_loss))
+        jax.block_until_ready(vg(theta0, k0, fail_loss))
+        timer.lap()
+        jax.block_until_ready(fwd(theta0, k0, fail_loss))
+        t_f = timer.lap()
+        jax.block_until_ready(vg(theta0, k0, fail_loss))
+        t_g = timer.lap()
+        opt_state = opt.init(theta0)
+        state = {
+            "step": np.asarray(0),
+            "theta": np.asarray(theta0),
+            "opt": np.asarray(jax.flatten_util.ravel_pytree(opt_state)[0]),
+            "hist": np.zeros((0, 5)),  # step, loss, grad_norm, lr, rollouts
+            "heldout": np.asarray([[0, 0.0, heldout0]]),  # step, rollouts, loss
+            "thetas": np.asarray(theta0)[None],
+            "wall": np.asarray(0.0),
+            "fail_loss": np.asarray(fail_loss),
+            "cost_ratio": np.asarray(t_g / t_f),
+            "forward_s": np.asarray(t_f),
+            "initial_failed": np.asarray(np.mean(~np.isfinite(m0))),
+            "digest": np.asarray(digest),
+        }
+    fail_loss = float(state["fail_loss"])
+    ratio = float(state["cost_ratio"])
+    theta = jnp.asarray(state["theta"], sc.dtype)
+    _, unravel_opt = jax.flatten_util.ravel_pytree(opt.init(theta0))
+    opt_state = unravel_opt(jnp.asarray(state["opt"]))
+    hist = [list(r) for r in state["hist"]]
+    heldout = [list(r) for r in state["heldout"]]
+    thetas = list(state["thetas"])
+    wall0 = float(state["wall"])
+    start = int(state["step"])
+    say(
+        f"[tune] {obj.built.controller.name}: tuning {', '.join(obj.param_map.names)} "
+        f"on '{c.loss}'; gradient = {ratio:.2f} forward passes; "
+        f"held-out loss at start {heldout[0][2]:.5g}"
+    )
+
+    @jax.jit
+    def update(theta, opt_state, g):
+        upd, opt_state = opt.update(g, opt_state, theta)
+        return optax.apply_updates(theta, upd), opt_state
+
+    t_run = time.perf_counter()
+    bar = Progress(c.steps, "tune", start) if progress else None
+    rollouts = hist[-1][4] if hist else 0.0
+    done_here = 0
+    for step in range(start, c.steps):
+        key = jax.random.fold_in(train_key, step)
+        (loss, aux), g = vg(theta, key, fail_loss)
+        gnorm = float(optax.global_norm(g))
+        theta, opt_state = update(theta, opt_state, g)
+        rollouts += c.n_members * ratio
+        hist.append([step, float(loss), gnorm, float(lr_fn(step)), rollouts])
+        thetas.append(np.asarray(theta))
+        if (step + 1) % c.eval_every == 0 or step + 1 == c.steps:
+            h = float(jnp.mean(per_member(theta, heldout_key, fail_loss)))
+            heldout.append([step + 1, rollouts, h])
+        if bar:
+            bar.update(step + 1, f"loss {float(loss):.5g} held-out {heldout[-1][2]:.5g}")
+        done_here += 1
+        last = step + 1 == c.steps
+        if (
+            (step + 1) % c.checkpoint_every == 0
+            or last
+            or (_stop_after and done_here >= _stop_after)
+        ):
+            state.update(
+                step=np.asarray(step + 1),
+                theta=np.asarray(theta),
+                opt=np.asarray(jax.flatten_util.ravel_pytree(opt_state)[0]),
+                hist=np.asarray(hist),
+                heldout=np.asarray(heldout),
+                thetas=np.asarray(thetas),
+                wall=np.asarray(wall0 + time.perf_counter() - t_run),
+            )
+            _save(ck_path, **state)
+        if _stop_after and done_here >= _stop_after and not last:
+            raise KeyboardInterrupt
+    wall_grad = wall0 + time.perf_counter() - t_run
+    final_key = jax.random.fold_in(train_key, max(c.steps - 1, 0))
+    final_loss = float(fwd(theta, final_key, fail_loss)[0])
+    initial_loss = hist[0][1] if hist else float("nan")
+    params_final = obj.param_map.to_params(theta, obj.built.ctrl_params)
+    params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
+
+    result = {
+        "initial_loss": initial_loss,
+        "final_loss": final_loss,
+        "heldout_initial_loss": heldout[0][2],
+        "heldout_final_loss": heldout[-1][2],
+        "params": obj.param_map.describe(params_final),
+        "initial_params": obj.param_map.describe(params_init),
+        "steps": c.steps,
+        "rollouts": rollouts,
+        "wall_s": wall_grad,
+        "controller": obj.built.controller.name,
+        "loss": c.loss,
+        "weights": c.weights,
+        "loss_terms": dict(loss_spec.terms),
+        "gradient_mode": c.gradient,
+        "gradient_cost_in_forward_passes": ratio,
+        "forward_s": float(state["forward_s"]),
+        "fail_loss": fail_loss,
+        "initial_heldout_failed_fraction": float(state["initial_failed"]),
+        "heldout_curve": heldout,
+        "seeds": {"train": c.seed, "heldout": c.heldout_seed},
+    }
+    if c.baseline:
+        result["baseline"] = _baseline(
+            sc, c, obj, theta0, fail_loss, rollouts, heldout, out, say, progress
+        )
+    result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
+    _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
+    return result
+
+
+def _baseline(sc, c, obj, theta0, fail_loss, grad_rollouts, grad_heldout, out, say, progress):
+    """CMA-ES on the same objective, per-generation ensembles and held-out set."""
+    n = int(theta0.size)
+    lam = cmaes.popsize(n)
+    gens = max(1, int(c.baseline_budget * grad_rollouts / (lam * c.n_members)))
+    eval_every = max(1, gens // 10)
+    pop = jax.jit(jax.vmap(lambda th, k, fl: obj(th, k, fl)[0], in_axes=(0, None, None)))
+    held = jax.jit(lambda th, k, fl: jnp.mean(obj.per_member(th, k, fl, c.heldout_members)[0]))
+    heldout_key = jax.random.key(c.heldout_seed)
+    train_key = jax.random.key(c.seed)
+    path = out / "baseline_checkpoint.npz"
+    if path.exists():
+        ck = dict(np.load(path, allow_pickle=False))
+        es = {k: ck[k] for k in ("mean", "sigma", "C", "pc", "ps", "gen")}
+        curve = [list(r) for r in ck["curve"]]
+        wall0 = float(ck["wall"])
+        say(f"[tune] baseline: resuming CMA-ES at generation {int(es['gen'])}")
+    else:
+        es = cmaes.init(np.asarray(theta0), c.baseline_sigma)
+        curve = [[0, 0.0, grad_heldout[0][2]]]
+        wall0 = 0.0
+    say(f"[tune] baseline CMA-ES: {gens} generations x {lam} candidates x {c.n_members} members")
+    bar = Progress(gens, "cma", int(es["gen"])) if progress else None
+    t0 = time.perf_counter()
+    dtype = theta0.dtype
+    while int(es["gen"]) < gens:
+        g = int(es["gen"])
+        xs = cmaes.ask(es, c.seed, lam)
+        f = np.asarray(pop(jnp.asarray(xs, dtype), jax.random.fold_in(train_key, g), fail_loss))
+        es = cmaes.tell(es, xs, f)
+        g += 1
+        if g % eval_every == 0 or g == gens:
+            h = float(held(jnp.asarray(es["mean"], dtype), heldout_key, fail_loss))
+            curve.append([g, g * lam * c.n_members, h])
+        if bar:
+            bar.update(g, f"best {np.min(f):.5g} held-out {curve[-1][2]:.5g}")
+        _save(
+            path, **es, curve=np.asarray(curve), wall=np.asarray(wall0 + time.perf_counter() - t0)
+        )
+    wall = wall0 + time.perf_counter() - t0
+    grad_final = grad_heldout[-1][2]
+    cma_final = curve[-1][2]
+
+    def first(curve_rows, target, col=1):
+        for r in curve_rows:
+            if r[2] <= target:
+                return r[col]
+        return None
+
+    cma_to_grad = first(curve, grad_final)
+    grad_to_cma = first(grad_heldout, cma_final)
+    grad_to_grad = first(grad_heldout, grad_final)
+    if cma_to_grad is not None and grad_to_grad:
+        speedup, bound = cma_to_grad / grad_to_grad, "="
+    else:
+        speedup, bound = (lam * c.n_members * gens) / grad_to_grad if grad_to_grad else None, ">="
+    return {
+        "method": "cma-es",
+        "popsize": lam,
+        "generations": gens,
+        "rollouts": gens * lam * c.n_members,
+        "wall_s": wall,
+        "heldout_final_loss": cma_final,
+        "params": obj.param_map.describe(
+            obj.param_map.to_params(jnp.asarray(es["mean"], dtype), obj.built.ctrl_params)
+        ),
+        "rollouts_to_reach_gradient_final": cma_to_grad,
+        "gradient_rollouts_to_reach_its_final": grad_to_grad,
+        "gradient_rollouts_to_reach_baseline_final": grad_to_cma,
+        "rollout_ratio_baseline_over_gradient": speedup,
+        "rollout_ratio_is": bound,
+        "curve": curve,
+    }
+
+
+def tuned_scenario(sc: scn.Scenario, params: dict) -> dict:
+    raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict) and k != "tune"}
+    raw.setdefault("controller", {}).update(
+        {k: (v if isinstance(v, list) else float(v)) for k, v in params.items()}
+    )
+    return raw
+
+
+def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final):
+    io.write_json(out / "result.json", result)
+    header = (
+        f"# Tuned by `ahc tune` ({result['steps']} steps, loss '{c.loss}'):\n"
+        f"# held-out loss {result['heldout_initial_loss']:.6g} -> {result['heldout_final_loss']:.6g}\n"
+    )
+    io.write_text(out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"])))
+    buf = _io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["step", "loss", "grad_norm", "learning_rate", "rollouts"])
+    w.writerows(hist)
+    io.write_text(out / "history.csv", buf.getvalue())
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = np.asarray(hist) if hist else np.zeros((0, 5))
+    ho = np.asarray(heldout)
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
+    axs[0].plot(h[:, 0] + 1, h[:, 1], lw=0.8, label="training (fresh ensemble each step)")
+    axs[0].plot(ho[:, 0], ho[:, 2], "o-", label="held-out")
+    axs[0].set(xlabel="step", ylabel=f"loss ({c.loss})", yscale="log", title="gradient tuner")
+    axs[0].legend()
+    axs[1].plot(ho[:, 1], ho[:, 2], "o-", label="gradient (optax)")
+    if "baseline" in result:
+        bc = np.asarray(result["baseline"]["curve"])
+        axs[1].plot(bc[:, 1], bc[:, 2], "s-", label="CMA-ES")
+    axs[1].set(xlabel="rollout-equivalents", ylabel="held-out loss", yscale="log", xscale="symlog")
+    axs[1].legend()
+    fig.tight_layout()
+    io.save_figure(fig, out / "loss.png")
+    plt.close(fig)
+
+    # before/after on the first held-out member, recorded
+    b = scn.build(sc, record=True, n_members=None, key=jax.random.key(c.heldout_seed))
+    wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
+    wave = jax.tree.map(lambda a: a[0], wave)
+    fig, axs = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    for label, p in (("before", params_init), ("after", params_final)):
+        res = simc.ro.simulate(b.controller, b.spec, b.plant, p, wave, b.sensors, b.window, keys[0])
+        tr = simc.trajectory_arrays(res)
+        axs[0].plot(tr["t"], tr["x"][:, 0], lw=0.7, label=label)
+        axs[1].plot(tr["t"], tr["z"], lw=0.7, label=label)
+    axs[0].set(ylabel="Δl [m]", title=f"{sc.name}: {obj.built.controller.name}, held-out member 0")
+    axs[1].set(ylabel="payload heave z [m]", xlabel="t [s]")
+    axs[0].legend()
+    fig.tight_layout()
+    io.save_figure(fig, out / "before_after.png")
+    plt.close(fig)
+
+
+def main(args) -> int:
+    sc = scn.load(args.config)
+    res = tune(sc, Path(args.out), resume=args.resume)
+    msg = (
+        f"[tune] held-out loss {res['heldout_initial_loss']:.5g} -> {res['heldout_final_loss']:.5g}"
+        f" in {res['steps']} steps ({res['wall_s']:.0f} s); params {res['params']}"
+    )
+    print(msg)
+    if "baseline" in res:
+        bl = res["baseline"]
+        print(
+            f"[tune] CMA-ES: held-out {bl['heldout_final_loss']:.5g} after {bl['rollouts']} rollouts "
+            f"({bl['wall_s']:.0f} s); rollouts ratio CMA/gradient {bl['rollout_ratio_is']} "
+            f"{bl['rollout_ratio_baseline_over_gradient']}"
+        )
+    print(
+        f"[tune] wrote {args.out}/result.json, tuned.toml, history.csv, loss.png, before_after.png"
+    )
+    return 0
+
+
+__all__ = ["TuneConfig", "main", "tune", "tuned_scenario"]
