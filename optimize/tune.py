@@ -149,7 +149,7 @@ def _digest(sc: scn.Scenario) -> str:
 def _optimizer(c: TuneConfig):
     if c.schedule == "cosine":
         lr = optax.warmup_cosine_decay_schedule(
-            0.0, c.learning_rate, max(1, c.steps // 20), c.steps, c.learning_rate * 0.05
+            0.1 * c.learning_rate, c.learning_rate, max(1, c.steps // 20), c.steps, c.learning_rate * 0.05
         )
     else:
         lr = optax.constant_schedule(c.learning_rate)
@@ -269,7 +269,7 @@ def tune(
     for step in range(start, c.steps):
         key = jax.random.fold_in(train_key, step)
         (loss, aux), g = vg(theta, key, fail_loss)
-        gnorm = float(optax.global_norm(g))
+        gnorm = float(optax.tree.norm(g))
         theta, opt_state = update(theta, opt_state, g)
         rollouts += c.n_members * ratio
         hist.append([step, float(loss), gnorm, float(lr_fn(step)), rollouts])

@@ -1,0 +1,151 @@
+"""The tuner (issue 4): gradients against finite differences, transforms, CMA-ES, resume,
+a tune that must lower the held-out loss, bad [tune] input."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ahc_jax import cli
+from ahc_jax import scenario as scn
+from optimize import LossSpec, cmaes, make_objective, value_and_grad
+from optimize import tune as tn
+from optimize.transforms import make_param_map
+
+JS = {"type": "jonswap", "hs": 3.0, "tp": 9.0, "rao": {"omega_n": 0.8, "zeta": 0.2}}
+SMC = {"type": "smc", "output": "payload", "predict": "harmonic"}
+SMC = {**SMC, "lam": 3.0, "k": 0.2, "phi": 0.05, "eta": 2.0}
+
+
+def _sc(controller=SMC, t_final=4.0, delay=0.3, tune=None, wave=JS):
+    raw = {
+        "plant": {"preset": "thesis"},
+        "wave": dict(wave),
+        "sensors": {"delay": delay},
+        "controller": dict(controller),
+        "sim": {"t_final": t_final},
+    }
+    if tune is not None:
+        raw["tune"] = tune
+    sc = scn.Scenario("test", raw)
+    scn.validate(sc)
+    return sc
+
+
+def test_objective_gradient_matches_finite_differences():
+    """Forward-mode and reverse-mode gradients of a weighted, smooth-max loss through the
+    delayed closed loop (Smith predictor, harmonic predictor, tanh switching) agree with each
+    other and with central differences."""
+    loss = LossSpec.make("max_abs_payload_heave", {"rms_u": 0.01, "rms_slack_tension": 1e-6})
+    obj = make_objective(_sc(), None, loss, n_members=2)
+    theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+    key = jax.random.key(3)
+    (v, _), g_fwd = jax.jit(value_and_grad(obj, "forward"))(theta, key, 10.0)
+    (v2, _), g_rev = jax.jit(value_and_grad(obj, "reverse"))(theta, key, 10.0)
+    assert float(v) == pytest.approx(float(v2), rel=1e-12)
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-7, atol=1e-12)
+    f = jax.jit(lambda th: obj(th, key, 10.0)[0])
+    h = 1e-5
+    fd = np.array(
+        [(f(theta.at[i].add(h)) - f(theta.at[i].add(-h))) / (2 * h) for i in range(theta.size)]
+    )
+    assert np.all(np.abs(g_fwd) > 1e-8)  # tanh switching: gradients are not silently zero
+    np.testing.assert_allclose(g_fwd, fd, rtol=1e-4, atol=1e-9)
+
+
+def test_truncation_limits_the_gradient_horizon():
+    loss = LossSpec.make("rms_rope_extension")
+    key = jax.random.key(0)
+    grads = {}
+    for trunc in (0.0, 100.0, 0.5):
+        obj = make_objective(_sc(t_final=3.0), ["lam", "eta"], loss, 2, truncate_s=trunc)
+        theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+        grads[trunc] = np.asarray(jax.jit(value_and_grad(obj))(theta, key, 10.0)[1])
+    np.testing.assert_allclose(grads[100.0], grads[0.0], rtol=1e-10)  # window longer than run
+    assert np.all(np.isfinite(grads[0.5]))
+    assert not np.allclose(grads[0.5], grads[0.0], rtol=1e-3)
+
+
+def test_transforms_roundtrip_and_bounds():
+    sc = _sc({"type": "smc+ngpc", "output": "payload", "horizon": 0.4})
+    b = scn.build(sc, record=False)
+    pm = make_param_map(b.controller, b.ctrl_params, ["horizon", "k"], {"horizon": [0.1, 2.0]})
+    th = pm.to_theta(b.ctrl_params)
+    back = pm.to_params(jnp.asarray(th), b.ctrl_params)
+    assert float(back.horizon) == pytest.approx(0.4) and float(back.k) == pytest.approx(0.5)
+    far = pm.to_params(jnp.asarray(th) + jnp.asarray([50.0, 50.0]), b.ctrl_params)
+    assert float(far.horizon) <= 2.0 and float(far.k) > 0
+    with pytest.raises(ValueError, match=r"\[tune\] params: 'gain'"):
+        make_param_map(b.controller, b.ctrl_params, ["gain"])
+
+
+def test_cmaes_minimises_a_rotated_quadratic():
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.standard_normal((4, 4)))
+    a = q @ np.diag([1.0, 10.0, 100.0, 1000.0]) @ q.T
+    es = cmaes.init(np.ones(4), 0.5)
+    for _ in range(150):
+        xs = cmaes.ask(es, 0)
+        es = cmaes.tell(es, xs, np.einsum("ij,jk,ik->i", xs, a, xs))
+    assert float(es["mean"] @ a @ es["mean"]) < 1e-8
+
+
+TUNE = {
+    "params": ["kp", "kd"],
+    "loss": "rms_payload_heave",
+    "n_members": 2,
+    "steps": 6,
+    "learning_rate": 0.5,
+    "schedule": "constant",
+    "heldout_members": 2,
+    "eval_every": 2,
+    "checkpoint_every": 1,
+}
+PD_POOR = {"type": "pd", "output": "payload", "kp": 0.05, "kd": 0.01}
+
+
+def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
+    sc = _sc(PD_POOR, t_final=4.0, delay=0.0, tune=TUNE)
+    full = tn.tune(sc, tmp_path / "full", progress=False)
+    assert full["heldout_final_loss"] < 0.9 * full["heldout_initial_loss"]
+    # a run killed after 3 steps, resumed, ends exactly where the uninterrupted run ended
+    with pytest.raises(KeyboardInterrupt):
+        tn.tune(sc, tmp_path / "killed", progress=False, _stop_after=3)
+    with pytest.raises(scn.ScenarioError, match="--resume"):
+        tn.tune(sc, tmp_path / "killed", progress=False)  # would clobber the checkpoint
+    resumed = tn.tune(sc, tmp_path / "killed", resume=True, progress=False)
+    assert resumed["params"] == full["params"]
+    assert resumed["heldout_final_loss"] == full["heldout_final_loss"]
+    for f in ("result.json", "tuned.toml", "history.csv", "loss.png", "before_after.png"):
+        assert (tmp_path / "full" / f).exists()
+    r = json.loads((tmp_path / "full" / "result.json").read_text())
+    for k in ("initial_loss", "final_loss", "heldout_initial_loss", "heldout_final_loss", "params"):
+        assert k in r
+    assert r["rollouts"] > 0 and r["wall_s"] > 0 and r["meta"]["config"]["tune"]["steps"] == 6
+    # the tuned scenario runs and carries the tuned gains
+    tuned = scn.load(tmp_path / "full" / "tuned.toml")
+    assert tuned.section("controller")["kp"] == pytest.approx(r["params"]["kp"])
+
+
+@pytest.mark.parametrize(
+    "tune, needle",
+    [
+        ({"stepz": 3}, "[tune] unknown key 'stepz' (did you mean 'steps'?)"),
+        ({"loss": "max_abs_foo"}, "[tune] loss = 'max_abs_foo': not a metric"),
+        ({"loss": "slack_fraction"}, "zero gradient"),
+        ({"params": ["kq"]}, "[tune] params: 'kq' is not a parameter"),
+        ({"steps": 0}, "[tune] steps = 0: must be >= 1"),
+        ({"baseline": "bobyqa"}, "[tune] baseline = 'bobyqa'"),
+    ],
+)
+def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
+    raw = {"controller": PD_POOR, "sim": {"t_final": 1.0}, "tune": tune}
+    path = tmp_path / "c.toml"
+    from ahc_jax.outputs import toml_dumps
+
+    path.write_text(toml_dumps(raw))
+    rc = cli.main(["tune", str(path), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and needle in err and "\n" not in err
