@@ -159,6 +159,7 @@ def run(
     gradient=True,
     grad_members=256,
     grad_t_final=100.0,
+    devices=2,
     progress=print,
 ):
     dt_np = np.float64 if dtype == "float64" else np.float32
@@ -204,7 +205,60 @@ def run(
     if gradient:
         progress(f"[bench] gradient: {grad_members} members x {grad_t_final} s")
         out["gradient"] = time_gradient(grad_members, grad_t_final, delay, jdtype)
+    if devices > 1:
+        progress(f"[bench] sweep engine on 1 and {devices} host devices")
+        out["multi_device"] = time_devices(devices)
     return out
+
+
+DEVICE_SCRIPT = """
+import json, sys, time
+import jax, numpy as np
+import ahc_jax
+from ahc_jax import scenario as scn
+from sweeps.engine import make_runner, member_keys, run_members
+n, t_final = int(sys.argv[1]), float(sys.argv[2])
+sc = scn.load("jonswap-hs3-tp9").with_overrides(
+    controller={"type": "smc+ngpc", "output": "payload", "predict": "harmonic"},
+    sim={"t_final": t_final})
+b = scn.build(sc, record=False)
+keys = member_keys(0, n)
+sea = scn.sea_state(sc)
+out = {"devices": len(jax.devices())}
+for d in (1, len(jax.devices())):
+    r = make_runner(sc, jax.devices()[:d])
+    run_members(r, b.plant, b.ctrl_params, sea, keys, n)  # compile + warm-up
+    t0 = time.perf_counter()
+    m = run_members(r, b.plant, b.ctrl_params, sea, keys, n)
+    out[f"run_s_{d}"] = time.perf_counter() - t0
+    out[f"ok_{d}"] = float(np.mean(m["status"] == 0))
+out["speedup"] = out["run_s_1"] / out[f"run_s_{len(jax.devices())}"]
+out["traj_steps_per_s_1"] = n * round(t_final / 1e-3) / out["run_s_1"]
+print(json.dumps(out))
+"""
+
+
+def time_devices(n_devices=2, n_traj=64, t_final=10.0) -> dict:
+    """The sweep engine (SMC+NGPC, harmonic prediction, JONSWAP, 1 s delay) on 1 device and on
+    ``n_devices`` host devices (XLA_FLAGS=--xla_force_host_platform_device_count), in a child
+    process: the device count is fixed when JAX starts."""
+    import subprocess
+    import sys
+
+    env = {
+        **os.environ,
+        "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_devices}",
+        "JAX_PLATFORMS": "cpu",
+    }
+    r = subprocess.run(
+        [sys.executable, "-c", DEVICE_SCRIPT, str(n_traj), str(t_final)],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    if r.returncode != 0:
+        return {"error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else "failed"}
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def peak_flops(dtype: str) -> float:
@@ -222,7 +276,14 @@ def peak_flops(dtype: str) -> float:
 
 
 def main(args) -> int:
-    out = run(args.n_traj, args.t_final, args.delay, args.dtype, gradient=not args.no_gradient)
+    out = run(
+        args.n_traj,
+        args.t_final,
+        args.delay,
+        args.dtype,
+        gradient=not args.no_gradient,
+        devices=args.devices,
+    )
     if args.json:
         print(json.dumps(out))
     else:

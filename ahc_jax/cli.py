@@ -23,11 +23,32 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--delay", type=float, default=1.0)
     b.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     b.add_argument("--no-gradient", action="store_true", help="skip the gradient timing")
+    b.add_argument(
+        "--devices", type=int, default=2, help="host devices for the sharding speed-up (1: skip)"
+    )
 
     t = sub.add_parser("tune", help="tune controller parameters by gradient descent ([tune])")
     t.add_argument("config", help="scenario TOML with a [tune] section")
     t.add_argument("--out", default="out/tune")
     t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
+
+    w = sub.add_parser("sweep", help="Monte Carlo sea-state sweep and operability charts ([sweep])")
+    w.add_argument("config", help="scenario TOML with a [sweep] section")
+    w.add_argument("--out", default="out/sweep")
+
+    e = sub.add_parser("sensitivity", help="d metric / d plant parameter by autodiff")
+    e.add_argument("scenario")
+    e.add_argument("--metric", default="rms_rope_extension")
+    e.add_argument("--params", default=None, help="comma-separated (default: all, and 'delay')")
+    e.add_argument("--n-members", type=int, default=8)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument(
+        "--model",
+        default="fixed",
+        choices=["fixed", "follows"],
+        help="the controller's model stays nominal (fixed) or moves with the plant",
+    )
+    e.add_argument("--out", default="out/sensitivity")
 
     r = sub.add_parser("reproduce", help="the thesis's cases, figures and table")
     r.add_argument("--out", default="out/reproduce")
@@ -51,6 +72,14 @@ def main(argv=None) -> int:
             from optimize import tune
 
             return tune.main(args)
+        if args.cmd == "sweep":
+            from sweeps import sweep
+
+            return sweep.main(args)
+        if args.cmd == "sensitivity":
+            from sweeps import sensitivity
+
+            return sensitivity.main(args)
         if args.cmd == "reproduce":
             from . import reproduce
 

@@ -116,7 +116,11 @@ def _rollout(
     sensors: SensorParams,
     win: mt.Window,
     key,
+    model: pl.PlantParams | None = None,
 ) -> Result:
+    """One rollout. ``model`` is the controller's model of the plant (default: the plant
+    itself); pass it separately to study a plant that differs from what the controller knows."""
+    model = plant if model is None else model
     dtype = plant.equivalent_mass.dtype
     dt = spec.dt
     lay = dl.with_aux(spec.layout, controller.aux_delay())
@@ -127,7 +131,7 @@ def _rollout(
     x0 = pl.rest_state(dtype)
     s0 = signals(plant, x0, *wv.crane_tip(wave, jnp.zeros((), dtype)))
     hist0 = tuple(jnp.full((H,), v, dtype) for v in s0)
-    cstate0 = controller.init(ctrl_params, plant, dt)
+    cstate0 = controller.init(ctrl_params, model, dt)
     aux0 = tuple(jnp.full((Ha,), v, dtype) for v in controller.aux(cstate0))
     zero = jnp.zeros((), dtype)
     # inner carry: plant state, controller state, held input, previous reading (when needed)
@@ -160,7 +164,7 @@ def _rollout(
         if spec.noise:
             reading = tuple(r + n for r, n in zip(reading, noise, strict=True))
         meas = Measurement(*reading, aux=aux_in)
-        u_cmd, cs_new = controller.step(ctrl_params, cs, meas, plant, k * dt, dt)
+        u_cmd, cs_new = controller.step(ctrl_params, cs, meas, model, k * dt, dt)
         if spec.control_every > 1:
             sample = (k % spec.control_every) == 0
             u_cmd = jnp.where(sample, u_cmd, u_prev)
@@ -307,8 +311,8 @@ def _entry(fn, doc):
     return entry
 
 
-def _ensemble(controller, spec, plant, ctrl_params, waves, sensors, win, keys):
-    f = lambda w, k: _rollout(controller, spec, plant, ctrl_params, w, sensors, win, k)  # noqa: E731
+def _ensemble(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model=None):
+    f = lambda w, k: _rollout(controller, spec, plant, ctrl_params, w, sensors, win, k, model)  # noqa: E731
     return jax.vmap(f)(waves, keys)
 
 

@@ -281,6 +281,20 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
         if n_members:
             table = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_members,) + a.shape), table)
         return table
+    sea, grid, amp = synthesis(sc)
+    if check_only:
+        return None
+    if key is None:
+        key = jax.random.key(int(w.get("seed", 0)))
+    if n_members:
+        keys = jax.random.split(key, n_members)
+        return jax.vmap(lambda k: wv.synthesize(k, sea, grid, amp))(keys)
+    return wv.synthesize(key, sea, grid, amp)
+
+
+def synthesis(sc: Scenario) -> tuple[wv.SeaState, wv.SynthesisGrid, str]:
+    """(sea state, synthesis grid, amplitude model) of an irregular [wave]."""
+    w = sc.section("wave")
     sea = sea_state(sc)
     amp = w.get("amplitudes", "random_phase")
     if amp not in ("random_phase", "rayleigh"):
@@ -290,14 +304,7 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
         _num("wave", "omega_max", w.get("omega_max", 6.0), positive=True),
         _num("wave", "node_dt", w.get("node_dt", 0.05), positive=True),
     )
-    if check_only:
-        return None
-    if key is None:
-        key = jax.random.key(int(w.get("seed", 0)))
-    if n_members:
-        keys = jax.random.split(key, n_members)
-        return jax.vmap(lambda k: wv.synthesize(k, sea, grid, amp))(keys)
-    return wv.synthesize(key, sea, grid, amp)
+    return sea, grid, amp
 
 
 def sea_state(sc: Scenario) -> wv.SeaState:

@@ -149,7 +149,11 @@ def _digest(sc: scn.Scenario) -> str:
 def _optimizer(c: TuneConfig):
     if c.schedule == "cosine":
         lr = optax.warmup_cosine_decay_schedule(
-            0.1 * c.learning_rate, c.learning_rate, max(1, c.steps // 20), c.steps, c.learning_rate * 0.05
+            0.1 * c.learning_rate,
+            c.learning_rate,
+            max(1, c.steps // 20),
+            c.steps,
+            c.learning_rate * 0.05,
         )
     else:
         lr = optax.constant_schedule(c.learning_rate)

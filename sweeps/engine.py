@@ -1,0 +1,110 @@
+"""Irregular-sea ensembles with the member axis sharded over every JAX device.
+
+A :class:`Runner` is jitted once per (controller, SimSpec) and takes the sea state, plant and
+controller parameters as array arguments, so every Hs × Tp cell of a sweep reuses one
+compilation. Members are given by PRNG keys; each device synthesises and simulates its share
+(``jax.shard_map`` over a 1-D mesh "members"), and :func:`run_members` feeds fixed-size
+chunks, so peak memory depends on the chunk, not on the number of members. The same code runs
+on one CPU, several GPUs, or several hosts after ``jax.distributed.initialize()``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import PartitionSpec as P
+
+from ahc_jax import rollout as ro
+from ahc_jax import scenario as scn
+from ahc_jax import waves as wv
+
+#: per-member outputs kept by sweeps (metrics of SPEC §7 and the status code)
+KEEP = (
+    "max_abs_rope_extension",
+    "rms_rope_extension",
+    "max_abs_payload_heave",
+    "rms_payload_heave",
+    "compensation_efficiency",
+    "min_tension",
+    "slack_fraction",
+    "max_abs_u",
+    "rms_u",
+    "chattering_index",
+    "max_winch_speed",
+    "saturation_fraction",
+    "rms_crane_heave",
+)
+
+
+def member_keys(seed: int, n: int) -> np.ndarray:
+    """Raw key data [n, 2] (uint32) of members 0..n-1: member i is the same sea realisation
+    (phases) in every cell, so cells and controllers are compared on common random numbers."""
+    return np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed), n)))
+
+
+@dataclass
+class Runner:
+    fn: Any  # jitted (plant, ctrl_params, sea, key_data [n, 2]) -> dict of [n] arrays
+    n_devices: int
+    built: scn.Built
+    grid: wv.SynthesisGrid
+    amplitudes: str
+
+
+def make_runner(sc: scn.Scenario, devices=None) -> Runner:
+    """A sharded ensemble function for the scenario's controller, spec and sensors."""
+    b = scn.build(sc, record=False)
+    typ = sc.section("wave").get("type", "regular")
+    if typ not in ("jonswap", "pm"):
+        raise scn.ScenarioError(
+            f"[wave] type = {typ!r}: sweeps and sensitivity studies need an irregular sea "
+            "('jonswap' or 'pm')"
+        )
+    _, grid, amp = scn.synthesis(sc)
+    devices = list(devices or jax.devices())
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("members",))
+
+    def local(plant, cp, sea, key_data):
+        keys = jax.vmap(jax.random.wrap_key_data)(key_data)
+        waves = jax.vmap(lambda k: wv.synthesize(k, sea, grid, amp))(keys)
+        noise = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+        res = ro._ensemble(b.controller, b.spec, plant, cp, waves, b.sensors, b.window, noise)
+        out = {k: res.metrics[k] for k in KEEP}
+        out["status"] = res.status
+        return out
+
+    sharded = jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(P(), P(), P(), P("members")),
+        out_specs=P("members"),
+        check_vma=False,  # the rollout's scan carries start replicated (rest state)
+    )
+    return Runner(jax.jit(sharded), len(devices), b, grid, amp)
+
+
+def run_members(
+    runner: Runner, plant, cp, sea, key_data: np.ndarray, chunk: int = 256, progress=None
+) -> dict[str, np.ndarray]:
+    """All members in chunks of ``chunk`` (rounded up to a multiple of the device count; the
+    last chunk is padded with copies and trimmed), concatenated on the host."""
+    n = key_data.shape[0]
+    d = runner.n_devices
+    chunk = max(d, d * math.ceil(min(chunk, n) / d))
+    parts: dict[str, list] = {}
+    for i in range(0, n, chunk):
+        kd = key_data[i : i + chunk]
+        m = kd.shape[0]
+        if m < chunk:
+            kd = np.concatenate([kd, np.repeat(kd[:1], chunk - m, axis=0)])
+        out = runner.fn(plant, cp, sea, jnp.asarray(kd))
+        for k, v in out.items():
+            parts.setdefault(k, []).append(np.asarray(v)[:m])
+        if progress:
+            progress(min(i + chunk, n))
+    return {k: np.concatenate(v) for k, v in parts.items()}

@@ -1,0 +1,388 @@
+"""`ahc sweep CONFIG [--out DIR]`: Monte Carlo over Hs × Tp (× γ) × delay × controller ×
+plant-parameter sets, with the operability criterion of ``[sweep] criterion``.
+
+CONFIG is a scenario (SPEC §9) plus::
+
+    [sweep]
+    hs = [1.0, 2.0, 3.0]          # m
+    tp = [6.0, 9.0, 12.0]         # s
+    gamma = ["dnv"]               # optional; default: [wave] gamma
+    delay = [0.1, 1.0]            # s, every feedback channel; default: [sensors] delay
+    controllers = ["feedforward", { type = "smc+ngpc", output = "payload", predict = "harmonic" }]
+    plant_sets = [{ name = "nominal" }, { name = "heavy", equivalent_mass = 1.2e5 }]  # optional
+    n_members = 64                # per cell (member i: the same sea phases in every cell)
+    seed = 0
+    chunk = 256                   # members per vmapped call (memory is flat in n_members)
+    criterion = { metric = "max_abs_payload_heave", limit = 0.2, probability = 0.95 }
+
+A controller given by name alone uses the [controller] table when the type matches, else that
+controller's defaults. Writes ``DIR/cells.csv``, ``DIR/cells/cell_NNNN.npz`` (every member's
+metrics; a finished cell is never recomputed, so a killed sweep resumes where it stopped),
+``DIR/operability_<controller>.png`` and ``DIR/meta.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io as _io
+import itertools
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ahc_jax import outputs as io
+from ahc_jax import scenario as scn
+from ahc_jax.controllers import REGISTRY
+from ahc_jax.progress import Progress
+
+from .engine import KEEP, make_runner, member_keys, run_members
+
+SWEEP_KEYS = {
+    "hs",
+    "tp",
+    "gamma",
+    "delay",
+    "controllers",
+    "plant_sets",
+    "n_members",
+    "seed",
+    "chunk",
+    "criterion",
+}
+COLUMNS = [
+    "hs",
+    "tp",
+    "delay_s",
+    "controller",
+    "n_members",
+    "eff_mean",
+    "eff_p05",
+    "max_dl_p95",
+    "max_z_p95",
+    "slack_prob",
+    "pass",
+    "gamma",
+    "plant_set",
+    "p_criterion",
+    "failed_frac",
+    "wall_s",
+]
+HIGHER_IS_BETTER = {"compensation_efficiency", "min_tension"}
+
+
+def _list(sw, key, default, positive=True):
+    v = sw.get(key, default)
+    if not isinstance(v, list) or not v:
+        raise scn.ScenarioError(f"[sweep] {key} = {v!r}: must be a non-empty list")
+    if key == "gamma":
+        return [g if g == "dnv" else scn._num("sweep", "gamma", g) for g in v]
+    return [scn._num("sweep", key, x, positive=positive, nonneg=not positive) for x in v]
+
+
+def parse(sc: scn.Scenario) -> dict:
+    """The [sweep] section validated: grid lists, controllers, plant sets, criterion."""
+    sw = sc.section("sweep")
+    if not sw:
+        raise scn.ScenarioError("[sweep]: missing (a sweep needs hs, tp, ... lists)")
+    scn._check_keys("sweep", sw, SWEEP_KEYS)
+    wave = sc.section("wave")
+    if wave.get("type") not in ("jonswap", "pm"):
+        raise scn.ScenarioError(
+            f"[wave] type = {wave.get('type')!r}: a sweep needs an irregular sea ('jonswap' or 'pm')"
+        )
+    cfg = {
+        "hs": _list(sw, "hs", [wave.get("hs", 3.0)]),
+        "tp": _list(sw, "tp", [wave.get("tp", 9.0)]),
+        "gamma": _list(sw, "gamma", [wave.get("gamma", "dnv")]),
+        "delay": _list(sw, "delay", [sc.section("sensors").get("delay", 0.0)], positive=False),
+    }
+    for k in ("n_members", "seed", "chunk"):
+        v = sw.get(k, {"n_members": 64, "seed": 0, "chunk": 256}[k])
+        if isinstance(v, bool) or not isinstance(v, int) or v < (0 if k == "seed" else 1):
+            raise scn.ScenarioError(
+                f"[sweep] {k} = {v!r}: must be an integer >= {0 if k == 'seed' else 1}"
+            )
+        cfg[k] = v
+    ctrl_section = sc.section("controller")
+    ctrls = []
+    for c in sw.get("controllers", [ctrl_section.get("type", "none")]):
+        given = c
+        if isinstance(c, str):
+            c = dict(ctrl_section) if ctrl_section.get("type") == c else {"type": c}
+        if not isinstance(c, dict) or c.get("type") not in REGISTRY:
+            raise scn.ScenarioError(
+                f"[sweep] controllers: {given!r}: use controller names ({', '.join(sorted(REGISTRY))}) "
+                "or tables with a type"
+            )
+        c = dict(c)
+        label = str(
+            c.pop(
+                "name",
+                c["type"] + ("-" + c["predict"] if c.get("predict", "none") != "none" else ""),
+            )
+        )
+        ctrls.append((label, c))
+    labels = [lab for lab, _ in ctrls]
+    if len(set(labels)) != len(labels):
+        raise scn.ScenarioError(f"[sweep] controllers: labels {labels} repeat; give tables a name")
+    cfg["controllers"] = ctrls
+    sets = []
+    for i, ps in enumerate(sw.get("plant_sets", [{"name": "nominal"}])):
+        if not isinstance(ps, dict):
+            raise scn.ScenarioError(f"[sweep] plant_sets[{i}] = {ps!r}: must be a table")
+        ps = dict(ps)
+        sets.append((str(ps.pop("name", f"set{i}")), ps))
+    cfg["plant_sets"] = sets
+    crit = sw.get(
+        "criterion", {"metric": "max_abs_payload_heave", "limit": 0.2, "probability": 0.95}
+    )
+    if not isinstance(crit, dict) or set(crit) - {"metric", "limit", "probability", "op"}:
+        raise scn.ScenarioError(
+            f"[sweep] criterion = {crit!r}: a table {{metric, limit, probability[, op]}}"
+        )
+    if crit.get("metric") not in KEEP:
+        raise scn.ScenarioError(
+            f"[sweep] criterion.metric = {crit.get('metric')!r}: use one of {', '.join(KEEP)}"
+        )
+    op = crit.get("op", ">=" if crit["metric"] in HIGHER_IS_BETTER else "<=")
+    if op not in ("<=", ">="):
+        raise scn.ScenarioError(f"[sweep] criterion.op = {op!r}: use '<=' or '>='")
+    prob = scn._num("sweep", "criterion.probability", crit.get("probability", 0.95))
+    if not 0 < prob <= 1:
+        raise scn.ScenarioError(f"[sweep] criterion.probability = {prob}: must be in (0, 1]")
+    cfg["criterion"] = {
+        "metric": crit["metric"],
+        "limit": scn._num("sweep", "criterion.limit", crit.get("limit")),
+        "probability": prob,
+        "op": op,
+    }
+    # every cell must be a valid scenario: check them all before anything runs
+    for cell in cells(cfg):
+        cell_scenario(sc, cfg, cell)
+    return cfg
+
+
+def cells(cfg) -> list[dict]:
+    out = []
+    for ps, ctrl, d, g, hs, tp in itertools.product(
+        range(len(cfg["plant_sets"])),
+        range(len(cfg["controllers"])),
+        cfg["delay"],
+        cfg["gamma"],
+        cfg["hs"],
+        cfg["tp"],
+    ):
+        out.append(
+            {"hs": hs, "tp": tp, "gamma": g, "delay_s": d, "controller": ctrl, "plant_set": ps}
+        )
+    return out
+
+
+def cell_scenario(sc, cfg, cell) -> scn.Scenario:
+    raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict) and k != "sweep"}
+    raw["wave"].update(hs=cell["hs"], tp=cell["tp"], gamma=cell["gamma"])
+    raw.setdefault("sensors", {})["delay"] = cell["delay_s"]
+    raw["controller"] = dict(cfg["controllers"][cell["controller"]][1])
+    raw.setdefault("plant", {}).update(cfg["plant_sets"][cell["plant_set"]][1])
+    out = scn.Scenario(sc.name, raw, sc.base_dir)
+    scn.validate(out)
+    return out
+
+
+def _runner_key(cell_sc: scn.Scenario) -> str:
+    """What a compiled runner depends on (the sea state and plant values are arguments)."""
+    r = cell_sc.raw
+    p = r.get("plant", {})
+    w = {k: v for k, v in r.get("wave", {}).items() if k not in ("hs", "tp", "gamma", "seed")}
+    static = {k: p.get(k) for k in ("rope_model", "max_winch_speed")}
+    return json.dumps(
+        [r.get("controller"), r.get("sensors"), r.get("sim"), static, w],
+        sort_keys=True,
+        default=str,
+    )
+
+
+def _digest(sc) -> str:
+    return hashlib.sha256(json.dumps(sc.raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def summarise(m: dict[str, np.ndarray], crit: dict) -> dict:
+    ok = m["status"] == 0
+    n = ok.size
+    eff = np.where(ok, m["compensation_efficiency"], -np.inf)
+    mdl = np.where(ok, m["max_abs_rope_extension"], np.inf)
+    mz = np.where(ok, m["max_abs_payload_heave"], np.inf)
+    v = m[crit["metric"]]
+    meets = ok & ((v <= crit["limit"]) if crit["op"] == "<=" else (v >= crit["limit"]))
+    p = float(np.mean(meets))
+    return {
+        "n_members": int(n),
+        "eff_mean": float(np.mean(m["compensation_efficiency"][ok])) if ok.any() else float("nan"),
+        "eff_p05": float(np.percentile(eff, 5, method="lower")),
+        "max_dl_p95": float(np.percentile(mdl, 95, method="higher")),
+        "max_z_p95": float(np.percentile(mz, 95, method="higher")),
+        "slack_prob": float(np.mean(~ok | (m["slack_fraction"] > 0))),
+        "p_criterion": p,
+        "pass": bool(p >= crit["probability"]),
+        "failed_frac": float(np.mean(~ok)),
+    }
+
+
+def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
+    out = Path(out)
+    cfg = parse(sc)
+    digest = _digest(sc)
+    meta_path = out / "meta.json"
+    if meta_path.exists():
+        old = json.loads(meta_path.read_text())
+        if old.get("config_digest") != digest:
+            raise scn.ScenarioError(
+                f"--out {out}: holds cells of a different sweep config; choose another --out"
+            )
+    meta = io.meta(
+        sc.raw,
+        scenario=sc.name,
+        config_digest=digest,
+        seed=cfg["seed"],
+        devices=[str(d) for d in jax.devices()],
+    )
+    io.write_json(meta_path, meta)
+    keys = member_keys(cfg["seed"], cfg["n_members"])
+    runners: dict[str, object] = {}
+    all_cells = cells(cfg)
+    rows = []
+    say = print if progress else (lambda *a, **k: None)
+    t0 = time.perf_counter()
+    for i, cell in enumerate(all_cells):
+        path = out / "cells" / f"cell_{i:04d}.npz"
+        desc = json.dumps(cell, sort_keys=True)
+        label = cfg["controllers"][cell["controller"]][0]
+        if path.exists():
+            z = np.load(path)
+            if str(z["cell"]) == desc and str(z["digest"]) == digest:
+                m = {k: z[k] for k in (*KEEP, "status")}
+                rows.append(_row(cell, cfg, label, m, float(z["wall_s"])))
+                say(f"[sweep] cell {i + 1}/{len(all_cells)} kept from {path}")
+                continue
+        csc = cell_scenario(sc, cfg, cell)
+        rk = _runner_key(csc)
+        if rk not in runners:
+            runners[rk] = make_runner(csc)
+        runner = runners[rk]
+        b = scn.build(csc, record=False)
+        sea = scn.sea_state(csc)
+        tc = time.perf_counter()
+        bar = Progress(cfg["n_members"], f"sweep {i + 1}/{len(all_cells)}") if progress else None
+        m = run_members(
+            runner, b.plant, b.ctrl_params, sea, keys, cfg["chunk"], bar.update if bar else None
+        )
+        wall = time.perf_counter() - tc
+        io.write_npz(
+            path,
+            **m,
+            cell=np.asarray(desc),
+            digest=np.asarray(digest),
+            wall_s=np.asarray(wall),
+            meta=np.asarray(json.dumps(io.to_jsonable(meta))),
+        )
+        row = _row(cell, cfg, label, m, wall)
+        rows.append(row)
+        say(
+            f"[sweep] cell {i + 1}/{len(all_cells)} Hs {cell['hs']} Tp {cell['tp']} delay "
+            f"{cell['delay_s']} {label}: eta mean {row['eff_mean']:.3f}, P(criterion) "
+            f"{row['p_criterion']:.2f} -> {'pass' if row['pass'] else 'fail'}"
+            f"  [{time.perf_counter() - t0:.0f} s]"
+        )
+        write_csv(out, rows)
+    write_csv(out, rows)
+    plot_operability(out, cfg, rows)
+    io.write_json(meta_path, {**meta, "wall_s": time.perf_counter() - t0, "n_cells": len(rows)})
+    return rows
+
+
+def _row(cell, cfg, label, m, wall) -> dict:
+    return {
+        "hs": cell["hs"],
+        "tp": cell["tp"],
+        "delay_s": cell["delay_s"],
+        "controller": label,
+        "gamma": cell["gamma"],
+        "plant_set": cfg["plant_sets"][cell["plant_set"]][0],
+        **summarise(m, cfg["criterion"]),
+        "wall_s": wall,
+    }
+
+
+def write_csv(out: Path, rows) -> None:
+    buf = _io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    io.write_text(out / "cells.csv", buf.getvalue())
+
+
+def plot_operability(out: Path, cfg, rows) -> None:
+    """One chart per controller (and plant set): Hs down, Tp across, colour P(criterion),
+    one panel per delay (and γ); the cells that pass are marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    crit = cfg["criterion"]
+    hs, tp = sorted(cfg["hs"]), sorted(cfg["tp"])
+    panels = [(d, g) for d in cfg["delay"] for g in cfg["gamma"]]
+    for label, _ in cfg["controllers"]:
+        for ps, _ in cfg["plant_sets"]:
+            fig, axs = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False)
+            for ax, (d, g) in zip(axs[0], panels, strict=True):
+                grid = np.full((len(hs), len(tp)), np.nan)
+                for r in rows:
+                    if (r["controller"], r["plant_set"], r["delay_s"], r["gamma"]) == (
+                        label,
+                        ps,
+                        d,
+                        g,
+                    ):
+                        grid[hs.index(r["hs"]), tp.index(r["tp"])] = r["p_criterion"]
+                im = ax.imshow(grid, origin="lower", cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
+                for (a, c), v in np.ndenumerate(grid):
+                    if np.isfinite(v):
+                        ok = v >= crit["probability"]
+                        ax.text(
+                            c,
+                            a,
+                            f"{v:.2f}\n{'OK' if ok else 'no'}",
+                            ha="center",
+                            va="center",
+                            fontsize=8,
+                        )
+                ax.set_xticks(range(len(tp)), [f"{t:g}" for t in tp])
+                ax.set_yticks(range(len(hs)), [f"{h:g}" for h in hs])
+                ax.set(xlabel="Tp [s]", ylabel="Hs [m]", title=f"delay {d:g} s, gamma {g}")
+            fig.colorbar(im, ax=axs[0].tolist(), label="P(criterion)")
+            fig.suptitle(
+                f"{label} ({ps}): P({crit['metric']} {crit['op']} {crit['limit']:g}) "
+                f">= {crit['probability']:g} to operate"
+            )
+            name = f"operability_{label}" + ("" if len(cfg["plant_sets"]) == 1 else f"_{ps}")
+            io.save_figure(fig, out / (name.replace("+", "plus") + ".png"))
+            plt.close(fig)
+
+
+def main(args) -> int:
+    sc = scn.load(args.config)
+    rows = run(sc, Path(args.out))
+    n_pass = sum(r["pass"] for r in rows)
+    print(
+        f"[sweep] {len(rows)} cells, {n_pass} pass; wrote {args.out}/cells.csv, operability_*.png"
+    )
+    return 0
+
+
+__all__ = ["cells", "main", "parse", "run", "summarise"]

@@ -1,0 +1,211 @@
+"""Sweeps and sensitivities (issue 5): cells.csv contract, resume, device sharding identical to
+one device, per-cell statistics, sensitivities against central finite differences."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ahc_jax import cli
+from ahc_jax import scenario as scn
+from ahc_jax.outputs import toml_dumps
+from sweeps import sensitivity as sn
+from sweeps import sweep as sw
+
+JS = {"type": "jonswap", "hs": 3.0, "tp": 9.0, "rao": {"omega_n": 0.8, "zeta": 0.2}}
+SWEEP = {
+    "hs": [2.0, 3.0],
+    "tp": [8.0],
+    "delay": [0.2],
+    "controllers": ["feedforward", {"type": "pd", "output": "payload", "name": "pd-payload"}],
+    "n_members": 5,
+    "chunk": 2,
+    "criterion": {"metric": "max_abs_payload_heave", "limit": 0.6, "probability": 0.8},
+}
+
+
+def _write(tmp_path, sweep=SWEEP, wave=JS, t_final=3.0):
+    raw = {
+        "plant": {"preset": "thesis"},
+        "wave": wave,
+        "sensors": {"delay": 0.2},
+        "controller": {"type": "feedforward"},
+        "sim": {"t_final": t_final},
+        "sweep": sweep,
+    }
+    p = tmp_path / "sweep.toml"
+    p.write_text(toml_dumps(raw))
+    return p
+
+
+def test_sweep_cells_csv_and_resume(tmp_path, capsys):
+    cfg = _write(tmp_path)
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
+    rows = list(csv.DictReader((out / "cells.csv").open()))
+    assert len(rows) == 4
+    cols = (
+        "hs,tp,delay_s,controller,n_members,eff_mean,eff_p05,max_dl_p95,max_z_p95,slack_prob,pass"
+    )
+    assert list(rows[0])[:11] == cols.split(",")
+    assert {r["controller"] for r in rows} == {"feedforward", "pd-payload"}
+    assert all(r["n_members"] == "5" for r in rows)
+    for r in rows:  # the 5th percentile of η is at most its mean
+        assert float(r["eff_p05"]) <= float(r["eff_mean"]) + 1e-12
+    assert (out / "operability_feedforward.png").exists()
+    meta = json.loads((out / "meta.json").read_text())
+    assert (
+        meta["seed"] == 0
+        and "jax" in meta["versions"]
+        and meta["config"]["sweep"]["n_members"] == 5
+    )
+    # a sweep killed after two cells: the finished ones are kept, the rest recomputed
+    first = np.load(out / "cells" / "cell_0000.npz")["max_abs_payload_heave"]
+    for f in ("cell_0002.npz", "cell_0003.npz"):
+        (out / "cells" / f).unlink()
+    capsys.readouterr()
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    assert log.count("kept from") == 2
+    again = list(csv.DictReader((out / "cells.csv").open()))
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
+    assert strip(again) == strip(rows)
+    np.testing.assert_array_equal(
+        np.load(out / "cells" / "cell_0000.npz")["max_abs_payload_heave"], first
+    )
+
+
+def test_summarise_counts_failures_as_failing():
+    m = {k: np.array([0.1, 0.3, 0.2, 0.0]) for k in sw.KEEP}
+    m["compensation_efficiency"] = np.array([0.9, 0.8, 0.7, 0.0])
+    m["slack_fraction"] = np.array([0.0, 0.1, 0.0, 0.0])
+    m["status"] = np.array([0, 0, 0, 2])
+    crit = {"metric": "max_abs_payload_heave", "limit": 0.25, "probability": 0.5, "op": "<="}
+    s = sw.summarise(m, crit)
+    assert s["p_criterion"] == pytest.approx(0.5)  # 0.1, 0.2 pass; 0.3 and the failed one do not
+    assert s["pass"] and s["failed_frac"] == 0.25 and s["slack_prob"] == 0.5
+    assert s["eff_mean"] == pytest.approx(0.8) and s["eff_p05"] == -np.inf
+    assert s["max_z_p95"] == np.inf
+
+
+@pytest.mark.parametrize(
+    "sweep, wave, needle",
+    [
+        ({**SWEEP, "hz": [1.0]}, JS, "[sweep] unknown key 'hz'"),
+        (
+            SWEEP,
+            {"type": "regular", "amplitudes": [0.5], "omegas": [5.0]},
+            "[wave] type = 'regular'",
+        ),
+        (
+            {**SWEEP, "criterion": {"metric": "foo", "limit": 1.0}},
+            JS,
+            "[sweep] criterion.metric = 'foo'",
+        ),
+        ({**SWEEP, "hs": [-1.0]}, JS, "[sweep] hs = -1.0: must be > 0"),
+        ({**SWEEP, "controllers": ["smx"]}, JS, "[sweep] controllers: 'smx'"),
+    ],
+)
+def test_bad_sweep_input_one_line(tmp_path, capsys, sweep, wave, needle):
+    cfg = _write(tmp_path, sweep, wave)
+    rc = cli.main(["sweep", str(cfg), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and needle in err and "\n" not in err
+    assert not (tmp_path / "o" / "cells.csv").exists()
+
+
+SHARD_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax, numpy as np
+    import ahc_jax
+    from ahc_jax import scenario as scn
+    from sweeps.engine import make_runner, member_keys, run_members
+    sc = scn.load(sys.argv[1])
+    b = scn.build(sc, record=False)
+    keys = member_keys(0, 6)
+    sea = scn.sea_state(sc)
+    one = run_members(make_runner(sc, jax.devices()[:1]), b.plant, b.ctrl_params, sea, keys, 4)
+    two = run_members(make_runner(sc, jax.devices()), b.plant, b.ctrl_params, sea, keys, 4)
+    same = all(np.array_equal(one[k], two[k]) for k in one)
+    close = all(np.allclose(one[k], two[k], rtol=1e-12, atol=0) for k in one)
+    print(json.dumps({"devices": len(jax.devices()), "same": same, "close": close,
+                      "eta": one["compensation_efficiency"].tolist()}))
+    """
+)
+
+
+def test_two_devices_give_the_same_results_as_one(tmp_path):
+    cfg = _write(tmp_path)
+    script = tmp_path / "shard.py"
+    script.write_text(SHARD_SCRIPT)
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "JAX_PLATFORMS": "cpu",
+    }
+    r = subprocess.run(
+        [sys.executable, str(script), str(cfg)], capture_output=True, text=True, env=env
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 2 and out["close"], out
+    assert len(out["eta"]) == 6 and all(np.isfinite(out["eta"]))
+
+
+def test_sensitivities_match_finite_differences():
+    raw = {
+        "plant": {"preset": "thesis"},
+        "wave": JS,
+        "sensors": {"delay": 0.3005},  # half a step: the delay derivative is two-sided
+        "controller": {"type": "feedforward"},
+        "sim": {"t_final": 4.0},
+    }
+    sc = scn.Scenario("s", raw)
+    scn.validate(sc)
+    names = ["equivalent_mass", "rope_damping", "winch_time_constant", "drag_coefficient", "delay"]
+    res = sn.sensitivity(sc, "rms_payload_heave", names, n_members=2)
+    f, names2, nominal, _ = sn.make_function(sc, "rms_payload_heave", names, 2)
+    g = jax.jit(lambda s: f(s)[0])
+    h = 1e-4
+    for i, n in enumerate(names2):
+        e = jnp.zeros(len(names2)).at[i].set(h)
+        fd = (float(g(1 + e)) - float(g(1 - e))) / (2 * h) / nominal[i]
+        d = res["sensitivity"][n]["derivative"]
+        assert d == pytest.approx(fd, rel=0.01, abs=1e-12), n
+        assert res["sensitivity"][n]["elasticity"] == pytest.approx(
+            d * nominal[i] / res["metric_value"]
+        )
+    assert all(abs(v["derivative"]) > 0 for v in res["sensitivity"].values())
+
+
+def test_sensitivity_cli_and_bad_param(tmp_path, capsys):
+    out = tmp_path / "s"
+    args = [
+        "sensitivity",
+        "thesis-w1",
+        "--metric",
+        "max_abs_rope_extension",
+        "--params",
+        "equivalent_mass,rope_damping",
+        "--n-members",
+        "1",
+        "--out",
+        str(out),
+    ]
+    assert cli.main(args) == 0
+    d = json.loads((out / "sensitivity.json").read_text())
+    assert set(d["sensitivity"]) == {"equivalent_mass", "rope_damping"}
+    assert set(d["sensitivity"]["rope_damping"]) == {"value", "derivative", "elasticity"}
+    assert (out / "tornado.png").exists()
+    capsys.readouterr()
+    assert cli.main(["sensitivity", "thesis-w1", "--params", "mass", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--params: 'mass' is not a plant parameter" in err and "\n" not in err
