@@ -129,10 +129,17 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
         r = ro._ensemble(ctrl, spec, plant, cp, waves, sens, win, keys)
         return jnp.mean(r.metrics["rms_rope_extension"])
 
+    def loss_aux(args):
+        return loss(*args), ()
+
+    from optimize.objective import value_and_grad
+
     fwd = jax.jit(loss)
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    # forward mode: one batched JVP per parameter (2 gains + 12 plant parameters)
+    grad_fwd = jax.jit(lambda cp, p: value_and_grad(loss_aux, "forward", 64)((cp, p)))
     out = {}
-    for name, fn in (("forward", fwd), ("gradient", grad)):
+    for name, fn in (("forward", fwd), ("gradient", grad), ("gradient_forward_mode", grad_fwd)):
         t0 = time.perf_counter()
         compiled = fn.lower(cp, plant).compile()
         c_s = time.perf_counter() - t0
@@ -145,6 +152,8 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
         if mem is not None:
             out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0))
     out["gradient_over_forward"] = out["gradient_s"] / out["forward_s"]
+    out["gradient_forward_mode_over_forward"] = out["gradient_forward_mode_s"] / out["forward_s"]
+    out["n_gradient_params"] = len(jax.tree.leaves((cp, plant)))
     n_steps = spec.n_steps
     out["naive_storage_bytes"] = int(n_traj * n_steps * (4 * 4 + 9) * np.dtype(dtype).itemsize)
     return out

@@ -35,6 +35,9 @@ def _parser() -> argparse.ArgumentParser:
     w = sub.add_parser("sweep", help="Monte Carlo sea-state sweep and operability charts ([sweep])")
     w.add_argument("config", help="scenario TOML with a [sweep] section")
     w.add_argument("--out", default="out/sweep")
+    w.add_argument(
+        "--one-device", action="store_true", help="do not split the CPU into one device per core"
+    )
 
     e = sub.add_parser("sensitivity", help="d metric / d plant parameter by autodiff")
     e.add_argument("scenario")
@@ -57,6 +60,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    if args.cmd == "sweep" and not args.one_device:
+        from sweeps.engine import use_all_cpu_cores
+
+        use_all_cpu_cores()  # must precede JAX's backend start
     from .scenario import ScenarioError
 
     try:

@@ -29,8 +29,9 @@ def _js(tp):
     }
 
 
-# Gains: the package defaults (controllers/model_based.py), chosen by hand on W1 without delay;
-# not tuned by optimisation. "predict" compensates the delay (harmonic crane-tip predictor).
+# Gains: the package defaults (controllers/model_based.py), chosen by hand on W1 without delay,
+# and (the "-tuned-" cases) gain sets found by `ahc tune` (ahc_jax/defaults/tuned.toml).
+# "predict" compensates the delay (harmonic crane-tip predictor).
 _SMC = {"type": "smc", "output": "payload", "switching": "tanh"}
 _PRED = {"predict": "harmonic"}  # delay_steps follows [sensors] delay
 CASES = [
@@ -55,6 +56,11 @@ CASES = [
     ("smc-predict-js9-delay", _js(9.0), 1.0, {**_SMC, **_PRED}, None, "-"),
     ("feedforward-js6-delay", _js(6.0), 1.0, {"type": "feedforward"}, None, "-"),
     ("smc-predict-js6-delay", _js(6.0), 1.0, {**_SMC, **_PRED}, None, "-"),
+    # gains found by `ahc tune` (optimize/configs/*.toml), with the 4 m/s winch limit they were
+    # tuned under; Tp 6 s uses the Tp 9 s gains (how well they carry over to another sea)
+    ("smc-tuned-w1-delay", W1, 1.0, "smc-payload-harmonic-w1-delay", None, "-"),
+    ("smc-tuned-js9-delay", _js(9.0), 1.0, "smc-payload-harmonic-js9-delay", None, "-"),
+    ("smc-tuned-js6-delay", _js(6.0), 1.0, "smc-payload-harmonic-js9-delay", None, "-"),
 ]
 EXTRA_ROWS = (
     "max_abs_payload_heave",
@@ -66,9 +72,24 @@ EXTRA_ROWS = (
 )
 
 
-def _scenario(wave, delay, controller) -> scn.Scenario:
+def tuned(name: str) -> tuple[dict, dict, str]:
+    """(controller table, plant overrides, provenance) of a gain set found by ``ahc tune``
+    and shipped in ``ahc_jax/defaults/tuned.toml``."""
+    import tomllib
+    from importlib import resources
+
+    d = tomllib.loads(resources.files("ahc_jax.defaults").joinpath("tuned.toml").read_text())[name]
+    src = (
+        f"tuned by `ahc tune {d['config']}` ({d['steps']} steps; held-out loss "
+        f"{d['heldout_initial_loss']:.4g} from poor gains, {d['heldout_package_default_loss']:.4g} "
+        f"with the package defaults, {d['heldout_final_loss']:.4g} tuned)"
+    )
+    return dict(d["controller"]), dict(d.get("plant", {})), src
+
+
+def _scenario(wave, delay, controller, plant=None) -> scn.Scenario:
     raw = {
-        "plant": {"preset": "thesis"},
+        "plant": {"preset": "thesis", **(plant or {})},
         "wave": dict(wave),
         "sensors": {"delay": delay},
         "controller": dict(controller),
@@ -79,14 +100,17 @@ def _scenario(wave, delay, controller) -> scn.Scenario:
     return sc
 
 
-def _gains(b) -> str:
+def _gains(b, source=None) -> str:
     p = b.ctrl_params
     parts = [
         f"{k}={float(v) if getattr(v, 'ndim', 0) == 0 else [round(float(x), 4) for x in v]}"
         for k, v in zip(p._fields, p, strict=True)
     ]
-    static = {k: v for k, v in vars(b.controller).items() if v not in (0, "none", 30.0)}
-    return "; ".join(parts + [f"{k}={v}" for k, v in static.items()]) + " (defaults, not tuned)"
+    static = {
+        k: v for k, v in vars(b.controller).items() if v not in (0, "none", 30.0, float("inf"))
+    }
+    note = f" ({source})" if source else " (package defaults, chosen by hand; not tuned)"
+    return "; ".join(parts + [f"{k}={v}" for k, v in static.items()]) + note
 
 
 def run(out: Path, progress=print) -> list[dict]:
@@ -95,7 +119,10 @@ def run(out: Path, progress=print) -> list[dict]:
     refs = {}
     t0 = time.perf_counter()
     for i, (name, wave, delay, ctrl, thesis, fig) in enumerate(CASES):
-        sc = _scenario(wave, delay, ctrl)
+        plant, source = None, None
+        if isinstance(ctrl, str):  # a tuned gain set
+            ctrl, plant, source = tuned(ctrl)
+        sc = _scenario(wave, delay, ctrl, plant)
         key = str(wave)
         if key not in refs:  # the uncontrolled run on the same wave, for the figures
             refs[key] = simc.trajectory_arrays(
@@ -124,7 +151,7 @@ def run(out: Path, progress=print) -> list[dict]:
             "controller": b.controller.name,
             "wave": wave_name,
             "delay_s": delay,
-            "gains": _gains(b) if ctrl["type"] != "none" else "-",
+            "gains": (_gains(b, source) if ctrl["type"] != "none" else "-"),
         }
         rows.append(
             {

@@ -62,6 +62,7 @@ class SimSpec:
     control_every: int = 1
     fail_bound: float = 1e3  # |Δl| [m] beyond which a run counts as diverged
     limits: bool = False  # actuator limits (|u| <= u_max, rate limit) applied
+    rate_limited: bool = False  # the rate limit among them (a finite rate_max)
     needs_prev: bool = False  # a group has a fractional delay below one step
     smooth_max: bool = False  # accumulate the smooth maxima (two exp per step) for tuning
     # Truncated gradients: every `truncate_blocks` blocks the carried state is cut from the
@@ -172,6 +173,7 @@ def _rollout(
         u = u_cmd
         if spec.limits:
             u = jnp.clip(u, -sensors.u_max, sensors.u_max)
+        if spec.limits and spec.rate_limited:
             du_lim = sensors.rate_max * dt
             u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
         x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)

@@ -180,7 +180,8 @@ def plant_values(sc: Scenario) -> dict[str, float]:
             f"[plant] preset = {preset!r}: unknown (use one of {sorted(pl.PRESETS)})"
         )
     p.pop("rope_model", None)
-    p.pop("max_winch_speed", None)
+    if "max_winch_speed" in p:
+        _num("plant", "max_winch_speed", p.pop("max_winch_speed"), positive=True)
     values = pl.PRESETS[preset]()
     mass_model = p.pop("mass_model", "given")
     composite = {
@@ -352,6 +353,9 @@ def make_controller(sc: Scenario, override: str | None = None):
         # the predictor spans the delay of the state channels (rope / winch)
         d = delays(sc)
         static["delay_steps"] = int(round(max(d["rope"], d["winch"]) / sc.dt))
+    u_max = sc.section("plant").get("max_winch_speed")
+    if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
+        static["u_limit"] = float(u_max)  # the controller knows its actuator's limit
     try:
         ctrl = cls(**static)
     except (ValueError, TypeError) as e:
@@ -438,6 +442,7 @@ def build(
         record=record,
         control_every=every,
         limits=bool(math.isfinite(u_max) or math.isfinite(rate)),
+        rate_limited=bool(math.isfinite(rate)),
         smooth_max=smooth_max,
     )
     sensors = ro.sensor_params(frac, noise_std, u_max, rate, dtype)

@@ -11,10 +11,14 @@ come from ``fold_in(seed, step)``, the optimiser state is saved exactly).
 
 Exploding gradients: a stable closed loop forgets its past, so d(metric)/dθ is bounded; gains
 near the stability edge (or beyond it with the delay) make sensitivities grow like e^{σt} over
-a long rollout. Three guards: gradient clipping by global norm (``clip``), failed runs counted
-as a constant ``fail_loss`` (zero gradient, so an unstable step is pulled back by the others),
-and optional truncation (``truncate_s``: the state is cut from the derivative every so many
-seconds, bounding the horizon over which sensitivities can grow).
+a long rollout. Measured on W1 with the 1 s delay: raising λ from 29 to 44 tipped the loop into
+a saturated limit cycle, the loss jumped from 0.008 to 0.97 and the gradient norm from 0.01 to
+1e5…1e14, and Adam (even clipped) kept walking along the useless direction. Four guards:
+gradient clipping by global norm (``clip``); a step-back rule (``explode``: a gradient norm
+that many times the recent median means θ crossed an edge: θ goes halfway back to the last
+point with a sane gradient and the step size halves, recovering by 10 % per good step);
+failed runs counted as a constant ``fail_loss``; and optional truncation (``truncate_s``: the
+state is cut from the derivative every so many seconds, bounding the growth horizon).
 """
 
 from __future__ import annotations
@@ -62,6 +66,7 @@ TUNE_KEYS = {
     "eval_every",
     "checkpoint_every",
     "fail_loss",
+    "explode",
 }
 
 
@@ -87,6 +92,7 @@ class TuneConfig:
     eval_every: int = 0  # 0: steps // 10
     checkpoint_every: int = 10
     fail_loss: float | None = None  # None: 10 × the worst held-out member at the start
+    explode: float = 100.0  # a gradient norm this many times the recent median: step back
 
     @staticmethod
     def from_scenario(sc: scn.Scenario) -> TuneConfig:
@@ -103,6 +109,8 @@ class TuneConfig:
                 if v < lo:
                     raise scn.ScenarioError(f"[tune] {k} = {v}: must be >= {lo}")
                 setattr(c, k, v)
+        if "explode" in t:
+            c.explode = scn._num("tune", "explode", t["explode"], nonneg=True)
         for k in ("learning_rate", "baseline_budget", "baseline_sigma", "clip"):
             if k in t:
                 setattr(c, k, scn._num("tune", k, t[k], positive=True))
@@ -235,7 +243,7 @@ def tune(
             "step": np.asarray(0),
             "theta": np.asarray(theta0),
             "opt": np.asarray(jax.flatten_util.ravel_pytree(opt_state)[0]),
-            "hist": np.zeros((0, 5)),  # step, loss, grad_norm, lr, rollouts
+            "hist": np.zeros((0, 6)),  # step, loss, grad_norm, lr, rollouts, stepped_back
             "heldout": np.asarray([[0, 0.0, heldout0]]),  # step, rollouts, loss
             "thetas": np.asarray(theta0)[None],
             "wall": np.asarray(0.0),
@@ -244,6 +252,8 @@ def tune(
             "forward_s": np.asarray(t_f),
             "initial_failed": np.asarray(np.mean(~np.isfinite(m0))),
             "digest": np.asarray(digest),
+            "anchor": np.asarray(theta0),
+            "scale": np.asarray(1.0),
         }
     fail_loss = float(state["fail_loss"])
     ratio = float(state["cost_ratio"])
@@ -262,9 +272,12 @@ def tune(
     )
 
     @jax.jit
-    def update(theta, opt_state, g):
+    def update(theta, opt_state, g, scale):
         upd, opt_state = opt.update(g, opt_state, theta)
-        return optax.apply_updates(theta, upd), opt_state
+        return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, upd)), opt_state
+
+    anchor = jnp.asarray(state["anchor"], sc.dtype)
+    scale = float(state["scale"])
 
     t_run = time.perf_counter()
     bar = Progress(c.steps, "tune", start) if progress else None
@@ -274,9 +287,22 @@ def tune(
         key = jax.random.fold_in(train_key, step)
         (loss, aux), g = vg(theta, key, fail_loss)
         gnorm = float(optax.tree.norm(g))
-        theta, opt_state = update(theta, opt_state, g)
+        recent = [r[2] for r in hist[-20:] if not r[5]]
+        bad = not np.isfinite(gnorm) or (
+            c.explode > 0 and len(recent) >= 5 and gnorm > c.explode * float(np.median(recent))
+        )
+        if bad:
+            # The sensitivities blew up: θ crossed a stability edge of the closed loop (the
+            # gradient there is dominated by e^{σt} growth and says little). Step back halfway
+            # to the last θ whose gradient was sane, and shrink the steps.
+            theta = anchor + 0.5 * (theta - anchor)
+            scale *= 0.5
+        else:
+            anchor = theta
+            theta, opt_state = update(theta, opt_state, g, scale)
+            scale = min(1.0, scale * 1.1)
         rollouts += c.n_members * ratio
-        hist.append([step, float(loss), gnorm, float(lr_fn(step)), rollouts])
+        hist.append([step, float(loss), gnorm, float(lr_fn(step)), rollouts, float(bad)])
         thetas.append(np.asarray(theta))
         if (step + 1) % c.eval_every == 0 or step + 1 == c.steps:
             h = float(jnp.mean(per_member(theta, heldout_key, fail_loss)))
@@ -298,6 +324,8 @@ def tune(
                 heldout=np.asarray(heldout),
                 thetas=np.asarray(thetas),
                 wall=np.asarray(wall0 + time.perf_counter() - t_run),
+                anchor=np.asarray(anchor),
+                scale=np.asarray(scale),
             )
             _save(ck_path, **state)
         if _stop_after and done_here >= _stop_after and not last:
@@ -309,6 +337,7 @@ def tune(
     params_final = obj.param_map.to_params(theta, obj.built.ctrl_params)
     params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
 
+    package = package_default_heldout(obj, c, fail_loss)
     result = {
         "initial_loss": initial_loss,
         "final_loss": final_loss,
@@ -328,6 +357,8 @@ def tune(
         "forward_s": float(state["forward_s"]),
         "fail_loss": fail_loss,
         "initial_heldout_failed_fraction": float(state["initial_failed"]),
+        "heldout_package_default_loss": package,
+        "stepped_back": int(sum(r[5] for r in hist)),
         "heldout_curve": heldout,
         "seeds": {"train": c.seed, "heldout": c.heldout_seed},
     }
@@ -338,6 +369,18 @@ def tune(
     result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
     _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
     return result
+
+
+def package_default_heldout(obj, c: TuneConfig, fail_loss: float) -> float | None:
+    """Held-out loss of the controller's shipped default parameters (for "how much did tuning
+    move the defaults"); None when they cannot be expressed in the tuned transforms."""
+    b = obj.built
+    try:
+        th = obj.param_map.to_theta(b.controller.default_params(b.plant, obj.sc.dt))
+    except ValueError:
+        return None
+    f = jax.jit(lambda th: obj.per_member(th, jax.random.key(c.heldout_seed), fail_loss, c.heldout_members)[0])
+    return float(jnp.mean(f(jnp.asarray(th, obj.sc.dtype))))
 
 
 def _baseline(sc, c, obj, theta0, fail_loss, grad_rollouts, grad_heldout, out, say, progress):
@@ -432,7 +475,7 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
     io.write_text(out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"])))
     buf = _io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["step", "loss", "grad_norm", "learning_rate", "rollouts"])
+    w.writerow(["step", "loss", "grad_norm", "learning_rate", "rollouts", "stepped_back"])
     w.writerows(hist)
     io.write_text(out / "history.csv", buf.getvalue())
 
@@ -441,7 +484,7 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    h = np.asarray(hist) if hist else np.zeros((0, 5))
+    h = np.asarray(hist) if hist else np.zeros((0, 6))
     ho = np.asarray(heldout)
     fig, axs = plt.subplots(1, 2, figsize=(11, 4))
     axs[0].plot(h[:, 0] + 1, h[:, 1], lw=0.8, label="training (fresh ensemble each step)")

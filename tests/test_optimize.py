@@ -149,3 +149,18 @@ def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
     rc = cli.main(["tune", str(path), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and needle in err and "\n" not in err
+
+
+def test_shipped_tuned_gains_are_valid_scenarios():
+    """ahc reproduce's "-tuned-" cases use gain sets from ahc_jax/defaults/tuned.toml."""
+    from ahc_jax import reproduce as rp
+
+    names = {c[3] for c in rp.CASES if isinstance(c[3], str)}
+    assert names
+    for n in names:
+        ctrl, plant, source = rp.tuned(n)
+        sc = rp._scenario(rp.W1, 1.0, ctrl, plant)
+        b = scn.build(sc, record=False)
+        assert b.controller.u_limit == plant["max_winch_speed"] and "ahc tune" in source
+        for k in ("lam", "k", "phi", "eta"):
+            assert float(getattr(b.ctrl_params, k)) == pytest.approx(ctrl[k])

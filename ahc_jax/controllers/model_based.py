@@ -95,6 +95,8 @@ class ModelBased(Controller):
     predict: str = "none"
     delay_steps: int = 0
     forget_s: float = 30.0
+    u_limit: float = math.inf  # |u| the winch can deliver: commands are clipped to it, so the
+    # internal model is driven by what the plant really gets (set from [plant] max_winch_speed)
 
     def __post_init__(self):
         if self.output not in ("rope", "payload"):
@@ -180,6 +182,8 @@ class ModelBased(Controller):
             x = x_meas
         e, lfr, lg = self.errors(x, crane, plant, rho)
         u = (self.law(params, e, rho) - lfr) / lg
+        if math.isfinite(self.u_limit):
+            u = jnp.clip(u, -self.u_limit, self.u_limit)
         if self.compensating:
             # advance the internal model one step with the predicted crane tip (held over dt)
             wave3 = ((crane[1], crane[2]),) * 3
