@@ -19,6 +19,13 @@ that many times the recent median means θ crossed an edge: θ goes halfway back
 point with a sane gradient and the step size halves, recovering by 10 % per good step);
 failed runs counted as a constant ``fail_loss``; and optional truncation (``truncate_s``: the
 state is cut from the derivative every so many seconds, bounding the growth horizon).
+
+On JONSWAP Hs 3 m / Tp 9 s with the 1 s delay the edge is reached by a few members of an
+ensemble at a time: untruncated, the gradient norm went from a median 0.05 to 9e5 at step 126
+(λ ≈ 12) and stayed there; a variant of the step-back rule that also asked for a loss rise let
+Adam walk on (λ 12 → 14) and the held-out loss went from 0.200 (step 120) to 0.531 (step 200).
+With ``truncate_s = 10`` the same gradient at step 126 has norm 1.2 instead of 7.4e3, and the
+configuration ships with it.
 """
 
 from __future__ import annotations
@@ -288,7 +295,7 @@ def tune(
         (loss, aux), g = vg(theta, key, fail_loss)
         gnorm = float(optax.tree.norm(g))
         recent = [r[2] for r in hist[-20:] if not r[5]]
-        bad = not np.isfinite(gnorm) or (
+        bad = not (np.isfinite(gnorm) and np.isfinite(float(loss))) or (
             c.explode > 0 and len(recent) >= 5 and gnorm > c.explode * float(np.median(recent))
         )
         if bad:
