@@ -386,7 +386,11 @@ def package_default_heldout(obj, c: TuneConfig, fail_loss: float) -> float | Non
         th = obj.param_map.to_theta(b.controller.default_params(b.plant, obj.sc.dt))
     except ValueError:
         return None
-    f = jax.jit(lambda th: obj.per_member(th, jax.random.key(c.heldout_seed), fail_loss, c.heldout_members)[0])
+    f = jax.jit(
+        lambda th: obj.per_member(th, jax.random.key(c.heldout_seed), fail_loss, c.heldout_members)[
+            0
+        ]
+    )
     return float(jnp.mean(f(jnp.asarray(th, obj.sc.dtype))))
 
 
