@@ -34,6 +34,8 @@ def _js(tp):
 # "predict" compensates the delay (harmonic crane-tip predictor).
 _SMC = {"type": "smc", "output": "payload", "switching": "tanh"}
 _PRED = {"predict": "harmonic"}  # delay_steps follows [sensors] delay
+_WIENER = {"predict": "wiener"}
+_REALISTIC = {"delay": 0.01, "delay_payload": 1.3}
 CASES = [
     # name, wave, delay, controller table, thesis max|Δl| [m] (None: not quoted), figure
     ("uncontrolled-w1", W1, 0.0, {"type": "none"}, 0.58, "4.4"),
@@ -56,6 +58,12 @@ CASES = [
     ("smc-predict-js9-delay", _js(9.0), 1.0, {**_SMC, **_PRED}, None, "-"),
     ("feedforward-js6-delay", _js(6.0), 1.0, {"type": "feedforward"}, None, "-"),
     ("smc-predict-js6-delay", _js(6.0), 1.0, {**_SMC, **_PRED}, None, "-"),
+    # the crane tip predicted by the optimal linear (Wiener) predictor of the design spectrum
+    ("smc-wiener-js9-delay", _js(9.0), 1.0, {**_SMC, **_WIENER}, None, "-"),
+    ("smc-wiener-js6-delay", _js(6.0), 1.0, {**_SMC, **_WIENER}, None, "-"),
+    ("smc-wiener-js9-delay-0.1s", _js(9.0), 0.1, {**_SMC, **_WIENER}, None, "-"),
+    # realistic sensors: MRU 10 ms, load cell and encoder 10 ms, acoustic payload 1.3 s
+    ("smc-wiener-js9-realistic", _js(9.0), _REALISTIC, {**_SMC, **_WIENER}, None, "-"),
     # gains found by `ahc tune` (optimize/configs/*.toml), with the 4 m/s winch limit they were
     # tuned under; Tp 6 s uses the Tp 9 s gains (how well they carry over to another sea)
     ("smc-tuned-w1-delay", W1, 1.0, "smc-payload-harmonic-w1-delay", None, "-"),
@@ -91,7 +99,7 @@ def _scenario(wave, delay, controller, plant=None) -> scn.Scenario:
     raw = {
         "plant": {"preset": "thesis", **(plant or {})},
         "wave": dict(wave),
-        "sensors": {"delay": delay},
+        "sensors": dict(delay) if isinstance(delay, dict) else {"delay": delay},
         "controller": dict(controller),
         "sim": {"dt": 1e-3, "t_final": 100.0},
     }
@@ -150,7 +158,9 @@ def run(out: Path, progress=print) -> list[dict]:
             "case": name,
             "controller": b.controller.name,
             "wave": wave_name,
-            "delay_s": delay,
+            "delay_s": delay
+            if not isinstance(delay, dict)
+            else "/".join(f"{k.removeprefix('delay_') or 'all'} {v}" for k, v in delay.items()),
             "gains": (_gains(b, source) if ctrl["type"] != "none" else "-"),
         }
         rows.append(
@@ -175,6 +185,19 @@ def run(out: Path, progress=print) -> list[dict]:
                 "ours": float(np.max(np.abs(tr["z"][late])))
                 if int(res.status) == 0
                 else float("nan"),
+            }
+        )
+        if int(res.status) == 0:
+            w_late = tr["w"][late, 0]  # η as SPEC §7 (metrics.finalize), over t ≥ 10 s
+            eta_late = 1.0 - float(np.sqrt(np.mean(tr["z"][late] ** 2) / np.mean(w_late**2)))
+        else:
+            eta_late = float("nan")
+        rows.append(
+            {
+                **common,
+                "metric": "compensation_efficiency_after_10s",
+                "thesis": None,
+                "ours": eta_late,
             }
         )
         for k in EXTRA_ROWS:

@@ -331,6 +331,38 @@ def sea_state(sc: Scenario) -> wv.SeaState:
     return wv.sea_state(hs, tp, gamma, rao, dtype=sc.dtype)
 
 
+def _wiener(sc: Scenario, static: dict, cls):
+    """The optimal-linear-predictor table of ``predict = "wiener"`` for the scenario's sea."""
+    from . import prediction
+    from .controllers.model_based import StaticTable
+
+    w = sc.section("wave") or {"type": "regular", "amplitudes": [0.5], "omegas": [5.0]}
+    typ = w.get("type", "regular")
+    if typ in ("jonswap", "pm"):
+        sea = sea_state(sc)
+        om_max = float(w.get("omega_max", 6.0))
+    elif typ == "regular":
+        sea = (np.asarray(w.get("amplitudes", [0.5]), float), np.asarray(w["omegas"], float))
+        om_max = 6.0
+    else:
+        raise ScenarioError(
+            f"[controller] predict = 'wiener': needs a design spectrum, and [wave] type = "
+            f"{typ!r} has none (use jonswap, pm or regular, or predict = 'harmonic')"
+        )
+    hist = _num("controller", "history_s", static.get("history_s", 8.0), positive=True)
+    samp = _num("controller", "sample_s", static.get("sample_s", 0.2), positive=True)
+    m = int(round(samp / sc.dt))
+    every = int(round(float(sc.section("sim").get("control_period", sc.dt)) / sc.dt))
+    if m < 1 or m % max(every, 1):
+        raise ScenarioError(
+            f"[controller] sample_s = {samp}: must be a multiple of the control period"
+        )
+    steps = static.get("crane_delay_steps", -1)
+    if steps < 0:
+        steps = static.get("delay_steps", 0)
+    return StaticTable(prediction.wiener_table(sea, steps * sc.dt, sc.dt, hist, samp, om_max))
+
+
 def make_controller(sc: Scenario, override: str | None = None):
     """(controller, params) from [controller]: ``type``, static options, and params leaves."""
     c = sc.section("controller")
@@ -343,7 +375,7 @@ def make_controller(sc: Scenario, override: str | None = None):
     cls = REGISTRY[typ]
     static_names = {f.name for f in dataclasses.fields(cls)}
     param_names = set(cls.Params._fields)
-    _check_keys("controller", c, static_names | param_names | {"type"})
+    _check_keys("controller", c, (static_names - {"wiener"}) | param_names | {"type"})
     static = {k: v for k, v in c.items() if k in static_names}
     if (
         "delay_steps" in static_names
@@ -353,6 +385,10 @@ def make_controller(sc: Scenario, override: str | None = None):
         # the predictor spans the delay of the state channels (rope / winch)
         d = delays(sc)
         static["delay_steps"] = int(round(max(d["rope"], d["winch"]) / sc.dt))
+    if "crane_delay_steps" in static_names and "crane_delay_steps" not in c:
+        static["crane_delay_steps"] = int(round(delays(sc)["crane"] / sc.dt))
+    if static.get("predict") == "wiener":
+        static["wiener"] = _wiener(sc, static, cls)
     u_max = sc.section("plant").get("max_winch_speed")
     if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
         static["u_limit"] = float(u_max)  # the controller knows its actuator's limit

@@ -64,12 +64,19 @@ BAD = [
     ('[controller]\ntype = "pd"\nkp = "fast"\n', "kp"),
     ('[controller]\ntype = "pid"\n', "type"),
     ("[bogus]\nx = 1\n", "bogus"),
+    (
+        '[wave]\ntype = "record"\npath = "ok.csv"\n[sensors]\ndelay = 1.0\n'
+        '[controller]\ntype = "smc"\npredict = "wiener"\n',
+        "predict",
+    ),
+    ('[controller]\ntype = "smc"\npredict = "wiener"\nsample_s = 0.0\n', "sample_s"),
 ]
 
 
 @pytest.mark.parametrize("text,key", BAD, ids=[k for _, k in BAD])
 def test_bad_input_one_line_naming_the_key(tmp_path, text, key):
     (tmp_path / "rec.csv").write_text("t,w\n0,0\n0.1,0.1\n0.2,nan\n0.3,0.0\n0.4,0.1\n")
+    (tmp_path / "ok.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
     out = tmp_path / "out"
     out.mkdir()
     (out / "metrics.json").write_text("precious")

@@ -103,3 +103,25 @@ def test_delay_compensation_by_prediction_beats_no_prediction():
     t = np.asarray(pred.traj.t)
     assert int(pred.status) == 0
     assert np.max(np.abs(np.asarray(pred.traj.z)[t > 20])) < 0.15
+
+
+def test_wiener_crane_prediction_beats_harmonic_on_an_irregular_sea():
+    """JONSWAP Hs 3 / Tp 9 through the RAO, 1 s delay on every channel: predicting the crane tip
+    with the spectrum's optimal linear predictor leaves less payload heave than the rotation at
+    the estimated dominant frequency, and stays under the prediction bound."""
+    from ahc_jax import scenario as scn
+    from ahc_jax import simulate_cmd as simc
+
+    eta = {}
+    for pred in ("harmonic", "wiener"):
+        raw = {
+            "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0, "seed": 2, "rao": {}},
+            "sensors": {"delay": 1.0},
+            "controller": {"type": "smc", "output": "payload", "predict": pred},
+            "sim": {"t_final": 60.0, "t_eval_start": 15.0},
+        }
+        _, res = simc.run_scenario(scn.Scenario(pred, raw))
+        assert int(res.status) == 0
+        eta[pred] = float(res.metrics["compensation_efficiency"])
+    bound = simc.efficiency_bound_for(scn.Scenario("b", raw))
+    assert eta["harmonic"] + 0.03 < eta["wiener"] < bound

@@ -108,3 +108,35 @@ def test_prediction_bound_behaviour():
     assert e_rao < e_raw / 5  # the RAO filters the tail away
     assert prediction.prediction_error(raw, 0.1) < prediction.prediction_error(raw, 1.0)
     assert prediction.prediction_error(raw, 0.0) == 0.0
+
+
+def test_wiener_table_is_exact_on_a_sine():
+    """A regular wave is a line spectrum: the predictor rotates it exactly, derivatives too."""
+    a, om, tau, dt = 0.5, 5.0, 1.0, 1e-3
+    tab = prediction.wiener_table(([a], [om]), tau, dt, history_s=2.0, sample_s=0.2)
+    m, _, p = tab.shape
+    assert (m, p) == (200, 10)
+    for i, t in ((0, 3.0), (37, 7.3), (199, 11.1)):
+        taps = a * np.sin(om * (t - i * dt - tau - 0.2 * np.arange(p)))
+        want = [a * np.sin(om * t), a * om * np.cos(om * t), -a * om**2 * np.sin(om * t)]
+        want.append(-a * om**3 * np.cos(om * t))
+        np.testing.assert_allclose(tab[i] @ taps, want, rtol=1e-6, atol=1e-6 * a * om**3)
+
+
+def test_wiener_predictor_error_on_synthesized_sea_matches_theory():
+    """Applied to synthesized JONSWAP + RAO series, the predictor's RMS error over the 1 s delay
+    is what the normal equations say (prediction_error with the same history)."""
+    sea = wv.sea_state(3.0, 9.0, None, (0.8, 0.2))
+    grid = wv.synthesis_grid(400.0)  # node spacing 0.05 s
+    tab = prediction.wiener_table(sea, 1.0, 0.05, history_s=8.0, sample_s=0.2)
+    coef = tab[0, 0]  # horizon τ, taps every 0.2 s = 4 nodes
+    keys = jax.random.split(jax.random.key(11), 32)
+    w = np.asarray(jax.vmap(lambda k: wv.synthesize(k, sea, grid))(keys).coeffs[:, :800, 0])
+    p, lag, stride = coef.size, 20, 4  # τ = 20 nodes
+    t_idx = np.arange(lag + stride * (p - 1), w.shape[1])
+    taps = np.stack([w[:, t_idx - lag - stride * j] for j in range(p)], -1)
+    err = w[:, t_idx] - taps @ coef
+    rel = np.sqrt(np.mean(err**2) / np.mean(w[:, t_idx] ** 2))
+    theory = prediction.prediction_error(sea, 1.0, history_s=8.0, sample_dt=0.2)
+    assert 0.005 < theory < 0.05
+    assert rel == pytest.approx(theory, rel=0.25)

@@ -20,12 +20,14 @@ controller's own finite difference of the measured ẅ (state).
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import lie
 from .. import plant as pl
@@ -66,7 +68,30 @@ def switch(s, phi, kind: str):
     raise ValueError(f"controller.switching = {kind!r}: use one of {SWITCHING}")
 
 
-PREDICTORS = ("none", "taylor", "harmonic")
+PREDICTORS = ("none", "taylor", "harmonic", "wiener")
+
+
+class StaticTable:
+    """A constant array held as a static controller setting (hashed by its bytes, so the
+    controller stays a valid static jit argument); it enters the graph as a constant."""
+
+    def __init__(self, a):
+        self.a = np.ascontiguousarray(a, float)
+        self._h = hash((self.a.shape, hashlib.sha1(self.a.tobytes()).hexdigest()))
+
+    def __hash__(self):
+        return self._h
+
+    def __eq__(self, other):
+        return (
+            isinstance(other, StaticTable)
+            and self._h == other._h
+            and self.a.shape == other.a.shape
+            and bool(np.array_equal(self.a, other.a))
+        )
+
+    def __repr__(self):
+        return f"StaticTable{self.a.shape}"
 
 
 class ModelState(NamedTuple):
@@ -74,6 +99,7 @@ class ModelState(NamedTuple):
     x_model: jax.Array  # [4] internal model's state now (delay compensation)
     s_ww: jax.Array  # running Σ w² (harmonic predictor's frequency estimate)
     s_wa: jax.Array  # running Σ w ẅ
+    taps: jax.Array  # [p] measured crane tip every sample_s, newest first (wiener; else [0])
 
 
 @dataclass(frozen=True)
@@ -87,7 +113,12 @@ class ModelBased(Controller):
     x̂(t) = x_model(t) + (x_meas(t−τ) − x_model(t−τ)) (a Smith predictor on the nonlinear model).
     The crane tip over the delay is extrapolated either by the thesis's Taylor series
     (``taylor``: w + ẇτ + ẅτ²/2), or (``harmonic``) by a rotation at the dominant frequency
-    ω̂² = −Σ w ẅ / Σ w², estimated on line with a forgetting time ``forget_s``.
+    ω̂² = −Σ w ẅ / Σ w², estimated on line with a forgetting time ``forget_s``, or
+    (``wiener``) by the optimal linear predictor of the design sea state's spectrum
+    (:func:`ahc_jax.prediction.wiener_table`: ``history_s`` of measured crane tip sampled every
+    ``sample_s``; the table is set from the scenario's [wave], the sea state the controller is
+    designed for — in practice estimated from the last half hour of MRU data). The crane tip is
+    predicted over its own channel's delay (``crane_delay_steps``; −1: ``delay_steps``).
     """
 
     output: str = "rope"
@@ -95,6 +126,10 @@ class ModelBased(Controller):
     predict: str = "none"
     delay_steps: int = 0
     forget_s: float = 30.0
+    crane_delay_steps: int = -1
+    history_s: float = 8.0
+    sample_s: float = 0.2
+    wiener: StaticTable | None = None  # [m, 4, p] (set by the scenario for predict = "wiener")
     u_limit: float = math.inf  # |u| the winch can deliver: commands are clipped to it, so the
     # internal model is driven by what the plant really gets (set from [plant] max_winch_speed)
 
@@ -107,6 +142,11 @@ class ModelBased(Controller):
             raise ValueError(
                 f"controller.predict = {self.predict!r}: use one of {list(PREDICTORS)}"
             )
+        if self.predict == "wiener" and self.crane_steps > 0 and self.wiener is None:
+            raise ValueError(
+                "controller.predict = 'wiener': needs a design sea state (a [wave] of type "
+                "jonswap, pm or regular)"
+            )
 
     def relative_degree(self, plant=None) -> int:
         """Static (shapes depend on it): the output's relative degree (tested in test_plant)."""
@@ -118,9 +158,21 @@ class ModelBased(Controller):
     def compensating(self) -> bool:
         return self.predict != "none" and self.delay_steps > 0
 
+    @property
+    def crane_steps(self) -> int:
+        """Steps of delay on the crane-tip channel that its predictor spans."""
+        if self.predict == "none":
+            return 0
+        return self.delay_steps if self.crane_delay_steps < 0 else self.crane_delay_steps
+
     def init(self, params, plant, dt):
         z = jnp.zeros_like(plant.equivalent_mass)
-        return ModelState(z, jnp.zeros(4, z.dtype), z + 1e-12, z)
+        p = self.wiener.a.shape[2] if self._wiener_on else 0
+        return ModelState(z, jnp.zeros(4, z.dtype), z + 1e-12, z, jnp.zeros(p, z.dtype))
+
+    @property
+    def _wiener_on(self) -> bool:
+        return self.predict == "wiener" and self.crane_steps > 0 and self.wiener is not None
 
     def aux_delay(self) -> int:
         return self.delay_steps if self.compensating else 0
@@ -147,21 +199,23 @@ class ModelBased(Controller):
             ]
         return vals[:rho] - ref[:rho], vals[rho] - ref[rho], lg
 
-    def crane_now(self, state: ModelState, meas: Measurement, dt):
+    def crane_now(self, state: ModelState, meas: Measurement, t, dt):
         """Crane tip (w, ẇ, ẅ, w⃛) now, predicted over the delay, and the updated statistics."""
         decay = jnp.exp(-dt / self.forget_s)
         s_ww = decay * state.s_ww + meas.w**2
         s_wa = decay * state.s_wa + meas.w * meas.wdd
         jerk = (meas.wdd - state.wdd_prev) / dt
-        tau = self.delay_steps * dt if self.compensating else 0.0
-        if self.predict == "harmonic" and self.compensating:
+        tau = self.crane_steps * dt
+        taps = state.taps
+        if self.predict in ("harmonic", "wiener") and tau > 0:
+            # (wiener: until its history holds real measurements, from t = τ + history_s)
             om2 = jnp.maximum(-s_wa / s_ww, 1e-4)
             om = jnp.sqrt(om2)
             c, s = jnp.cos(om * tau), jnp.sin(om * tau)
             w = meas.w * c + meas.wd / om * s
             wd = -meas.w * om * s + meas.wd * c
             crane = (w, wd, -om2 * w, -om2 * wd)
-        elif self.predict == "taylor" and self.compensating:
+        elif self.predict == "taylor" and tau > 0:
             crane = (
                 meas.w + meas.wd * tau + 0.5 * meas.wdd * tau**2 + jerk * tau**3 / 6,
                 meas.wd + meas.wdd * tau + 0.5 * jerk * tau**2,
@@ -170,12 +224,20 @@ class ModelBased(Controller):
             )
         else:
             crane = (meas.w, meas.wd, meas.wdd, jerk)
-        return crane, s_ww, s_wa
+        if self._wiener_on:
+            table = jnp.asarray(self.wiener.a, meas.w.dtype)  # [m, 4, p]
+            m, _, p = table.shape
+            i = jnp.round(t / dt).astype(jnp.int32) % m
+            taps = jnp.where(i == 0, jnp.concatenate([meas.w[None], taps[:-1]]), taps)
+            c = table[i] @ taps
+            ready = t >= tau + p * m * dt
+            crane = tuple(jnp.where(ready, c[j], crane[j]) for j in range(4))
+        return crane, s_ww, s_wa, taps
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
         rho = self.relative_degree(plant)
         x_meas = jnp.stack([meas.dl, meas.dld, meas.psi, meas.psid])
-        crane, s_ww, s_wa = self.crane_now(state, meas, dt)
+        crane, s_ww, s_wa, taps = self.crane_now(state, meas, t, dt)
         if self.compensating:
             x = state.x_model + (x_meas - jnp.stack(meas.aux))
         else:
@@ -190,7 +252,7 @@ class ModelBased(Controller):
             x_next = jnp.stack(pl.rk4_step(plant, pl.State(*state.x_model), u, wave3, dt))
         else:
             x_next = state.x_model
-        return u, ModelState(meas.wdd, x_next, s_ww, s_wa)
+        return u, ModelState(meas.wdd, x_next, s_ww, s_wa, taps)
 
     def transforms(self):
         # NGPC's horizon: the Taylor prediction is only meaningful over a few seconds
