@@ -69,6 +69,8 @@ CASES = [
     ("smc-tuned-w1-delay", W1, 1.0, "smc-payload-harmonic-w1-delay", None, "-"),
     ("smc-tuned-js9-delay", _js(9.0), 1.0, "smc-payload-harmonic-js9-delay", None, "-"),
     ("smc-tuned-js6-delay", _js(6.0), 1.0, "smc-payload-harmonic-js9-delay", None, "-"),
+    ("smc-tuned-wiener-js9-delay", _js(9.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
+    ("smc-tuned-wiener-js6-delay", _js(6.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
 ]
 EXTRA_ROWS = (
     "max_abs_payload_heave",
@@ -160,7 +162,7 @@ def run(out: Path, progress=print) -> list[dict]:
             "wave": wave_name,
             "delay_s": delay
             if not isinstance(delay, dict)
-            else "/".join(f"{k.removeprefix('delay_') or 'all'} {v}" for k, v in delay.items()),
+            else "/".join(f"{k.removeprefix('delay').lstrip('_') or 'all'} {v}" for k, v in delay.items()),
             "gains": (_gains(b, source) if ctrl["type"] != "none" else "-"),
         }
         rows.append(

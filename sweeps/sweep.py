@@ -194,10 +194,16 @@ def cell_scenario(sc, cfg, cell) -> scn.Scenario:
 
 
 def _runner_key(cell_sc: scn.Scenario) -> str:
-    """What a compiled runner depends on (the sea state and plant values are arguments)."""
+    """What a compiled runner depends on (the sea state and plant values are arguments, except
+    for a controller designed for the sea state: the Wiener predictor's table is static)."""
     r = cell_sc.raw
     p = r.get("plant", {})
-    w = {k: v for k, v in r.get("wave", {}).items() if k not in ("hs", "tp", "gamma", "seed")}
+    data = (
+        ("seed",)
+        if r.get("controller", {}).get("predict") == "wiener"
+        else ("hs", "tp", "gamma", "seed")
+    )
+    w = {k: v for k, v in r.get("wave", {}).items() if k not in data}
     static = {k: p.get(k) for k in ("rope_model", "max_winch_speed")}
     return json.dumps(
         [r.get("controller"), r.get("sensors"), r.get("sim"), static, w],

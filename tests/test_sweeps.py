@@ -209,3 +209,20 @@ def test_sensitivity_cli_and_bad_param(tmp_path, capsys):
     assert cli.main(["sensitivity", "thesis-w1", "--params", "mass", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert "--params: 'mass' is not a plant parameter" in err and "\n" not in err
+
+
+def test_runner_is_shared_across_sea_states_unless_the_controller_is_designed_for_one():
+    """Hs/Tp are data for a compiled runner — except for the Wiener predictor, whose table is
+    built from the cell's spectrum (sharing it once ran the Tp 6 s predictor on Tp 9 s seas)."""
+    keys = {}
+    for pred in ("harmonic", "wiener"):
+        raw = {
+            "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0},
+            "sensors": {"delay": 1.0},
+            "controller": {"type": "smc", "output": "payload", "predict": pred},
+            "sweep": {"hs": [3.0], "tp": [6.0, 9.0], "n_members": 2},
+        }
+        sc = scn.Scenario(pred, raw)
+        cfg = sw.parse(sc)
+        keys[pred] = {sw._runner_key(sw.cell_scenario(sc, cfg, c)) for c in sw.cells(cfg)}
+    assert len(keys["harmonic"]) == 1 and len(keys["wiener"]) == 2
