@@ -162,7 +162,9 @@ def run(out: Path, progress=print) -> list[dict]:
             "wave": wave_name,
             "delay_s": delay
             if not isinstance(delay, dict)
-            else "/".join(f"{k.removeprefix('delay').lstrip('_') or 'all'} {v}" for k, v in delay.items()),
+            else "/".join(
+                f"{k.removeprefix('delay').lstrip('_') or 'all'} {v}" for k, v in delay.items()
+            ),
             "gains": (_gains(b, source) if ctrl["type"] != "none" else "-"),
         }
         rows.append(
