@@ -116,8 +116,14 @@ def _gains(b, source=None) -> str:
         f"{k}={float(v) if getattr(v, 'ndim', 0) == 0 else [round(float(x), 4) for x in v]}"
         for k, v in zip(p._fields, p, strict=True)
     ]
+    c = b.controller
+    skip = {"wiener"} | (
+        set() if getattr(c, "predict", "") == "wiener" else {"history_s", "sample_s"}
+    )
     static = {
-        k: v for k, v in vars(b.controller).items() if v not in (0, "none", 30.0, float("inf"))
+        k: v
+        for k, v in vars(c).items()
+        if k not in skip and v not in (0, "none", 30.0, float("inf"))
     }
     note = f" ({source})" if source else " (package defaults, chosen by hand; not tuned)"
     return "; ".join(parts + [f"{k}={v}" for k, v in static.items()]) + note
