@@ -40,7 +40,7 @@ class DelayLayout:
     with ``aux_history`` rows.
     """
 
-    steps: tuple[int, int, int, int]
+    steps: tuple[int, ...]  # one per group (dl.GROUPS)
     block: int
     history: int
     aux_steps: int = 0

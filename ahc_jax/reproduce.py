@@ -7,6 +7,7 @@ import csv
 import io as _io
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -36,7 +37,9 @@ _SMC = {"type": "smc", "output": "payload", "switching": "tanh"}
 _PRED = {"predict": "harmonic"}  # delay_steps follows [sensors] delay
 _WIENER = {"predict": "wiener"}
 _REALISTIC = {"delay": 0.01, "delay_payload": 1.3}
-CASES = [
+# name, wave, delay (s, or a [sensors] table), controller table or tuned gain-set name,
+# thesis max|Δl|, thesis figure
+CASES: list[tuple[str, dict, Any, Any, float | None, str]] = [
     # name, wave, delay, controller table, thesis max|Δl| [m] (None: not quoted), figure
     ("uncontrolled-w1", W1, 0.0, {"type": "none"}, 0.58, "4.4"),
     ("pd-w1", W1, 0.0, {"type": "fl_pd", "output": "payload"}, 0.082, "4.6"),

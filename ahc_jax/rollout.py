@@ -142,7 +142,7 @@ def _rollout(
 
     keep_prev = not all(lay.delayed) and spec.needs_prev
     rotating = isinstance(wave, wv.SineWave)
-    if rotating:
+    if isinstance(wave, wv.SineWave):
         rot = wv.phasor_at(wave._replace(phases=jnp.zeros_like(wave.phases)), 0.5 * dt)
 
     def crane_in_step(ph, wave_xs):

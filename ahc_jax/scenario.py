@@ -251,7 +251,7 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
             arrs.append([_num("wave", k, x) for x in v])
         if len({len(a) for a in arrs}) != 1:
             raise ScenarioError("[wave] amplitudes, omegas, phases: must have the same length")
-        wave = wv.sine_wave(*arrs, dtype=dtype)
+        wave = wv.sine_wave(arrs[0], arrs[1], arrs[2], dtype=dtype)
         if n_members:
             wave = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_members,) + a.shape), wave)
         return wave
@@ -338,6 +338,7 @@ def _wiener(sc: Scenario, static: dict, cls):
 
     w = sc.section("wave") or {"type": "regular", "amplitudes": [0.5], "omegas": [5.0]}
     typ = w.get("type", "regular")
+    sea: wv.SeaState | tuple
     if typ in ("jonswap", "pm"):
         sea = sea_state(sc)
         om_max = float(w.get("omega_max", 6.0))
@@ -396,7 +397,7 @@ def make_controller(sc: Scenario, override: str | None = None):
         ctrl = cls(**static)
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
-    plant = pl.make_params(dtype=sc.dtype, **plant_values(sc))
+    plant = pl.make_params("thesis", sc.dtype, **plant_values(sc))
     params = ctrl.default_params(plant, sc.dt)
     updates = {}
     for k in param_names & set(c):
@@ -450,7 +451,7 @@ def build(
 ) -> Built:
     dtype = sc.dtype
     sim = sc.section("sim")
-    plant = pl.make_params(dtype=dtype, **plant_values(sc))
+    plant = pl.make_params("thesis", dtype, **plant_values(sc))
     ctrl, cp = make_controller(sc, controller)
     sens = sc.section("sensors")
     dly = delays(sc)

@@ -20,7 +20,7 @@ def run_scenario(sc: scn.Scenario, controller: str | None = None):
 
 def metrics_dict(res, extra=None) -> dict:
     m = {k: float(np.asarray(v)) for k, v in res.metrics.items()}
-    out = {k: m[k] for k in ro.mt.METRIC_KEYS}
+    out: dict = {k: m[k] for k in ro.mt.METRIC_KEYS}
     out["status"] = ro.STATUS[int(res.status)]
     out.update({k: m[k] for k in ro.mt.EXTRA_KEYS if np.isfinite(m[k])})
     out["t_fail"] = float(res.t_fail) if int(res.status) else None

@@ -26,6 +26,8 @@ from ahc_jax import metrics as mt
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 
+from .transforms import ParamMap
+
 SMOOTH = {
     "max_abs_rope_extension": "smooth_max_abs_rope_extension",
     "max_abs_payload_heave": "smooth_max_abs_payload_heave",
@@ -51,7 +53,7 @@ class LossSpec:
 
     @staticmethod
     def make(loss: str, weights: dict | None = None) -> LossSpec:
-        terms = {}
+        terms: dict[str, float] = {}
         for name, w in [(loss, 1.0), *(weights or {}).items()]:
             where = "loss" if name == loss and w == 1.0 and name not in terms else f"weights.{name}"
             if name in NOT_A_LOSS:
@@ -79,7 +81,7 @@ class Objective:
 
     sc: scn.Scenario = dataclasses.field(hash=False, compare=False)
     built: scn.Built = dataclasses.field(hash=False, compare=False)
-    param_map: object
+    param_map: ParamMap
     loss: LossSpec
     n_members: int
 

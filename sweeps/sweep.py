@@ -39,7 +39,7 @@ from ahc_jax import scenario as scn
 from ahc_jax.controllers import REGISTRY
 from ahc_jax.progress import Progress
 
-from .engine import KEEP, make_runner, member_keys, run_members
+from .engine import KEEP, Runner, make_runner, member_keys, run_members
 
 SWEEP_KEYS = {
     "hs",
@@ -258,7 +258,7 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
     )
     io.write_json(meta_path, meta)
     keys = member_keys(cfg["seed"], cfg["n_members"])
-    runners: dict[str, object] = {}
+    runners: dict[str, Runner] = {}
     all_cells = cells(cfg)
     rows = []
     say = print if progress else (lambda *a, **k: None)

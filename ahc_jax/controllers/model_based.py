@@ -224,14 +224,19 @@ class ModelBased(Controller):
             )
         else:
             crane = (meas.w, meas.wd, meas.wdd, jerk)
-        if self._wiener_on:
+        if self._wiener_on and self.wiener is not None:
             table = jnp.asarray(self.wiener.a, meas.w.dtype)  # [m, 4, p]
             m, _, p = table.shape
             i = jnp.round(t / dt).astype(jnp.int32) % m
             taps = jnp.where(i == 0, jnp.concatenate([meas.w[None], taps[:-1]]), taps)
             c = table[i] @ taps
             ready = t >= tau + p * m * dt
-            crane = tuple(jnp.where(ready, c[j], crane[j]) for j in range(4))
+            crane = (
+                jnp.where(ready, c[0], crane[0]),
+                jnp.where(ready, c[1], crane[1]),
+                jnp.where(ready, c[2], crane[2]),
+                jnp.where(ready, c[3], crane[3]),
+            )
         return crane, s_ww, s_wa, taps
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
