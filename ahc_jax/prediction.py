@@ -14,8 +14,10 @@ import numpy as np
 
 from . import waves as wv
 
+N_OMEGA = 8000  # lines of the spectral integrals
 
-def _lines(sea, omega_max: float, n_omega: int):
+
+def _lines(sea, omega_max: float, n_omega: int = N_OMEGA):
     """(ω, variance per line) of the crane-tip heave: a spectrum on (0, ω_max] in ``n_omega``
     lines, or a regular wave's own lines (``sea`` = (amplitudes, omegas): random-phase sines)."""
     if isinstance(sea, wv.SeaState):
@@ -25,12 +27,19 @@ def _lines(sea, omega_max: float, n_omega: int):
     return np.abs(oms), 0.5 * amps**2
 
 
-def autocovariance(sea, lags_s, omega_max: float = 6.0, n_omega: int = 8000, deriv: int = 0):
-    """R^(k)(s) of the crane-tip heave at lags s [s] (k = ``deriv``), integrating S_w on
-    (0, ω_max]: R(s) = ∫ S cos(ωs) dω, and E[w^(k)(t) w(t − s)] = R^(k)(s)."""
+def autocovariance(sea, lags_s, omega_max: float = 6.0, n_omega: int = N_OMEGA):
+    """R(s) [m²] of the crane-tip heave at lags s [s], integrating S_w on (0, ω_max]."""
     om, var = _lines(sea, omega_max, n_omega)
-    phase = np.outer(np.asarray(lags_s, float), om) + deriv * np.pi / 2
-    return np.cos(phase) @ (om**deriv * var)
+    return np.cos(np.outer(np.asarray(lags_s, float), om)) @ var
+
+
+def _history_matrix(sea, p: int, lag_dt: float, omega_max: float, noise_floor: float):
+    """(lags [p], R(0), Toeplitz matrix [p, p] of p history samples lag_dt apart, with the
+    measurement-noise floor on its diagonal): the left side of the normal equations."""
+    lags = np.arange(p) * lag_dt
+    r0 = autocovariance(sea, lags, omega_max)
+    toe = r0[np.abs(np.subtract.outer(np.arange(p), np.arange(p)))]
+    return lags, r0[0], toe + noise_floor**2 * r0[0] * np.eye(p)
 
 
 def prediction_error(
@@ -51,13 +60,10 @@ def prediction_error(
     if delay_s <= 0:
         return 0.0
     p = int(round(history_s / sample_dt))
-    lags = np.arange(p) * sample_dt
-    r = autocovariance(sea, np.concatenate([lags, delay_s + lags]), omega_max)
-    r0, rt = r[:p], r[p:]
-    toe = r0[np.abs(np.subtract.outer(np.arange(p), np.arange(p)))]
-    a = np.linalg.solve(toe + noise_floor**2 * r0[0] * np.eye(p), rt)
-    err = max(r0[0] - rt @ a, 0.0)
-    return float(np.sqrt(err / r0[0]))
+    lags, var, toe = _history_matrix(sea, p, sample_dt, omega_max, noise_floor)
+    rt = autocovariance(sea, delay_s + lags, omega_max)
+    err = max(var - rt @ np.linalg.solve(toe, rt), 0.0)
+    return float(np.sqrt(err / var))
 
 
 def efficiency_bound(sea: wv.SeaState, delay_s: float, **kw) -> float:
@@ -69,7 +75,7 @@ def wiener_table(
     sea,
     horizon_s: float,
     dt: float,
-    history_s: float = 10.0,
+    history_s: float = 8.0,
     sample_s: float = 0.2,
     omega_max: float = 6.0,
     noise_floor: float = 1e-4,
@@ -84,14 +90,11 @@ def wiener_table(
     """
     m = max(1, int(round(sample_s / dt)))
     p = max(1, int(round(history_s / (m * dt))))
-    lags = np.arange(p) * m * dt
-    r0 = autocovariance(sea, lags, omega_max)
-    toe = r0[np.abs(np.subtract.outer(np.arange(p), np.arange(p)))]
-    toe = toe + noise_floor**2 * r0[0] * np.eye(p)
+    lags, _, toe = _history_matrix(sea, p, m * dt, omega_max, noise_floor)
     h = horizon_s + np.arange(m) * dt  # [m]
-    # R^(k)(h_i + lag_j) = Σ_ω ω^k v(ω) cos(ω h_i + kπ/2 + ω lag_j), split by the angle-sum
-    # identity into two [m, n_ω] @ [n_ω, p] products (not m·p·n_ω cosines)
-    om, var = _lines(sea, omega_max, 8000)
+    # R^(k)(h_i + lag_j) = Σ_ω ω^k v(ω) cos(ω h_i + kπ/2 + ω lag_j) (E[w^(k)(t) w(t − s)] =
+    # R^(k)(s)), split by the angle-sum identity into two [m, n_ω] @ [n_ω, p] products
+    om, var = _lines(sea, omega_max)
     cb, sb = np.cos(np.outer(om, lags)), np.sin(np.outer(om, lags))  # [n_ω, p]
     ca, sa = np.cos(np.outer(h, om)), np.sin(np.outer(h, om))  # [m, n_ω]
     rk = []

@@ -25,6 +25,7 @@ from . import plant as pl
 from . import rollout as ro
 from . import waves as wv
 from .controllers import REGISTRY
+from .controllers.model_based import ModelBased, StaticTable
 
 
 class ScenarioError(ValueError):
@@ -331,37 +332,35 @@ def sea_state(sc: Scenario) -> wv.SeaState:
     return wv.sea_state(hs, tp, gamma, rao, dtype=sc.dtype)
 
 
-def _wiener(sc: Scenario, static: dict, cls):
-    """The optimal-linear-predictor table of ``predict = "wiener"`` for the scenario's sea."""
+def _wiener_table(sc: Scenario, ctrl):
+    """The Wiener predictor's table for ``ctrl`` (its horizon, history and sampling), designed
+    for the scenario's own sea state: the spectrum of [wave], or a regular wave's lines."""
     from . import prediction
-    from .controllers.model_based import StaticTable
 
-    w = sc.section("wave") or {"type": "regular", "amplitudes": [0.5], "omegas": [5.0]}
-    typ = w.get("type", "regular")
+    typ = (sc.section("wave") or {}).get("type", "regular")
     sea: wv.SeaState | tuple
     if typ in ("jonswap", "pm"):
         sea = sea_state(sc)
-        om_max = float(w.get("omega_max", 6.0))
     elif typ == "regular":
-        sea = (np.asarray(w.get("amplitudes", [0.5]), float), np.asarray(w["omegas"], float))
-        om_max = 6.0
+        wave = make_wave(sc)
+        sea = (np.asarray(wave.amplitudes), np.asarray(wave.omegas))
     else:
         raise ScenarioError(
             f"[controller] predict = 'wiener': needs a design spectrum, and [wave] type = "
             f"{typ!r} has none (use jonswap, pm or regular, or predict = 'harmonic')"
         )
-    hist = _num("controller", "history_s", static.get("history_s", 8.0), positive=True)
-    samp = _num("controller", "sample_s", static.get("sample_s", 0.2), positive=True)
-    m = int(round(samp / sc.dt))
+    m = int(round(ctrl.sample_s / sc.dt))
     every = int(round(float(sc.section("sim").get("control_period", sc.dt)) / sc.dt))
     if m < 1 or m % max(every, 1):
         raise ScenarioError(
-            f"[controller] sample_s = {samp}: must be a multiple of the control period"
+            f"[controller] sample_s = {ctrl.sample_s}: must be a multiple of the control period"
         )
-    steps = static.get("crane_delay_steps", -1)
-    if steps < 0:
-        steps = static.get("delay_steps", 0)
-    return StaticTable(prediction.wiener_table(sea, steps * sc.dt, sc.dt, hist, samp, om_max))
+    om_max = float(sc.section("wave").get("omega_max", 6.0))
+    return StaticTable(
+        prediction.wiener_table(
+            sea, ctrl.crane_steps * sc.dt, sc.dt, ctrl.history_s, ctrl.sample_s, om_max
+        )
+    )
 
 
 def make_controller(sc: Scenario, override: str | None = None):
@@ -378,18 +377,16 @@ def make_controller(sc: Scenario, override: str | None = None):
     param_names = set(cls.Params._fields)
     _check_keys("controller", c, (static_names - {"wiener"}) | param_names | {"type"})
     static = {k: v for k, v in c.items() if k in static_names}
+    d = delays(sc)
     if (
         "delay_steps" in static_names
         and static.get("predict", "none") != "none"
         and "delay_steps" not in c
     ):
         # the predictor spans the delay of the state channels (rope / winch)
-        d = delays(sc)
         static["delay_steps"] = int(round(max(d["rope"], d["winch"]) / sc.dt))
     if "crane_delay_steps" in static_names and "crane_delay_steps" not in c:
-        static["crane_delay_steps"] = int(round(delays(sc)["crane"] / sc.dt))
-    if static.get("predict") == "wiener":
-        static["wiener"] = _wiener(sc, static, cls)
+        static["crane_delay_steps"] = int(round(d["crane"] / sc.dt))
     u_max = sc.section("plant").get("max_winch_speed")
     if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
         static["u_limit"] = float(u_max)  # the controller knows its actuator's limit
@@ -397,6 +394,8 @@ def make_controller(sc: Scenario, override: str | None = None):
         ctrl = cls(**static)
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
+    if isinstance(ctrl, ModelBased) and ctrl.predict == "wiener" and ctrl.crane_steps > 0:
+        ctrl = dataclasses.replace(ctrl, wiener=_wiener_table(sc, ctrl))
     plant = pl.make_params("thesis", sc.dtype, **plant_values(sc))
     params = ctrl.default_params(plant, sc.dt)
     updates = {}

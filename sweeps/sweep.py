@@ -193,23 +193,18 @@ def cell_scenario(sc, cfg, cell) -> scn.Scenario:
     return out
 
 
-def _runner_key(cell_sc: scn.Scenario) -> str:
-    """What a compiled runner depends on (the sea state and plant values are arguments, except
-    for a controller designed for the sea state: the Wiener predictor's table is static)."""
+def _runner_key(cell_sc: scn.Scenario, controller=None) -> tuple:
+    """What a compiled runner depends on: the built controller (its static settings, e.g. a
+    predictor table designed for the cell's sea state) and the scenario's static sections; the
+    sea state and plant values are arguments."""
     r = cell_sc.raw
     p = r.get("plant", {})
-    data = (
-        ("seed",)
-        if r.get("controller", {}).get("predict") == "wiener"
-        else ("hs", "tp", "gamma", "seed")
-    )
-    w = {k: v for k, v in r.get("wave", {}).items() if k not in data}
+    w = {k: v for k, v in r.get("wave", {}).items() if k not in ("hs", "tp", "gamma", "seed")}
     static = {k: p.get(k) for k in ("rope_model", "max_winch_speed")}
-    return json.dumps(
-        [r.get("controller"), r.get("sensors"), r.get("sim"), static, w],
-        sort_keys=True,
-        default=str,
-    )
+    if controller is None:
+        controller = scn.make_controller(cell_sc)[0]
+    sections = json.dumps([r.get("sensors"), r.get("sim"), static, w], sort_keys=True, default=str)
+    return controller, sections
 
 
 def _digest(sc) -> str:
@@ -258,7 +253,7 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
     )
     io.write_json(meta_path, meta)
     keys = member_keys(cfg["seed"], cfg["n_members"])
-    runners: dict[str, Runner] = {}
+    runners: dict[tuple, Runner] = {}
     all_cells = cells(cfg)
     rows = []
     say = print if progress else (lambda *a, **k: None)
@@ -275,11 +270,11 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
                 say(f"[sweep] cell {i + 1}/{len(all_cells)} kept from {path}")
                 continue
         csc = cell_scenario(sc, cfg, cell)
-        rk = _runner_key(csc)
+        b = scn.build(csc, record=False)
+        rk = _runner_key(csc, b.controller)
         if rk not in runners:
             runners[rk] = make_runner(csc)
         runner = runners[rk]
-        b = scn.build(csc, record=False)
         sea = scn.sea_state(csc)
         tc = time.perf_counter()
         bar = Progress(cfg["n_members"], f"sweep {i + 1}/{len(all_cells)}") if progress else None

@@ -142,11 +142,10 @@ class ModelBased(Controller):
             raise ValueError(
                 f"controller.predict = {self.predict!r}: use one of {list(PREDICTORS)}"
             )
-        if self.predict == "wiener" and self.crane_steps > 0 and self.wiener is None:
-            raise ValueError(
-                "controller.predict = 'wiener': needs a design sea state (a [wave] of type "
-                "jonswap, pm or regular)"
-            )
+        for name in ("history_s", "sample_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"controller.{name} = {getattr(self, name)!r}: must be > 0")
 
     def relative_degree(self, plant=None) -> int:
         """Static (shapes depend on it): the output's relative degree (tested in test_plant)."""
@@ -167,12 +166,20 @@ class ModelBased(Controller):
 
     def init(self, params, plant, dt):
         z = jnp.zeros_like(plant.equivalent_mass)
-        p = self.wiener.a.shape[2] if self._wiener_on else 0
+        table = self._wiener_table()
+        p = 0 if table is None else table.shape[2]
         return ModelState(z, jnp.zeros(4, z.dtype), z + 1e-12, z, jnp.zeros(p, z.dtype))
 
-    @property
-    def _wiener_on(self) -> bool:
-        return self.predict == "wiener" and self.crane_steps > 0 and self.wiener is not None
+    def _wiener_table(self):
+        """The Wiener predictor's [m, 4, p] coefficients when it is in use, else None."""
+        if self.predict != "wiener" or self.crane_steps == 0:
+            return None
+        if self.wiener is None:
+            raise ValueError(
+                "controller.predict = 'wiener': needs its table (ahc_jax.prediction.wiener_table "
+                "of a design sea state; the scenario builds it from [wave])"
+            )
+        return self.wiener.a
 
     def aux_delay(self) -> int:
         return self.delay_steps if self.compensating else 0
@@ -224,18 +231,15 @@ class ModelBased(Controller):
             )
         else:
             crane = (meas.w, meas.wd, meas.wdd, jerk)
-        if self._wiener_on and self.wiener is not None:
-            table = jnp.asarray(self.wiener.a, meas.w.dtype)  # [m, 4, p]
+        table = self._wiener_table()
+        if table is not None:
             m, _, p = table.shape
             i = jnp.round(t / dt).astype(jnp.int32) % m
             taps = jnp.where(i == 0, jnp.concatenate([meas.w[None], taps[:-1]]), taps)
-            c = table[i] @ taps
+            c = jnp.asarray(table, meas.w.dtype)[i] @ taps  # (w, ẇ, ẅ, w⃛)
             ready = t >= tau + p * m * dt
-            crane = (
-                jnp.where(ready, c[0], crane[0]),
-                jnp.where(ready, c[1], crane[1]),
-                jnp.where(ready, c[2], crane[2]),
-                jnp.where(ready, c[3], crane[3]),
+            crane = jax.tree.map(
+                lambda a, b: jnp.where(ready, a, b), (c[0], c[1], c[2], c[3]), crane
             )
         return crane, s_ww, s_wa, taps
 
