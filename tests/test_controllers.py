@@ -1,5 +1,7 @@
 """NGPC gains, stability by relative degree, Lie-derivative laws, SMC gradients, prediction."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -50,24 +52,81 @@ def test_sliding_coefficients_binomial():
     )
 
 
+_LAWS = [NGPC(), SMC(switching="sgn"), FeedbackLinearisingPD(output="payload"), SMCNGPC()]
+_PAYLOAD_LAWS = [dataclasses.replace(c, output="payload") for c in _LAWS]
+
+
 @pytest.mark.parametrize(
-    "ctrl",
-    [NGPC(), SMC(switching="sgn"), FeedbackLinearisingPD(output="payload"), SMCNGPC()],
-    ids=lambda c: f"{c.name}-{c.output}",
+    "ctrl, wave",
+    [(c, "W2") for c in _LAWS] + [(c, "W1") for c in _PAYLOAD_LAWS],
+    ids=lambda c: c if isinstance(c, str) else f"{c.name}-{c.output}",
 )
-def test_no_delay_model_based_laws_track(ctrl):
-    """Without delay the model is exact: the regulated output decays exponentially (on the slow
-    wave W2; on W1 a residual of the zero-order hold remains: the disturbance changes within a
-    1 ms step by w⃛·dt)."""
-    res = run(ctrl, 20.0, wave=wv.thesis_w2())
+def test_no_delay_model_based_laws_track(ctrl, wave):
+    """Without delay the model is exact: the regulated output decays exponentially, on the slow
+    wave W2 and, for payload heave, on W1 (0.5 sin 5t, w⃛ = 62 m/s³: what the Lie derivatives
+    of z must carry)."""
+    res = run(ctrl, 20.0, wave=wv.thesis_w2() if wave == "W2" else wv.thesis_w1())
     x = np.asarray(res.traj.x)
     t = np.asarray(res.traj.t)
     y = x[:, 0] if ctrl.output == "rope" else np.asarray(res.traj.z)
     early = np.max(np.abs(y[(t > 0.5) & (t < 1.5)]))
     late = np.max(np.abs(y[t > 15.0]))
-    # to zero, or to a residual below 0.1 mm (zero-order hold of u against a moving disturbance)
+    # to zero, or to a residual below 0.1 mm: u is held over each 1 ms step while the winch
+    # and the crane tip move (on W1 that leaves 2 mm of Δl under NGPC's gentle gains on Δl)
     assert late < max(0.2 * early, 1e-4), (early, late)
     assert int(res.status) == 0
+
+
+@pytest.mark.parametrize(
+    "ctrl", [SMC(output="rope"), SMC(output="payload")], ids=["rope", "payload"]
+)
+def test_output_derivatives_match_the_plant_trajectory(ctrl):
+    """e, ė, …, e^(ρ−1) and e^(ρ) = L_F^ρ e + L_G L_F^(ρ−1) e · u from the controller's Lie
+    derivatives against finite differences of the output along the plant's own trajectory
+    (RK4 at 10 µs, W1 crane tip, u held): the crane tip's time derivatives must be in them."""
+    plant = pl.make_params()
+    wave = wv.thesis_w1()
+    a, om = 0.5, 5.0
+    rho = ctrl.relative_degree(plant)
+    x = pl.State(*(jnp.asarray(v) for v in (0.03, -0.2, 0.4, 1.1)))
+    u, t0, dt, h = 0.7, 1.3, 1e-5, 2e-3
+    n = int(round(h / dt))
+
+    def out(x, t):
+        w = wv.crane_tip(wave, jnp.asarray(t))[0]
+        return float(x[0]) if ctrl.output == "rope" else float(plant.winch_radius * x[2] + x[0] + w)
+
+    ys, t = [out(x, t0)], t0
+    x0 = x
+    for _ in range(4 * n):  # from t0 over 4h; the derivatives are taken at t0 + 2h
+        w3 = [wv.crane_tip(wave, jnp.asarray(t + c * dt))[1:] for c in (0.0, 0.5, 1.0)]
+        x = pl.rk4_step(plant, x, u, tuple((q[0], q[1]) for q in w3), dt)
+        t += dt
+        if round((t - t0) / dt) % n == 0:
+            ys.append(out(x, t))
+            if len(ys) == 3:
+                x0 = x
+    y = np.asarray(ys)  # t0 + 0..4 h
+    fd = [
+        y[2],
+        (y[3] - y[1]) / (2 * h),
+        (y[3] - 2 * y[2] + y[1]) / h**2,
+        (y[4] - 2 * y[3] + 2 * y[1] - y[0]) / (2 * h**3),
+    ]
+    tc = t0 + 2 * h
+    ph = om * tc
+    crane = tuple(
+        jnp.asarray(v)
+        for v in (
+            a * np.sin(ph),
+            a * om * np.cos(ph),
+            -a * om**2 * np.sin(ph),
+            -a * om**3 * np.cos(ph),
+        )
+    )
+    e, lfr, lg = ctrl.errors(jnp.stack(x0), crane, plant, rho, jnp.asarray(om**2))
+    got = np.concatenate([np.asarray(e), [float(lfr + lg * u)]])
+    np.testing.assert_allclose(got, fd[: rho + 1], rtol=1e-4, atol=1e-6)
 
 
 def test_smc_gradients_nonzero_and_right():
@@ -103,6 +162,35 @@ def test_delay_compensation_by_prediction_beats_no_prediction():
     t = np.asarray(pred.traj.t)
     assert int(pred.status) == 0
     assert np.max(np.abs(np.asarray(pred.traj.z)[t > 20])) < 0.15
+
+
+def _w1_delayed(ctrl, plant_scale=1.0):
+    """W1, 1 s on every channel, 40 s; max |Δl| after 10 s and the run. ``plant_scale``
+    multiplies the plant's equivalent mass; the controller keeps the nominal model."""
+    model = pl.make_params()
+    plant = model._replace(equivalent_mass=model.equivalent_mass * plant_scale)
+    spec, frac = ro.make_spec(1e-3, 40.0, {g: 1.0 for g in dl.GROUPS})
+    cp = ctrl.default_params(model, 1e-3)
+    args = (plant, cp, wv.thesis_w1(), ro.sensor_params(frac), ro.mt.window(), None, model)
+    res = jax.jit(ro._rollout, static_argnums=(0, 1))(ctrl, spec, *args)
+    t = np.asarray(res.traj.t)
+    assert int(res.status) == 0
+    return float(np.max(np.abs(np.asarray(res.traj.x)[t >= 10.0, 0]))), res
+
+
+def test_smith_transition_predictor_on_w1_with_delay():
+    """Issue 3's target: ≤ 5 mm max |Δl| after 10 s on W1 with a 1 s delay, by prediction —
+    with the plant–model mismatch carried over the delay by Φ(τ) (the plain Smith form, which
+    adds the mismatch as it was τ ago, leaves the rope mode ringing), also with a plant 10 %
+    heavier than the controller's model; no action before the first measurement arrives."""
+    smc = SMC(output="payload", predict="harmonic", delay_steps=1000)
+    best, res = _w1_delayed(smc)
+    plain, _ = _w1_delayed(dataclasses.replace(smc, smith="plain"))
+    off_model, _ = _w1_delayed(smc, plant_scale=1.1)
+    assert best < 5e-3 < plain, (best, plain)
+    t = np.asarray(res.traj.t)
+    assert np.all(np.asarray(res.traj.u)[t < 1.0] == 0.0)
+    assert off_model < 5e-3, off_model
 
 
 def test_wiener_crane_prediction_beats_harmonic_on_an_irregular_sea():

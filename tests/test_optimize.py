@@ -47,12 +47,14 @@ def test_objective_gradient_matches_finite_differences():
     assert float(v) == pytest.approx(float(v2), rel=1e-12)
     np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-7, atol=1e-12)
     f = jax.jit(lambda th: obj(th, key, 10.0)[0])
-    h = 1e-5
+    h = 1e-4
     fd = np.array(
         [(f(theta.at[i].add(h)) - f(theta.at[i].add(-h))) / (2 * h) for i in range(theta.size)]
     )
-    assert np.all(np.abs(g_fwd) > 1e-8)  # tanh switching: gradients are not silently zero
-    np.testing.assert_allclose(g_fwd, fd, rtol=1e-4, atol=1e-9)
+    # tanh switching: gradients are not silently zero (φ's is ~1e-8 here: s stays well inside
+    # the boundary layer); each component, however small, agrees with the differences
+    assert np.all(np.abs(g_fwd) > 1e-12)
+    np.testing.assert_allclose(g_fwd, fd, rtol=1e-4, atol=1e-13)
 
 
 def test_truncation_limits_the_gradient_horizon():

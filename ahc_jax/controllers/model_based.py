@@ -100,6 +100,7 @@ class ModelState(NamedTuple):
     s_ww: jax.Array  # running Σ w² (harmonic predictor's frequency estimate)
     s_wa: jax.Array  # running Σ w ẅ
     taps: jax.Array  # [p] measured crane tip every sample_s, newest first (wiener; else [0])
+    transition: jax.Array  # [4, 4] how a plant–model mismatch evolves over the delay (Φ(τ))
 
 
 @dataclass(frozen=True)
@@ -129,6 +130,7 @@ class ModelBased(Controller):
     crane_delay_steps: int = -1
     history_s: float = 8.0
     sample_s: float = 0.2
+    smith: str = "transition"  # "plain": x̂ = x_model + δ(t − τ); "transition": + Φ(τ) δ(t − τ)
     wiener: StaticTable | None = None  # [m, 4, p] (set by the scenario for predict = "wiener")
     u_limit: float = math.inf  # |u| the winch can deliver: commands are clipped to it, so the
     # internal model is driven by what the plant really gets (set from [plant] max_winch_speed)
@@ -142,6 +144,8 @@ class ModelBased(Controller):
             raise ValueError(
                 f"controller.predict = {self.predict!r}: use one of {list(PREDICTORS)}"
             )
+        if self.smith not in ("plain", "transition"):
+            raise ValueError(f"controller.smith = {self.smith!r}: use 'plain' or 'transition'")
         for name in ("history_s", "sample_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
@@ -168,7 +172,28 @@ class ModelBased(Controller):
         z = jnp.zeros_like(plant.equivalent_mass)
         table = self._wiener_table()
         p = 0 if table is None else table.shape[2]
-        return ModelState(z, jnp.zeros(4, z.dtype), z + 1e-12, z, jnp.zeros(p, z.dtype))
+        return ModelState(
+            z,
+            jnp.zeros(4, z.dtype),
+            z + 1e-12,
+            z,
+            jnp.zeros(p, z.dtype),
+            self._transition(plant, dt),
+        )
+
+    def _transition(self, plant, dt):
+        """Φ(τ) = exp(A τ), A = ∂f/∂x of the model at rest (``smith = "transition"``), else I.
+
+        The mismatch δ = x − x_model between plant and model is not driven by u (both get it);
+        it evolves by the plant's free dynamics, chiefly the lightly damped rope–payload mode
+        (ω_n ≈ 7 rad/s: ω_n τ ≈ 7 rad over a 1 s delay). The plain Smith predictor adds
+        δ(t − τ) as it was τ ago; the transition form propagates it to now, Φ(τ) δ(t − τ).
+        """
+        eye = jnp.eye(4, dtype=plant.equivalent_mass.dtype)
+        if not self.compensating or self.smith == "plain":
+            return eye
+        a = jax.jacfwd(lambda x: pl.drift(plant, x))(jnp.zeros(4, eye.dtype))
+        return jax.scipy.linalg.expm(a * (self.delay_steps * dt))
 
     def _wiener_table(self):
         """The Wiener predictor's [m, 4, p] coefficients when it is in use, else None."""
@@ -192,31 +217,47 @@ class ModelBased(Controller):
             return lambda x: x[0]
         return lambda x: plant.winch_radius * x[2] + x[0]
 
-    def errors(self, x, crane, plant, rho):
-        """(E [ρ] = e … e^(ρ−1), L_f^ρ h − r^(ρ), L_g L_f^(ρ−1) h) at state x, crane (w … w⃛)."""
+    def errors(self, x, crane, plant, rho, om2=None):
+        """(E [ρ] = e … e^(ρ−1), L_F^ρ e, L_G L_F^(ρ−1) e) at state x, crane (w … w⃛).
+
+        The crane tip is part of the state the derivatives are taken along (an exosystem):
+        X = (x, w, ẇ, ẅ, w⃛) with Ẋ = F(X) + G u, F = (f(x; ẇ, ẅ), ẇ, ẅ, w⃛, w⁗) and
+        w⁗ = −ω̂² ẅ (the dominant-frequency model; 0 without an estimate). Then
+        e = h(X) exactly (Δl, or z = r_w ψ + Δl + w), and every e^(i) includes the crane tip's
+        own time derivatives — through the drag's ż and the −ẅ of M8 — that a drift with ẇ, ẅ
+        held fixed would miss (for the payload output that omission is a w⃛-sized disturbance
+        on e⃛: 62 m/s³ on W1).
+        """
         w, wd, wdd, jerk = crane
-        f = lambda x: pl.drift(plant, x, wd, wdd)  # noqa: E731
-        vals, lg = lie.derivatives(self.output_fn(plant), f, pl.input_vector(plant), x, rho)
+        snap_gain = -om2 if om2 is not None else jnp.zeros_like(w)
+        X = jnp.concatenate([x, jnp.stack([w, wd, wdd, jerk])])
+
+        def F(X):
+            return jnp.concatenate(
+                [pl.drift(plant, X[:4], X[5], X[6]), X[5:8], (snap_gain * X[6])[None]]
+            )
+
         if self.output == "rope":
-            ref = jnp.zeros(rho + 1, x.dtype)
+            h = lambda X: X[0]  # noqa: E731
         else:
-            # the drift holds ẇ, ẅ fixed: the crane tip's own derivatives enter via −r^(ρ)
-            ref = -jnp.stack([w, wd, wdd, jerk, jnp.zeros_like(jerk), jnp.zeros_like(jerk)])[
-                : rho + 1
-            ]
-        return vals[:rho] - ref[:rho], vals[rho] - ref[rho], lg
+            h = lambda X: plant.winch_radius * X[2] + X[0] + X[4]  # noqa: E731
+        G = jnp.concatenate([pl.input_vector(plant), jnp.zeros(4, x.dtype)])
+        vals, lg = lie.derivatives(h, F, G, X, rho)
+        return vals[:rho], vals[rho], lg
 
     def crane_now(self, state: ModelState, meas: Measurement, t, dt):
-        """Crane tip (w, ẇ, ẅ, w⃛) now, predicted over the delay, and the updated statistics."""
+        """Crane tip (w, ẇ, ẅ, w⃛) now, predicted over the delay, the dominant-frequency
+        estimate ω̂², and the updated statistics."""
         decay = jnp.exp(-dt / self.forget_s)
-        s_ww = decay * state.s_ww + meas.w**2
-        s_wa = decay * state.s_wa + meas.w * meas.wdd
-        jerk = (meas.wdd - state.wdd_prev) / dt
         tau = self.crane_steps * dt
+        live = t >= tau  # before that no crane-tip reading has arrived: nothing to estimate from
+        s_ww = decay * state.s_ww + jnp.where(live, meas.w**2, 0.0)
+        s_wa = decay * state.s_wa + jnp.where(live, meas.w * meas.wdd, 0.0)
+        jerk = (meas.wdd - state.wdd_prev) / dt
         taps = state.taps
+        om2 = jnp.maximum(-s_wa / s_ww, 1e-4)
         if self.predict in ("harmonic", "wiener") and tau > 0:
             # (wiener: until its history holds real measurements, from t = τ + history_s)
-            om2 = jnp.maximum(-s_wa / s_ww, 1e-4)
             om = jnp.sqrt(om2)
             c, s = jnp.cos(om * tau), jnp.sin(om * tau)
             w = meas.w * c + meas.wd / om * s
@@ -241,27 +282,33 @@ class ModelBased(Controller):
             crane = jax.tree.map(
                 lambda a, b: jnp.where(ready, a, b), (c[0], c[1], c[2], c[3]), crane
             )
-        return crane, s_ww, s_wa, taps
+        return crane, om2, s_ww, s_wa, taps
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
         rho = self.relative_degree(plant)
         x_meas = jnp.stack([meas.dl, meas.dld, meas.psi, meas.psid])
-        crane, s_ww, s_wa, taps = self.crane_now(state, meas, t, dt)
+        crane, om2, s_ww, s_wa, taps = self.crane_now(state, meas, t, dt)
         if self.compensating:
-            x = state.x_model + (x_meas - jnp.stack(meas.aux))
+            x = state.x_model + state.transition @ (x_meas - jnp.stack(meas.aux))
         else:
             x = x_meas
-        e, lfr, lg = self.errors(x, crane, plant, rho)
+        e, lfr, lg = self.errors(x, crane, plant, rho, om2)
         u = (self.law(params, e, rho) - lfr) / lg
         if math.isfinite(self.u_limit):
             u = jnp.clip(u, -self.u_limit, self.u_limit)
         if self.compensating:
-            # advance the internal model one step with the predicted crane tip (held over dt)
-            wave3 = ((crane[1], crane[2]),) * 3
+            # until the first measurements arrive (t < τ) there is nothing to act on: hold
+            u = jnp.where(t >= max(self.delay_steps, self.crane_steps) * dt, u, 0.0)
+            # advance the internal model one step with the predicted crane tip (its rate and
+            # acceleration carried over the step by the predicted jerk)
+            _, wd, wdd, jerk = crane
+            wave3 = tuple(
+                (wd + wdd * h + 0.5 * jerk * h * h, wdd + jerk * h) for h in (0, dt / 2, dt)
+            )
             x_next = jnp.stack(pl.rk4_step(plant, pl.State(*state.x_model), u, wave3, dt))
         else:
             x_next = state.x_model
-        return u, ModelState(meas.wdd, x_next, s_ww, s_wa, taps)
+        return u, state._replace(wdd_prev=meas.wdd, x_model=x_next, s_ww=s_ww, s_wa=s_wa, taps=taps)
 
     def transforms(self):
         # NGPC's horizon: the Taylor prediction is only meaningful over a few seconds
