@@ -122,7 +122,10 @@ def time_forward(n_traj, t_final, delay, dtype):
 
 
 def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
-    """Reverse-mode gradient of mean RMS Δl w.r.t. the PD gains, against the forward pass."""
+    """Reverse-mode gradient of mean RMS Δl against the forward pass: w.r.t. the two PD gains
+    (``gradient_gains``: what tuning asks for) and w.r.t. the gains and all 12 plant
+    parameters (``gradient``: each parameter used inside the step adds its own cotangent
+    accumulation to every backward step)."""
     ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, dtype)
 
     def loss(cp, plant):
@@ -136,10 +139,17 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
 
     fwd = jax.jit(loss)
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    grad_gains = jax.jit(jax.grad(loss))
     # forward mode: one batched JVP per parameter (2 gains + 12 plant parameters)
     grad_fwd = jax.jit(lambda cp, p: value_and_grad(loss_aux, "forward", 64)((cp, p)))
     out = {}
-    for name, fn in (("forward", fwd), ("gradient", grad), ("gradient_forward_mode", grad_fwd)):
+    runs = (
+        ("forward", fwd),
+        ("gradient_gains", grad_gains),
+        ("gradient", grad),
+        ("gradient_forward_mode", grad_fwd),
+    )
+    for name, fn in runs:
         t0 = time.perf_counter()
         compiled = fn.lower(cp, plant).compile()
         c_s = time.perf_counter() - t0
@@ -151,6 +161,7 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
         mem = compiled.memory_analysis()
         if mem is not None:
             out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0))
+    out["gradient_gains_over_forward"] = out["gradient_gains_s"] / out["forward_s"]
     out["gradient_over_forward"] = out["gradient_s"] / out["forward_s"]
     out["gradient_forward_mode_over_forward"] = out["gradient_forward_mode_s"] / out["forward_s"]
     out["n_gradient_params"] = len(jax.tree.leaves((cp, plant)))

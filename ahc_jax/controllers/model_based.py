@@ -12,10 +12,11 @@ and inverts u = (v − L_f^ρ h + r^(ρ)) / (L_g L_f^(ρ−1) h):
   of the Taylor-series prediction over the horizon T (a differentiable leaf).
 - ``smc+ngpc`` (thesis 4.3): the NGPC law plus SMC's switching term on s.
 
-Outputs: ``rope`` h = Δl (ρ = 2, reference 0 — the thesis's "relative motion"), ``payload``
-h = r_w ψ + Δl (payload heave relative to the crane tip, reference −w so that e = z;
-ρ = 3 when d_r > 0, 4 when d_r = 0). Crane-tip jerk for the payload output is taken from the
-controller's own finite difference of the measured ẅ (state).
+Outputs: ``rope`` e = Δl (ρ = 2 — the thesis's "relative motion"), ``payload``
+e = z = r_w ψ + Δl + w (payload heave; ρ = 3 when d_r > 0, 4 when d_r = 0). The derivatives
+are taken along the plant *and* the crane tip (state (x, w, ẇ, ẅ, w⃛), see :meth:`errors`), so
+e^(i) carries the crane tip's own time derivatives. Crane-tip jerk comes from the predictor
+(harmonic, Taylor, Wiener) or, without one, from a finite difference of the measured ẅ.
 """
 
 from __future__ import annotations
@@ -111,7 +112,11 @@ class ModelBased(Controller):
     own copy of the plant driven by the inputs it applied and by its prediction of the crane
     tip, has the engine delay the copy's state by n steps (:meth:`aux`, returned in
     ``Measurement.aux``), and estimates the present state as
-    x̂(t) = x_model(t) + (x_meas(t−τ) − x_model(t−τ)) (a Smith predictor on the nonlinear model).
+    x̂(t) = x_model(t) + Φ(τ) (x_meas(t−τ) − x_model(t−τ)): a Smith predictor on the nonlinear
+    model whose plant–model mismatch is carried over the delay by the transition matrix of the
+    model linearised at rest (``smith = "plain"``: Φ = I, the textbook form, which leaves the
+    lightly damped rope mode of the mismatch ringing). Before the first measurement arrives
+    (t < τ) the controller holds u = 0.
     The crane tip over the delay is extrapolated either by the thesis's Taylor series
     (``taylor``: w + ẇτ + ẅτ²/2), or (``harmonic``) by a rotation at the dominant frequency
     ω̂² = −Σ w ẅ / Σ w², estimated on line with a forgetting time ``forget_s``, or
