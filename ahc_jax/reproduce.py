@@ -54,6 +54,8 @@ CASES: list[tuple[str, dict, Any, Any, float | None, str]] = [
         "4.11",
     ),
     ("smc-predict-w1-delay", W1, 1.0, {**_SMC, **_PRED}, None, "-"),
+    # the textbook Smith predictor: plant–model mismatch added as it was τ ago (Φ = I)
+    ("smc-predict-plain-smith-w1-delay", W1, 1.0, {**_SMC, **_PRED, "smith": "plain"}, None, "-"),
     ("smc-taylor-w1-delay", W1, 1.0, {**_SMC, "predict": "taylor"}, None, "-"),
     ("uncontrolled-w2", W2, 0.0, {"type": "none"}, None, "4.5"),
     ("smc-w2", W2, 0.0, _SMC, None, "4.8"),
