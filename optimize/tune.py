@@ -215,8 +215,7 @@ def tune(
 
     fwd = jax.jit(obj)
     vg = jax.jit(value_and_grad(obj, c.gradient))
-    per_member = jax.jit(lambda th, k, fl: obj.per_member(th, k, fl, c.heldout_members)[0])
-    heldout_key = jax.random.key(c.heldout_seed)
+    heldout_losses = _heldout_losses(obj, c)
     train_key = jax.random.key(c.seed)
     opt, lr_fn = _optimizer(c)
     say = print if progress else (lambda *a, **k: None)
@@ -233,7 +232,7 @@ def tune(
 
     if state is None:
         timer = _Timer()
-        m0 = np.asarray(per_member(theta0, heldout_key, jnp.nan))
+        m0 = np.asarray(heldout_losses(theta0, jnp.nan))
         fail_loss = c.fail_loss or (10 * float(np.nanmax(m0)) if np.any(np.isfinite(m0)) else 1.0)
         heldout0 = float(np.mean(np.where(np.isfinite(m0), m0, fail_loss)))
         # measured cost of a gradient in forward passes (same ensemble, compiled, warm)
@@ -312,7 +311,7 @@ def tune(
         hist.append([step, float(loss), gnorm, float(lr_fn(step)), rollouts, float(bad)])
         thetas.append(np.asarray(theta))
         if (step + 1) % c.eval_every == 0 or step + 1 == c.steps:
-            h = float(jnp.mean(per_member(theta, heldout_key, fail_loss)))
+            h = float(jnp.mean(heldout_losses(theta, fail_loss)))
             heldout.append([step + 1, rollouts, h])
         if bar:
             bar.update(step + 1, f"loss {float(loss):.5g} held-out {heldout[-1][2]:.5g}")
@@ -344,7 +343,7 @@ def tune(
     params_final = obj.param_map.to_params(theta, obj.built.ctrl_params)
     params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
 
-    package = package_default_heldout(obj, c, fail_loss)
+    package = package_default_heldout(obj, heldout_losses, fail_loss)
     result = {
         "initial_loss": initial_loss,
         "final_loss": final_loss,
@@ -371,14 +370,21 @@ def tune(
     }
     if c.baseline:
         result["baseline"] = _baseline(
-            sc, c, obj, theta0, fail_loss, rollouts, heldout, out, say, progress
+            sc, c, obj, theta0, fail_loss, rollouts, heldout, heldout_losses, out, say, progress
         )
     result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
     _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
     return result
 
 
-def package_default_heldout(obj, c: TuneConfig, fail_loss: float) -> float | None:
+def _heldout_losses(obj, c: TuneConfig):
+    """(θ, fail_loss) -> per-member losses on the held-out ensemble: one jitted function for
+    the tuner's curve, the package defaults' figure and the baseline's (compiled once)."""
+    key = jax.random.key(c.heldout_seed)
+    return jax.jit(lambda th, fl: obj.per_member(th, key, fl, c.heldout_members)[0])
+
+
+def package_default_heldout(obj, heldout_losses, fail_loss: float) -> float | None:
     """Held-out loss of the controller's shipped default parameters (for "how much did tuning
     move the defaults"); None when they cannot be expressed in the tuned transforms."""
     b = obj.built
@@ -386,23 +392,18 @@ def package_default_heldout(obj, c: TuneConfig, fail_loss: float) -> float | Non
         th = obj.param_map.to_theta(b.controller.default_params(b.plant, obj.sc.dt))
     except ValueError:
         return None
-    f = jax.jit(
-        lambda th: obj.per_member(th, jax.random.key(c.heldout_seed), fail_loss, c.heldout_members)[
-            0
-        ]
-    )
-    return float(jnp.mean(f(jnp.asarray(th, obj.sc.dtype))))
+    return float(jnp.mean(heldout_losses(jnp.asarray(th, obj.sc.dtype), fail_loss)))
 
 
-def _baseline(sc, c, obj, theta0, fail_loss, grad_rollouts, grad_heldout, out, say, progress):
+def _baseline(
+    sc, c, obj, theta0, fail_loss, grad_rollouts, grad_heldout, heldout_losses, out, say, progress
+):
     """CMA-ES on the same objective, per-generation ensembles and held-out set."""
     n = int(theta0.size)
     lam = cmaes.popsize(n)
     gens = max(1, int(c.baseline_budget * grad_rollouts / (lam * c.n_members)))
     eval_every = max(1, gens // 10)
     pop = jax.jit(jax.vmap(lambda th, k, fl: obj(th, k, fl)[0], in_axes=(0, None, None)))
-    held = jax.jit(lambda th, k, fl: jnp.mean(obj.per_member(th, k, fl, c.heldout_members)[0]))
-    heldout_key = jax.random.key(c.heldout_seed)
     train_key = jax.random.key(c.seed)
     path = out / "baseline_checkpoint.npz"
     if path.exists():
@@ -426,7 +427,7 @@ def _baseline(sc, c, obj, theta0, fail_loss, grad_rollouts, grad_heldout, out, s
         es = cmaes.tell(es, xs, f)
         g += 1
         if g % eval_every == 0 or g == gens:
-            h = float(held(jnp.asarray(es["mean"], dtype), heldout_key, fail_loss))
+            h = float(jnp.mean(heldout_losses(jnp.asarray(es["mean"], dtype), fail_loss)))
             curve.append([g, g * lam * c.n_members, h])
         if bar:
             bar.update(g, f"best {np.min(f):.5g} held-out {curve[-1][2]:.5g}")

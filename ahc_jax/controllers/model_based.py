@@ -217,11 +217,6 @@ class ModelBased(Controller):
     def aux(self, state: ModelState) -> tuple:
         return tuple(state.x_model[i] for i in range(4)) if self.compensating else ()
 
-    def output_fn(self, plant):
-        if self.output == "rope":
-            return lambda x: x[0]
-        return lambda x: plant.winch_radius * x[2] + x[0]
-
     def errors(self, x, crane, plant, rho, om2=None):
         """(E [ρ] = e … e^(ρ−1), L_F^ρ e, L_G L_F^(ρ−1) e) at state x, crane (w … w⃛).
 
