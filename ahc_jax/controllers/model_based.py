@@ -97,7 +97,8 @@ class StaticTable:
 
 class ModelState(NamedTuple):
     wdd_prev: jax.Array  # previous measured ẅ (crane-tip jerk by finite difference)
-    x_model: jax.Array  # [4] internal model's state now (delay compensation)
+    x_model: pl.State  # internal model's state now (delay compensation; four scalars, so
+    # that under vmap no [n, 4] array is stacked, transposed and sliced per step)
     s_ww: jax.Array  # running Σ w² (harmonic predictor's frequency estimate)
     s_wa: jax.Array  # running Σ w ẅ
     taps: jax.Array  # [p] measured crane tip every sample_s, newest first (wiener; else [0])
@@ -188,7 +189,7 @@ class ModelBased(Controller):
         p = 0 if table is None else table.shape[2]
         return ModelState(
             z,
-            jnp.zeros(4, z.dtype),
+            pl.rest_state(z.dtype),
             z + 1e-12,
             z,
             jnp.zeros(p, z.dtype),
@@ -224,7 +225,7 @@ class ModelBased(Controller):
         return self.delay_steps if self.compensating else 0
 
     def aux(self, state: ModelState) -> tuple:
-        return tuple(state.x_model[i] for i in range(4)) if self.compensating else ()
+        return tuple(state.x_model) if self.compensating else ()
 
     def errors(self, x, crane, plant, rho, om2=None):
         """(E [ρ] = e … e^(ρ−1), L_F^ρ e, L_G L_F^(ρ−1) e) at state x, crane (w … w⃛).
@@ -298,10 +299,16 @@ class ModelBased(Controller):
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
         rho = self.relative_degree(plant)
-        x_meas = jnp.stack([meas.dl, meas.dld, meas.psi, meas.psid])
+        x_meas = (meas.dl, meas.dld, meas.psi, meas.psid)
         crane, om2, s_ww, s_wa, taps = self.crane_now(state, meas, t, dt)
         if self.compensating:
-            x = state.x_model + state.transition @ (x_meas - jnp.stack(meas.aux))
+            # x̂ = x_model + Φ δ, written out over the scalars: a [4, 4] @ [4] product is a
+            # separate dot per step under vmap (about a fifth of the step under a JVP, profiled)
+            d = [a - b for a, b in zip(x_meas, meas.aux, strict=True)]
+            phi = state.transition
+            x = tuple(
+                state.x_model[i] + sum(phi[..., i, j] * d[j] for j in range(4)) for i in range(4)
+            )
         else:
             x = x_meas
         e, lfr, lg = self.errors(x, crane, plant, rho, om2)
@@ -318,7 +325,7 @@ class ModelBased(Controller):
             wave3 = tuple(
                 (wd + wdd * s + 0.5 * jerk * s * s, wdd + jerk * s) for s in (0, h / 2, h)
             )
-            x_next = jnp.stack(pl.rk4_step(plant, pl.State(*state.x_model), u, wave3, h))
+            x_next = pl.rk4_step(plant, state.x_model, u, wave3, h)
         else:
             x_next = state.x_model
         return u, state._replace(wdd_prev=meas.wdd, x_model=x_next, s_ww=s_ww, s_wa=s_wa, taps=taps)
