@@ -18,6 +18,7 @@ numeric is an argument, so new parameter values never recompile):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -69,6 +70,9 @@ class SimSpec:
     # derivative (stop_gradient), so d(metric)/d(params) only follows the state over a window
     # (bounded when the closed loop amplifies sensitivities over time); 0: exact gradients.
     truncate_blocks: int = 0
+    # the engine splits the layout's blocks so that a [block, members] array stays within
+    # this many bytes (see _cache_block); results do not depend on it
+    block_bytes: int = 1 << 20
 
 
 def make_spec(
@@ -160,10 +164,14 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     model = plant if model is None else model
     dtype = plant.equivalent_mass.dtype
     dt = spec.dt
+    mshape: tuple = (jax.tree.leaves(waves)[0].shape[0],) if batched else ()  # member axis
     lay = dl.with_aux(spec.layout, controller.aux_delay())
+    # blocks sized to the cache: a truncation window of k spec blocks is k·split engine blocks
+    row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize
+    split = lay.block // _cache_block(lay.block, row_bytes, spec.block_bytes)
+    lay = dataclasses.replace(lay, block=lay.block // split)
     B, H, Ha = lay.block, lay.history, lay.aux_history
     nb = math.ceil(spec.n_steps / B)
-    mshape: tuple = (jax.tree.leaves(waves)[0].shape[0],) if batched else ()  # member axis
     never = jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32)
     zero = jnp.zeros((), dtype)
 
@@ -236,7 +244,10 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
         x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)
         out = (x, u, u_cmd) if spec.limits else (x, u)
-        out = out + ((w0, wave3[0][0], wave3[0][1]), controller.aux(cs))
+        # the crane tip is an output only when the step computes it (a rotating phasor);
+        # on a precomputed grid the block already holds it
+        crane = (w0, wave3[0][0], wave3[0][1]) if rotating else ()
+        out = out + (crane, controller.aux(cs))
         return (x_new, cs_new, u, s_now if keep_prev else (), ph), out
 
     def steps(c, xs):
@@ -246,7 +257,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     def block(carry, b):
         inner, (hist, aux_hist), acc, fail, k_fail = carry
         if spec.truncate_blocks:
-            cut = (b % spec.truncate_blocks) == 0
+            cut = (b % (spec.truncate_blocks * split)) == 0
             inner, hist, aux_hist = jax.tree.map(
                 lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), (inner, hist, aux_hist)
             )
@@ -284,7 +295,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         inner_new = inner_new[:-1]
         xr, u = out[0], out[1]  # [B, n] each
         u_cmd = out[2] if spec.limits else u
-        w_r, wd_r, wdd_r = out[-2]
+        w_r, wd_r, wdd_r = out[-2] if rotating else (wave_xs[0], *wave_xs[1][0])
         aux_hist = dl.push_block(aux_hist, out[-1], b)
         # Failure is checked once per block: a block that ends non-finite or beyond the bound is
         # undone (the run stays frozen at its last good block) and its steps are not counted.
@@ -336,6 +347,18 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         t = members(jnp.arange(spec.n_steps, dtype=dtype) * dt)
         traj = Trajectory(t=t, x=s[..., 2:6], u=u, w=s[..., 6:9], z=s[..., 0], tension=tens)
     return Result(m, status, t_fail, traj)
+
+
+def _cache_block(block: int, row_bytes: int, budget: int = 1 << 20, floor: int = 50) -> int:
+    """The engine's block: the largest divisor of the layout's ``block`` whose [block, members]
+    arrays stay within ``budget`` bytes (the per-block metric and history passes then run
+    in the 2 MiB L2 cache instead of memory: PD at 1024 members, 125-step blocks ran 1.4× the
+    1000-step ones, measured), but not below ``floor`` steps (per-block overhead)."""
+    target = budget // max(row_bytes, 1)
+    if target >= block:
+        return block
+    fits = [d for d in range(floor, target + 1) if block % d == 0]
+    return max(fits) if fits else block
 
 
 def _scan_checkpointed(block, carry, nb: int):

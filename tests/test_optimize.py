@@ -1,6 +1,7 @@
 """The tuner (issue 4): gradients against finite differences, transforms, CMA-ES, resume,
 a tune that must lower the held-out loss, bad [tune] input."""
 
+import dataclasses
 import json
 
 import jax
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from ahc_jax import cli
+from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from optimize import LossSpec, cmaes, make_objective, value_and_grad
 from optimize import tune as tn
@@ -115,6 +117,24 @@ def test_truncation_limits_the_gradient_horizon():
     np.testing.assert_allclose(grads[100.0], grads[0.0], rtol=1e-10)  # window longer than run
     assert np.all(np.isfinite(grads[0.5]))
     assert not np.allclose(grads[0.5], grads[0.0], rtol=1e-3)
+
+
+def test_cache_sized_blocks_change_nothing():
+    """The engine splits the layout's blocks to keep [block, members] arrays in the cache
+    (SimSpec.block_bytes): losses, gradients and the truncation window must not move."""
+    assert ro._cache_block(1000, 8 * 1024) == 125  # 1 MiB budget
+    assert ro._cache_block(1000, 8 * 16) == 1000
+    assert ro._cache_block(997, 8 * 1024) == 997  # no divisor in [50, 128]: kept
+    loss = LossSpec.make("rms_rope_extension")
+    key = jax.random.key(0)
+    out = []
+    for block_bytes in (1 << 30, 2 * 8 * 60):  # 300-step blocks (0.3 s delay); split into 60
+        obj = make_objective(_sc(t_final=3.0), ["lam", "eta"], loss, 2, truncate_s=0.6)
+        obj.built.spec = dataclasses.replace(obj.built.spec, block_bytes=block_bytes)
+        theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+        (v, _), g = jax.jit(value_and_grad(obj, "reverse"))(theta, key, 10.0)
+        out.append(np.asarray([float(v), *np.asarray(g)]))
+    np.testing.assert_allclose(out[1], out[0], rtol=1e-10)
 
 
 def test_transforms_roundtrip_and_bounds():
