@@ -1,6 +1,10 @@
 """ahc-jax: a differentiable simulator for active heave compensation of offshore cranes."""
 
-import jax
+from . import host
+
+host.add_xla_flags(*host.FAST_FLAGS)  # before JAX starts its backends
+
+import jax  # noqa: E402
 
 # Both float64 and float32 rollouts are supported; float64 must be enabled before any array
 # is created. A rollout's dtype is the dtype of the parameters passed to it.

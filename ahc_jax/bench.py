@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import host
 from . import metrics as mt
 from . import plant as pl
 from . import rollout as ro
@@ -221,6 +222,7 @@ def run(
         "est_fraction_of_peak": rate * flops_per_step / peak,
         "platform": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
     if gradient:
         progress(f"[bench] gradient: {grad_members} members x {grad_t_final} s")
@@ -267,7 +269,9 @@ def time_devices(n_devices=2, n_traj=64, t_final=10.0) -> dict:
 
     env = {
         **os.environ,
-        "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_devices}",
+        "XLA_FLAGS": " ".join(
+            (*host.FAST_FLAGS, f"--xla_force_host_platform_device_count={n_devices}")
+        ),
         "JAX_PLATFORMS": "cpu",
     }
     r = subprocess.run(

@@ -66,7 +66,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     if args.cmd in ("sweep", "tune") and not args.one_device:
-        from sweeps.engine import use_all_cpu_cores
+        from .host import use_all_cpu_cores
 
         use_all_cpu_cores()  # must precede JAX's backend start
     from .scenario import ScenarioError

@@ -41,22 +41,6 @@ KEEP = (
 )
 
 
-def use_all_cpu_cores() -> None:
-    """Expose every CPU core as its own JAX host device (before JAX starts its backends).
-
-    One XLA CPU device spreads a vmapped scan over the cores only partly (measured here: 1.4
-    cores busy of 2); one device per core, with the members sharded over them, keeps every core
-    busy. Only the CPU platform is affected (on a GPU machine the GPUs stay the devices), and a
-    device count already set in XLA_FLAGS is respected.
-    """
-    import os
-
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n or 1}".strip()
-
-
 def member_keys(seed: int, n: int) -> np.ndarray:
     """Raw key data [n, 2] (uint32) of members 0..n-1: member i is the same sea realisation
     (phases) in every cell, so cells and controllers are compared on common random numbers."""

@@ -1,0 +1,34 @@
+"""XLA CPU settings the tool runs with. They are read from ``XLA_FLAGS`` when JAX starts its
+backends (its first computation), so they are set before that: on ``import ahc_jax`` and by the
+command line. Flags a user already put in ``XLA_FLAGS`` are respected.
+"""
+
+from __future__ import annotations
+
+import os
+
+#: copy insertion with region analysis: the rollout's inner scan then copies its carry far less
+#: (PD step at 1024 members: 3 copies instead of 7; PD bench 1.05–1.2×, the tuner's gradient
+#: 1.1×, measured interleaved on the 2-core VM); results are unchanged (the test suite runs
+#: with it, see tests/conftest.py)
+FAST_FLAGS = ("--xla_cpu_copy_insertion_use_region_analysis=true",)
+
+
+def add_xla_flags(*flags: str) -> None:
+    """Append ``--name=value`` flags to XLA_FLAGS unless the name is already there."""
+    current = os.environ.get("XLA_FLAGS", "")
+    extra = [f for f in flags if f.split("=", 1)[0] not in current]
+    if extra:
+        os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
+
+
+def use_all_cpu_cores() -> None:
+    """Expose every CPU core as its own JAX host device (before JAX starts its backends).
+
+    One XLA CPU device spreads a vmapped scan over the cores only partly (measured here: 1.4
+    cores busy of 2); one device per core, with the members sharded over them, keeps every core
+    busy. Only the CPU platform is affected (on a GPU machine the GPUs stay the devices), and a
+    device count already set in XLA_FLAGS is respected.
+    """
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    add_xla_flags(f"--xla_force_host_platform_device_count={n or 1}")
