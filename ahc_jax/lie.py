@@ -30,9 +30,11 @@ def lie_series(h: Callable, f: Callable, order: int) -> list[Callable]:
 
 
 def derivatives(h, f, g, x, rho: int):
-    """(L_f^0 h … L_f^ρ h at x [ρ+1], L_g L_f^{ρ−1} h at x) for a constant or state-dependent g."""
+    """(L_f^0 h … L_f^ρ h at x (a tuple of ρ+1), L_g L_f^{ρ−1} h at x) for a constant or
+    state-dependent g. A tuple, not a stacked array: under ``vmap`` a stack and the reductions
+    over it are separate operations per step."""
     series = lie_series(h, f, rho)
-    values = jnp.stack([s(x) for s in series])
+    values = tuple(s(x) for s in series)
     gv = g(x) if callable(g) else g
     lg = jax.jvp(series[rho - 1], (x,), (gv,))[1]
     return values, lg

@@ -54,6 +54,11 @@ def ngpc_gain(T, rho: int, order: int = 0):
     return jnp.linalg.solve(guu, guk)[0]
 
 
+def _dot(c, e):
+    """Σ c_i e_i over the ρ entries, written out (no stack and reduction per step)."""
+    return sum(c[i] * e[i] for i in range(len(e)))
+
+
 def sliding_coefficients(lam, rho: int):
     """Coefficients c_i of s = Σ_{i<ρ} c_i e^(i) = (d/dt + λ)^(ρ−1) e (c_{ρ−1} = 1)."""
     return jnp.stack([math.comb(rho - 1, i) * lam ** (rho - 1 - i) for i in range(rho)])
@@ -228,7 +233,7 @@ class ModelBased(Controller):
         return tuple(state.x_model) if self.compensating else ()
 
     def errors(self, x, crane, plant, rho, om2=None):
-        """(E [ρ] = e … e^(ρ−1), L_F^ρ e, L_G L_F^(ρ−1) e) at state x, crane (w … w⃛).
+        """(E = (e, …, e^(ρ−1)) a tuple, L_F^ρ e, L_G L_F^(ρ−1) e) at state x, crane (w … w⃛).
 
         The crane tip is part of the state the derivatives are taken along (an exosystem):
         X = (x, w, ẇ, ẅ, w⃛) with Ẋ = F(X) + G u, F = (f(x; ẇ, ẅ), ẇ, ẅ, w⃛, w⁗) and
@@ -355,13 +360,13 @@ class FeedbackLinearisingPD(ModelBased):
 
     def law(self, params, e, rho):
         # Π (s + p_i) = s^ρ + Σ k_i s^i ; v = −Σ k_i e^(i)
-        coeffs = jnp.ones((1,), e.dtype)
+        coeffs = jnp.ones((1,), params.poles.dtype)
         for i in range(rho):
             coeffs = jnp.convolve(
                 coeffs, jnp.stack([jnp.ones_like(params.poles[i]), params.poles[i]])
             )
         k = coeffs[1:][::-1]  # k_0 … k_{ρ−1}
-        return -jnp.sum(k * e)
+        return -_dot(k, e)
 
 
 class SMCParams(NamedTuple):
@@ -392,12 +397,12 @@ class SMC(ModelBased):
 
     def sliding(self, params, e, rho):
         c = sliding_coefficients(params.lam, rho)
-        return jnp.sum(c * e), c
+        return _dot(c, e), c
 
     def law(self, params, e, rho):
         s, c = self.sliding(params, e, rho)
         # ṡ = Σ_{i<ρ−1} c_i e^(i+1) + e^(ρ)
-        eq = -jnp.sum(c[:-1] * e[1:])
+        eq = -_dot(c[:-1], e[1:])
         return eq - params.eta * s - params.k * switch(s, params.phi, self.switching)
 
 
@@ -417,7 +422,7 @@ class NGPC(ModelBased):
         return NGPCParams(jnp.asarray(0.3, plant.equivalent_mass.dtype))
 
     def law(self, params, e, rho):
-        return -jnp.sum(ngpc_gain(params.horizon, rho, self.order) * e)
+        return -_dot(ngpc_gain(params.horizon, rho, self.order), e)
 
 
 class SMCNGPCParams(NamedTuple):
@@ -441,6 +446,6 @@ class SMCNGPC(ModelBased):
         return SMCNGPCParams(*(jnp.asarray(v, d) for v in (0.3, 10.0, 0.5, 0.05)))
 
     def law(self, params, e, rho):
-        s = jnp.sum(sliding_coefficients(params.lam, rho) * e)
-        v = -jnp.sum(ngpc_gain(params.horizon, rho, self.order) * e)
+        s = _dot(sliding_coefficients(params.lam, rho), e)
+        v = -_dot(ngpc_gain(params.horizon, rho, self.order), e)
         return v - params.k * switch(s, params.phi, self.switching)
