@@ -17,7 +17,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import host
 from . import metrics as mt
 from . import plant as pl
 from . import rollout as ro
@@ -269,9 +268,8 @@ def time_devices(n_devices=2, n_traj=64, t_final=10.0) -> dict:
 
     env = {
         **os.environ,
-        "XLA_FLAGS": " ".join(
-            (*host.FAST_FLAGS, f"--xla_force_host_platform_device_count={n_devices}")
-        ),
+        # the child's `import ahc_jax` adds host.FAST_FLAGS
+        "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_devices}",
         "JAX_PLATFORMS": "cpu",
     }
     r = subprocess.run(

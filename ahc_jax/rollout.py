@@ -318,7 +318,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         du = jnp.abs(u - jnp.concatenate([u_last[None], u[:-1]]))
         t = k.astype(dtype) * dt
         in_window = (k < spec.n_steps) & (t >= win.t_start) & (t <= win.t_end)
-        mask = (in_window[:, None] & (fail == 0)[None, :]) if batched else in_window & (fail == 0)
+        mask = in_window.reshape((B,) + (1,) * len(mshape)) & (fail == 0)  # [B, (n)]
         rows = mt.StepRows(
             dl=xr[0],
             z=s[0],

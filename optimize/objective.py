@@ -134,36 +134,35 @@ class Objective:
             return self._shard(self._losses, P("members"))(theta, fail_loss, waves, keys)
         return self._losses(theta, fail_loss, waves, keys)
 
+    def _mean(self, local, theta, key, fail_loss, n):
+        """local(θ, fail_loss, waves, keys) -> sums over those members (a pytree), added
+        across the mesh when sharded, divided by the number of members."""
+        n = n or self.n_members
+        waves, keys = self.members(key, n)
+        if self._sharded(n):
+
+            def summed(*args):
+                return jax.lax.psum(local(*args), "members")
+
+            out = self._shard(summed, P())(theta, fail_loss, waves, keys)
+        else:
+            out = local(theta, fail_loss, waves, keys)
+        return jax.tree.map(lambda a: a / n, out)
+
     def __call__(self, theta, key, fail_loss, n=None):
-        return self.value_and_grad(None)(theta, key, fail_loss, n)[0]
+        return self._mean(self._sums, theta, key, fail_loss, n)
 
-    def value_and_grad(self, mode: str | None = "auto"):
-        """(θ, key, fail_loss) -> ((mean loss, aux), ∂/∂θ) (``mode`` None: no gradient, ∂ = 0).
+    def value_and_grad(self, mode: str = "auto"):
+        """(θ, key, fail_loss) -> ((mean loss, aux), ∂/∂θ).
 
-        Each device differentiates the sum over its own members (forward or reverse, see
-        :func:`value_and_grad`) and the sums are added across the mesh, so the derivative
-        is never taken through the sharding itself."""
+        Each device differentiates the sum over its own members (forward or reverse, see the
+        module-level :func:`value_and_grad`) and the sums are added across the mesh, so the
+        derivative is never taken through the sharding itself."""
 
         def local(theta, fail_loss, waves, keys):
-            f = lambda th: self._sums(th, fail_loss, waves, keys)  # noqa: E731
-            if mode is None:
-                return f(theta), jax.tree.map(jnp.zeros_like, theta)
-            return value_and_grad(f, mode)(theta)
+            return value_and_grad(lambda th: self._sums(th, fail_loss, waves, keys), mode)(theta)
 
-        def run(theta, key, fail_loss, n=None):
-            n = n or self.n_members
-            waves, keys = self.members(key, n)
-            if self._sharded(n):
-
-                def summed(*args):
-                    return jax.lax.psum(local(*args), "members")
-
-                (total, aux), g = self._shard(summed, P())(theta, fail_loss, waves, keys)
-            else:
-                (total, aux), g = local(theta, fail_loss, waves, keys)
-            return (total / n, {k: a / n for k, a in aux.items()}), g / n
-
-        return run
+        return lambda theta, key, fail_loss, n=None: self._mean(local, theta, key, fail_loss, n)
 
 
 def make_objective(

@@ -262,10 +262,14 @@ class ModelBased(Controller):
         vals, lg = lie.derivatives(h, F, G, X, rho)
         return vals[:rho], vals[rho], lg
 
+    def period(self, dt):
+        """Time between two calls [s]: one control period."""
+        return dt * self.control_every
+
     def crane_now(self, state: ModelState, meas: Measurement, t, dt):
         """Crane tip (w, ẇ, ẅ, w⃛) now, predicted over the delay, the dominant-frequency
         estimate ω̂², and the updated statistics."""
-        period = dt * self.control_every  # time between two calls
+        period = self.period(dt)
         decay = jnp.exp(-period / self.forget_s)
         tau = self.crane_steps * dt
         live = t >= tau  # before that no crane-tip reading has arrived: nothing to estimate from
@@ -311,9 +315,7 @@ class ModelBased(Controller):
             # separate dot per step under vmap (about a fifth of the step under a JVP, profiled)
             d = [a - b for a, b in zip(x_meas, meas.aux, strict=True)]
             phi = state.transition
-            x = tuple(
-                state.x_model[i] + sum(phi[..., i, j] * d[j] for j in range(4)) for i in range(4)
-            )
+            x = tuple(state.x_model[i] + sum(phi[i, j] * d[j] for j in range(4)) for i in range(4))
         else:
             x = x_meas
         e, lfr, lg = self.errors(x, crane, plant, rho, om2)
@@ -326,7 +328,7 @@ class ModelBased(Controller):
             # advance the internal model to the next call (one control period) with the
             # predicted crane tip (its rate and acceleration carried over by the predicted jerk)
             _, wd, wdd, jerk = crane
-            h = dt * self.control_every
+            h = self.period(dt)
             wave3 = tuple(
                 (wd + wdd * s + 0.5 * jerk * s * s, wdd + jerk * s) for s in (0, h / 2, h)
             )
