@@ -20,6 +20,7 @@ import numpy as np
 from . import metrics as mt
 from . import plant as pl
 from . import rollout as ro
+from . import sharding as sh
 from . import waves as wv
 from .controllers import PD
 
@@ -108,17 +109,36 @@ def _jax_setup(n_traj, t_final, delay, dtype, controller_name="pd"):
     return ctrl, spec, plant, cp, waves, sens, win, keys
 
 
-def time_forward(n_traj, t_final, delay, dtype):
-    args = _jax_setup(n_traj, t_final, delay, dtype)
+def ensemble_on(ctrl, spec, devices):
+    """jit of (plant, ctrl_params, sensors, window, waves, keys) -> Result on ``devices``, the
+    members (the 2 last arguments) split over them when there are several."""
+
+    def run(plant, cp, sens, win, waves, keys):
+        return ro._ensemble(ctrl, spec, plant, cp, waves, sens, win, keys)
+
+    if len(devices) == 1:
+        return jax.jit(run)
+    return jax.jit(sh.over_members(run, sh.member_mesh(devices), 4, 2))
+
+
+def time_forward(n_traj, t_final, delay, dtype, n_devices=1, repeats=3):
+    """(n_steps, compile_s, run_s, result) of the forward pass on ``n_devices`` devices, the
+    members split over them; run_s is the fastest of ``repeats`` calls after a warm-up."""
+    ctrl, spec, plant, cp, waves, sens, win, keys = ro._canonical(
+        *_jax_setup(n_traj, t_final, delay, dtype)
+    )
+    fn = ensemble_on(ctrl, spec, jax.devices()[:n_devices])
+    args = (plant, cp, sens, win, waves, keys)
     t0 = time.perf_counter()
-    ro.simulate_ensemble.lower(*args).compile()
+    compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(ro.simulate_ensemble(*args))  # warm-up (fills the jit cache)
-    t0 = time.perf_counter()
-    res = ro.simulate_ensemble(*args)
-    jax.block_until_ready(res)
-    run_s = time.perf_counter() - t0
-    return args[1].n_steps, compile_s, run_s, res
+    res = jax.block_until_ready(compiled(*args))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    return spec.n_steps, compile_s, min(times), res
 
 
 def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
@@ -184,10 +204,27 @@ def run(
 ):
     dt_np = np.float64 if dtype == "float64" else np.float32
     jdtype = jnp.float64 if dtype == "float64" else jnp.float32
+    n_dev = len(jax.devices())
     progress(f"[bench] JAX forward: {n_traj} members x {t_final} s, delay {delay} s, {dtype}")
     n_steps, compile_s, run_s, res = time_forward(n_traj, t_final, delay, jdtype)
-    # A second call with new parameter values must not recompile: measured, not assumed.
+    if n_dev > 1 and n_traj % n_dev == 0:
+        progress(f"[bench] JAX forward, the members split over {n_dev} devices")
+        _, compile_all_s, run_all_s, res_all = time_forward(n_traj, t_final, delay, jdtype, n_dev)
+        same = bool(
+            np.array_equal(np.asarray(res.status), np.asarray(res_all.status))
+            and np.allclose(
+                np.asarray(res.metrics["rms_rope_extension"]),
+                np.asarray(res_all.metrics["rms_rope_extension"]),
+                rtol=1e-12,
+                atol=0.0,
+            )
+        )
+    else:
+        n_dev, compile_all_s, run_all_s, same = 1, compile_s, run_s, True
+    # A second call of the public entry point with new parameter values must not recompile:
+    # measured, not assumed.
     ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, jdtype)
+    jax.block_until_ready(ro.simulate_ensemble(ctrl, spec, plant, cp, waves, sens, win, keys))
     before = ro.simulate_ensemble._cache_size()
     cp2 = cp._replace(kp=cp.kp * 1.1)
     jax.block_until_ready(ro.simulate_ensemble(ctrl, spec, plant, cp2, waves, sens, win, keys))
@@ -200,6 +237,7 @@ def run(
     numpy_baseline(a, om, ph, baseline_steps, 1e-3, int(round(delay / 1e-3)), dt_np)
     np_s = time.perf_counter() - t0
     rate = n_traj * n_steps / run_s
+    rate_all = n_traj * n_steps / run_all_s
     np_rate = n_traj * baseline_steps / np_s
     # RK4 step cost: ≈ 4 stages × ~40 flops of plant + ~30 for the wave/PD/metrics per step.
     flops_per_step = 190
@@ -214,11 +252,19 @@ def run(
         "device": str(jax.devices()[0].device_kind),
         "baseline_numpy_traj_steps_per_s": np_rate,
         "speedup_vs_numpy": rate / np_rate,
+        # the same workload with the members split over every host device (one per CPU core:
+        # how `ahc sweep` and `ahc tune` run); NumPy's ufuncs use one core
+        "n_devices": n_dev,
+        "traj_steps_per_s_all_devices": rate_all,
+        "compile_s_all_devices": compile_all_s,
+        "speedup_vs_numpy_all_devices": rate_all / np_rate,
+        "all_devices_same_result": same,
         "recompiled_on_new_params": recompiled,
         "status_ok_fraction": float(np.mean(np.asarray(res.status) == 0)),
         "est_flops_per_traj_step": flops_per_step,
         "est_peak_flops": peak,
         "est_fraction_of_peak": rate * flops_per_step / peak,
+        "est_fraction_of_peak_all_devices": rate_all * flops_per_step / peak,
         "platform": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),

@@ -65,7 +65,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    if args.cmd in ("sweep", "tune") and not args.one_device:
+    if args.cmd == "bench" or (args.cmd in ("sweep", "tune") and not args.one_device):
         from .host import use_all_cpu_cores
 
         use_all_cpu_cores()  # must precede JAX's backend start

@@ -11,7 +11,17 @@ import os
 #: (PD step at 1024 members: 3 copies instead of 7; PD bench 1.05–1.2×, the tuner's gradient
 #: 1.1×, measured interleaved on the 2-core VM); results are unchanged (the test suite runs
 #: with it, see tests/conftest.py)
-FAST_FLAGS = ("--xla_cpu_copy_insertion_use_region_analysis=true",)
+#:
+#: while loops compiled into one kernel each (XLA CPU's small-while-loop hoisting, with the byte
+#: limit lifted): by default a loop whose body moves more than a few KiB runs as one thunk per
+#: fusion per iteration, and at tens to hundreds of members the rollout's ~25 fusions per step
+#: are dominated by the thunk dispatch. Measured interleaved on the 2-core VM, results
+#: bit-identical: the PD forward 6.5x faster at 16 members, 1.6x at 256, 1.1x at 1024; the
+#: tuner's 16-member gradient 2.4x faster, and it compiles faster too
+FAST_FLAGS = (
+    "--xla_cpu_copy_insertion_use_region_analysis=true",
+    "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000",
+)
 
 
 def add_xla_flags(*flags: str) -> None:

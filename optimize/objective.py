@@ -20,13 +20,13 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.flatten_util import ravel_pytree
 from jax.sharding import PartitionSpec as P
 
 from ahc_jax import metrics as mt
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
+from ahc_jax import sharding as sh
 
 from .transforms import ParamMap
 
@@ -107,18 +107,12 @@ class Objective:
         return jax.device_put(theta, jax.sharding.NamedSharding(self.mesh, P()))
 
     def _sharded(self, n: int) -> bool:
-        return self.mesh is not None and self.mesh.size > 1 and n % self.mesh.size == 0
+        return sh.splits(self.mesh, n)
 
     def _shard(self, fn, out_specs):
         """fn(θ, fail_loss, waves, keys) run with the members split over the mesh."""
         assert self.mesh is not None
-        return jax.shard_map(
-            fn,
-            mesh=self.mesh,
-            in_specs=(P(), P(), P("members"), P("members")),
-            out_specs=out_specs,
-            check_vma=False,  # the rollout's scan carries start replicated (rest state)
-        )
+        return sh.over_members(fn, self.mesh, 2, 2, out_specs)
 
     def _losses(self, theta, fail_loss, waves, keys, differentiated=False):
         b = self.built
@@ -141,7 +135,7 @@ class Objective:
         n = n or self.n_members
         waves, keys = self.members(key, n)
         if self._sharded(n):
-            return self._shard(self._losses, P("members"))(theta, fail_loss, waves, keys)
+            return self._shard(self._losses, P(sh.AXIS))(theta, fail_loss, waves, keys)
         return self._losses(theta, fail_loss, waves, keys)
 
     def _mean(self, local, theta, key, fail_loss, n):
@@ -152,7 +146,7 @@ class Objective:
         if self._sharded(n):
 
             def summed(*args):
-                return jax.lax.psum(local(*args), "members")
+                return jax.lax.psum(local(*args), sh.AXIS)
 
             out = self._shard(summed, P())(theta, fail_loss, waves, keys)
         else:
@@ -194,9 +188,7 @@ def make_objective(
         blocks = max(1, int(round(truncate_s / (sc.dt * b.spec.layout.block))))
         b.spec = dataclasses.replace(b.spec, truncate_blocks=blocks)
     pm = make_param_map(b.controller, b.ctrl_params, param_names, bounds)
-    mesh = None
-    if devices is not None and len(devices) > 1:
-        mesh = jax.sharding.Mesh(np.asarray(devices), ("members",))
+    mesh = sh.member_mesh(devices) if devices is not None and len(devices) > 1 else None
     return Objective(sc, b, pm, loss, int(n_members), mesh)
 
 

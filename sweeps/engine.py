@@ -17,10 +17,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import PartitionSpec as P
 
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
+from ahc_jax import sharding as sh
 from ahc_jax import waves as wv
 
 #: per-member outputs kept by sweeps (metrics of SPEC §7 and the status code)
@@ -66,8 +66,7 @@ def make_runner(sc: scn.Scenario, devices=None) -> Runner:
             "('jonswap' or 'pm')"
         )
     _, grid, amp = scn.synthesis(sc)
-    devices = list(devices or jax.devices())
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("members",))
+    mesh = sh.member_mesh(devices)
 
     def local(plant, cp, sea, key_data):
         keys = jax.vmap(jax.random.wrap_key_data)(key_data)
@@ -78,14 +77,8 @@ def make_runner(sc: scn.Scenario, devices=None) -> Runner:
         out["status"] = res.status
         return out
 
-    sharded = jax.shard_map(
-        local,
-        mesh=mesh,
-        in_specs=(P(), P(), P(), P("members")),
-        out_specs=P("members"),
-        check_vma=False,  # the rollout's scan carries start replicated (rest state)
-    )
-    return Runner(jax.jit(sharded), len(devices), b, grid, amp)
+    sharded = sh.over_members(local, mesh, 3, 1)
+    return Runner(jax.jit(sharded), mesh.size, b, grid, amp)
 
 
 def run_members(

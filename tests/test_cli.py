@@ -99,3 +99,27 @@ def test_scenario_overrides_and_builtins():
         scn.load(name)
     with pytest.raises(scn.ScenarioError, match="no such file"):
         scn.load("nope.toml")
+
+
+def test_bench_json_contract_and_devices_agree():
+    """`ahc bench --json`: the issue's keys on the last line; with the members split over every
+    host device (one per core, as the command line sets up) the results are those of one."""
+    import os
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "ahc_jax.cli", "bench", "--json", "--n-traj", "8"]
+        + ["--t-final", "0.3", "--no-gradient", "--devices", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    keys = ["traj_steps_per_s", "compile_s", "run_s", "n_traj", "n_steps", "dtype", "device"]
+    for k in keys + ["baseline_numpy_traj_steps_per_s", "traj_steps_per_s_all_devices"]:
+        assert k in out, k
+    assert out["n_traj"] == 8 and out["n_steps"] == 300 and out["dtype"] == "float64"
+    assert out["n_devices"] == 2 and out["all_devices_same_result"] is True
+    assert out["recompiled_on_new_params"] is False and out["status_ok_fraction"] == 1.0
