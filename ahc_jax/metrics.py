@@ -104,54 +104,69 @@ def _lse_update(lse, v, mask):
     return m + jnp.log(total)
 
 
-def update(acc: Acc, r: StepRows, mask, tau, smooth: bool = True) -> Acc:
-    """Fold one block of rows into the accumulators; ``mask`` [B] selects counted steps.
+def update(acc: Acc, r: StepRows, rows_in, ok, tau, smooth: bool = True) -> Acc:
+    """Fold one block of rows into the accumulators.
 
     Rows are [B] for one member or [B, n] for n members (time leading, members trailing, as
     the ensemble engine keeps them): every reduction runs over axis 0, so no transpose is
     needed (stacking the rows into one [n, 10, B] reduction cost a strided copy per block).
+    The mask of counted steps is a product: ``rows_in`` [B] (the steps inside the evaluation
+    window and the run) times ``ok`` [(n)] (the members still running). The member factor is
+    applied to the block's reductions, and a block wholly inside the window (most of them)
+    reduces its rows unmasked: the mask is then no per-element work at all.
     """
-    f = mask.astype(r.dl.dtype)
+    dtype = r.dl.dtype
+    big = jnp.finfo(dtype).max
     adl, az = jnp.abs(r.dl), jnp.abs(r.z)
     terms = (
-        f,
         r.dl**2,
         r.z**2,
         r.w**2,
-        (r.tension <= 0).astype(f.dtype),
+        (r.tension <= 0).astype(dtype),
         r.u**2,
-        r.saturated.astype(f.dtype),
+        r.saturated.astype(dtype),
         r.du,
         jnp.maximum(-r.tension, 0.0) ** 2,
         r.excess**2,
     )
-    # where, not a product with the mask: a step left out (after a failure) may hold inf or
-    # NaN, and inf · 0 would make NaN of the whole sum
-    sums = [jnp.sum(jnp.where(mask, t, 0.0), axis=0) for t in terms]
-    big = jnp.finfo(r.dl.dtype).max
-    maxs = [
-        jnp.max(jnp.where(mask, t, -big), axis=0)
-        for t in (adl, az, jnp.abs(r.u), r.winch_speed, r.tension, -r.tension)
-    ]
+    peaks = (adl, az, jnp.abs(r.u), r.winch_speed, r.tension, -r.tension)
+    row = rows_in.reshape(rows_in.shape + (1,) * (r.dl.ndim - 1))
+
+    def reduce(masked: bool):
+        # where, not a product with the mask: a step left out may hold inf or NaN
+        def keep(t, fill):
+            return jnp.where(row, t, fill) if masked else t
+
+        return (
+            [jnp.sum(keep(t, 0.0), axis=0) for t in terms],
+            [jnp.max(keep(t, -big), axis=0) for t in peaks],
+        )
+
+    sums, maxs = jax.lax.cond(jnp.all(rows_in), lambda: reduce(False), lambda: reduce(True))
+    # a member that failed counts nothing from this block on (its rows may be inf or NaN)
+    sums = [jnp.where(ok, v, 0.0) for v in sums]
+    maxs = [jnp.where(ok, v, -big) for v in maxs]
+    count = jnp.where(ok, jnp.sum(rows_in.astype(dtype)), 0.0)
+    mask = row & ok if smooth else None
     return Acc(
-        n=acc.n + sums[0],
-        sum_dl2=acc.sum_dl2 + sums[1],
+        n=acc.n + count,
+        sum_dl2=acc.sum_dl2 + sums[0],
         max_dl=jnp.maximum(acc.max_dl, maxs[0]),
-        sum_z2=acc.sum_z2 + sums[2],
+        sum_z2=acc.sum_z2 + sums[1],
         max_z=jnp.maximum(acc.max_z, maxs[1]),
-        sum_w2=acc.sum_w2 + sums[3],
+        sum_w2=acc.sum_w2 + sums[2],
         min_t=jnp.minimum(acc.min_t, -maxs[5]),
         max_t=jnp.maximum(acc.max_t, maxs[4]),
-        n_slack=acc.n_slack + sums[4],
-        sum_u2=acc.sum_u2 + sums[5],
+        n_slack=acc.n_slack + sums[3],
+        sum_u2=acc.sum_u2 + sums[4],
         max_u=jnp.maximum(acc.max_u, maxs[2]),
         max_speed=jnp.maximum(acc.max_speed, maxs[3]),
-        n_sat=acc.n_sat + sums[6],
-        tv_u=acc.tv_u + sums[7],
+        n_sat=acc.n_sat + sums[5],
+        tv_u=acc.tv_u + sums[6],
         lse_dl=_lse_update(acc.lse_dl, adl / tau, mask) if smooth else acc.lse_dl,
         lse_z=_lse_update(acc.lse_z, az / tau, mask) if smooth else acc.lse_z,
-        sum_slack2=acc.sum_slack2 + sums[8],
-        sum_excess2=acc.sum_excess2 + sums[9],
+        sum_slack2=acc.sum_slack2 + sums[7],
+        sum_excess2=acc.sum_excess2 + sums[8],
     )
 
 

@@ -360,8 +360,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             tens = jnp.maximum(tens, 0.0)
         du = jnp.abs(u - jnp.concatenate([u_last[None], u[:-1]]))
         t = k.astype(dtype) * dt
-        in_window = (k < spec.n_steps) & (t >= win.t_start) & (t <= win.t_end)
-        mask = in_window.reshape((B,) + (1,) * len(mshape)) & (fail == 0)  # [B, (n)]
+        in_window = (k < spec.n_steps) & (t >= win.t_start) & (t <= win.t_end)  # [B]
         rows = mt.StepRows(
             dl=xr[0],
             z=s[0],
@@ -373,7 +372,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             saturated=jnp.abs(u_cmd) > sensors.u_max,
             excess=jnp.maximum(jnp.abs(u_cmd) - sensors.u_max, 0.0),
         )
-        acc = mt.update(acc, rows, mask, win.softmax_temp, spec.smooth_max)
+        acc = mt.update(acc, rows, in_window, fail == 0, win.softmax_temp, spec.smooth_max)
         out = (jnp.stack(s, -1), u, tens) if spec.record else None
         return (inner, fstate, (hist, aux_hist), acc, fail, k_fail), out
 
