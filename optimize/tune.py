@@ -52,6 +52,8 @@ from ahc_jax.progress import Progress
 from . import cmaes
 from .objective import LossSpec, make_objective
 
+COST_REPEATS = 3  # timed calls of the forward pass and of the gradient at the start
+
 TUNE_KEYS = {
     "params",
     "loss",
@@ -237,15 +239,19 @@ def tune(
         m0 = np.asarray(heldout_losses(theta0, jnp.nan))
         fail_loss = c.fail_loss or (10 * float(np.nanmax(m0)) if np.any(np.isfinite(m0)) else 1.0)
         heldout0 = float(np.mean(np.where(np.isfinite(m0), m0, fail_loss)))
-        # measured cost of a gradient in forward passes (same ensemble, compiled, warm)
+        # measured cost of a gradient in forward passes (same ensemble, compiled, warm): the
+        # fastest of COST_REPEATS interleaved calls of each, as one call carries the shared
+        # machine's noise (single calls gave 4.0-5.7 forward passes for the same gradient)
         k0 = jax.random.fold_in(train_key, 0)
         jax.block_until_ready(fwd(theta0, k0, fail_loss))
-        jax.block_until_ready(vg(theta0, k0, fail_loss))
-        timer.lap()
-        jax.block_until_ready(fwd(theta0, k0, fail_loss))
-        t_f = timer.lap()
         first = jax.block_until_ready(vg(theta0, k0, fail_loss))  # also step 0's gradient
-        t_g = timer.lap()
+        t_f = t_g = np.inf
+        for _ in range(COST_REPEATS):
+            timer.lap()
+            jax.block_until_ready(fwd(theta0, k0, fail_loss))
+            t_f = min(t_f, timer.lap())
+            jax.block_until_ready(vg(theta0, k0, fail_loss))
+            t_g = min(t_g, timer.lap())
         opt_state = opt.init(theta0)
         state = {
             "step": np.asarray(0),
