@@ -1,5 +1,10 @@
-"""Metrics of SPEC §7, accumulated block by block inside the rollout (memory independent of
-the run length) and finalised into a dict of scalars.
+"""Metrics of SPEC §7, accumulated inside the rollout (memory independent of the run length)
+and finalised into a dict of scalars. Each step folds its values into the block's own
+accumulators (:func:`accumulate`, scalars per member carried by the inner scan), and each block
+is merged into the run's once it is known not to have failed (:func:`merge`). Carried in the
+step this costs a few operations per member; reducing [block, member] rows once per block, as
+before, had cost about 30 % of a PD rollout at 1024 members (XLA CPU reduces over the leading
+axis element by element): the PD forward pass became 1.3-1.4x faster.
 
 Smooth maxima for tuning (accumulated only when ``SimSpec.smooth_max``, as they cost two exp
 per step; otherwise NaN): ``smooth_max_abs_*`` is a streaming log-mean-exp with temperature τ
@@ -104,69 +109,58 @@ def _lse_update(lse, v, mask):
     return m + jnp.log(total)
 
 
-def update(acc: Acc, r: StepRows, rows_in, ok, tau, smooth: bool = True) -> Acc:
-    """Fold one block of rows into the accumulators.
+def accumulate(acc: Acc, r: StepRows, counted) -> Acc:
+    """Fold one step (scalars per member) into a block's accumulators; ``counted``: whether
+    the step is inside the evaluation window and the run. The smooth maxima are left alone
+    (they need a shift per block, see :func:`update_smooth`)."""
+    big = jnp.finfo(r.dl.dtype).max
 
-    Rows are [B] for one member or [B, n] for n members (time leading, members trailing, as
-    the ensemble engine keeps them): every reduction runs over axis 0, so no transpose is
-    needed (stacking the rows into one [n, 10, B] reduction cost a strided copy per block).
-    The mask of counted steps is a product: ``rows_in`` [B] (the steps inside the evaluation
-    window and the run) times ``ok`` [(n)] (the members still running). The member factor is
-    applied to the block's reductions, and a block wholly inside the window (most of them)
-    reduces its rows unmasked: the mask is then no per-element work at all.
-    """
-    dtype = r.dl.dtype
-    big = jnp.finfo(dtype).max
-    adl, az = jnp.abs(r.dl), jnp.abs(r.z)
-    terms = (
-        r.dl**2,
-        r.z**2,
-        r.w**2,
-        (r.tension <= 0).astype(dtype),
-        r.u**2,
-        r.saturated.astype(dtype),
-        r.du,
-        jnp.maximum(-r.tension, 0.0) ** 2,
-        r.excess**2,
+    def add(total, v):
+        return total + jnp.where(counted, v, 0.0)
+
+    def peak(current, v):
+        return jnp.maximum(current, jnp.where(counted, v, -big))
+
+    return acc._replace(
+        n=add(acc.n, 1.0),
+        sum_dl2=add(acc.sum_dl2, r.dl**2),
+        max_dl=peak(acc.max_dl, jnp.abs(r.dl)),
+        sum_z2=add(acc.sum_z2, r.z**2),
+        max_z=peak(acc.max_z, jnp.abs(r.z)),
+        sum_w2=add(acc.sum_w2, r.w**2),
+        min_t=-peak(-acc.min_t, -r.tension),
+        max_t=peak(acc.max_t, r.tension),
+        n_slack=add(acc.n_slack, (r.tension <= 0).astype(r.dl.dtype)),
+        sum_u2=add(acc.sum_u2, r.u**2),
+        max_u=peak(acc.max_u, jnp.abs(r.u)),
+        max_speed=peak(acc.max_speed, r.winch_speed),
+        n_sat=add(acc.n_sat, r.saturated.astype(r.dl.dtype)),
+        tv_u=add(acc.tv_u, r.du),
+        sum_slack2=add(acc.sum_slack2, jnp.maximum(-r.tension, 0.0) ** 2),
+        sum_excess2=add(acc.sum_excess2, r.excess**2),
     )
-    peaks = (adl, az, jnp.abs(r.u), r.winch_speed, r.tension, -r.tension)
-    row = rows_in.reshape(rows_in.shape + (1,) * (r.dl.ndim - 1))
 
-    def reduce(masked: bool):
-        # where, not a product with the mask: a step left out may hold inf or NaN
-        def keep(t, fill):
-            return jnp.where(row, t, fill) if masked else t
 
-        return (
-            [jnp.sum(keep(t, 0.0), axis=0) for t in terms],
-            [jnp.max(keep(t, -big), axis=0) for t in peaks],
-        )
+def merge(total: Acc, block: Acc, ok) -> Acc:
+    """``total`` with a block's accumulators folded in, for the members ``ok`` (a member whose
+    block failed counts nothing from it: its steps may hold inf or NaN)."""
+    sums: tuple[str, ...] = ("n", "sum_dl2", "sum_z2", "sum_w2", "n_slack", "sum_u2", "n_sat")
+    sums += ("tv_u", "sum_slack2", "sum_excess2")
+    maxs = ("max_dl", "max_z", "max_t", "max_u", "max_speed")
+    out = {k: jnp.where(ok, getattr(total, k) + getattr(block, k), getattr(total, k)) for k in sums}
+    for k in maxs:
+        out[k] = jnp.where(ok, jnp.maximum(getattr(total, k), getattr(block, k)), getattr(total, k))
+    out["min_t"] = jnp.where(ok, jnp.minimum(total.min_t, block.min_t), total.min_t)
+    return total._replace(**out)
 
-    sums, maxs = jax.lax.cond(jnp.all(rows_in), lambda: reduce(False), lambda: reduce(True))
-    # a member that failed counts nothing from this block on (its rows may be inf or NaN)
-    sums = [jnp.where(ok, v, 0.0) for v in sums]
-    maxs = [jnp.where(ok, v, -big) for v in maxs]
-    count = jnp.where(ok, jnp.sum(rows_in.astype(dtype)), 0.0)
-    mask = row & ok if smooth else None
-    return Acc(
-        n=acc.n + count,
-        sum_dl2=acc.sum_dl2 + sums[0],
-        max_dl=jnp.maximum(acc.max_dl, maxs[0]),
-        sum_z2=acc.sum_z2 + sums[1],
-        max_z=jnp.maximum(acc.max_z, maxs[1]),
-        sum_w2=acc.sum_w2 + sums[2],
-        min_t=jnp.minimum(acc.min_t, -maxs[5]),
-        max_t=jnp.maximum(acc.max_t, maxs[4]),
-        n_slack=acc.n_slack + sums[3],
-        sum_u2=acc.sum_u2 + sums[4],
-        max_u=jnp.maximum(acc.max_u, maxs[2]),
-        max_speed=jnp.maximum(acc.max_speed, maxs[3]),
-        n_sat=acc.n_sat + sums[5],
-        tv_u=acc.tv_u + sums[6],
-        lse_dl=_lse_update(acc.lse_dl, adl / tau, mask) if smooth else acc.lse_dl,
-        lse_z=_lse_update(acc.lse_z, az / tau, mask) if smooth else acc.lse_z,
-        sum_slack2=acc.sum_slack2 + sums[7],
-        sum_excess2=acc.sum_excess2 + sums[8],
+
+def update_smooth(acc: Acc, dl, z, rows_in, ok, tau) -> Acc:
+    """The smooth maxima of Δl and z folded over one block of rows [B, (n)]."""
+    row = rows_in.reshape(rows_in.shape + (1,) * (dl.ndim - 1))
+    mask = row & ok
+    return acc._replace(
+        lse_dl=_lse_update(acc.lse_dl, jnp.abs(dl) / tau, mask),
+        lse_z=_lse_update(acc.lse_z, jnp.abs(z) / tau, mask),
     )
 
 

@@ -3,8 +3,9 @@
 Layout (see :mod:`ahc_jax.delay`): an outer scan over blocks of B steps carries the plant and
 controller state, the sensor history and the metric accumulators; per block it evaluates the
 crane tip on the block's RK4 grid (t_k, t_k + dt/2, t_k + dt) in one vectorised call, slices
-the delayed readings out of the history, runs the inner scan over the B steps, appends the
-block's readings to the history and folds the block into the metrics. Blocks are
+the delayed readings out of the history, runs the inner scan over the B steps (which also
+accumulates the block's metrics), appends the block's readings to the history and merges the
+block's metrics into the run's. Blocks are
 ``jax.checkpoint``-ed and grouped √-wise into super-blocks, so reverse-mode memory grows with
 √(number of blocks), not with the number of steps.
 
@@ -154,8 +155,8 @@ def _ensemble(
     ``waves`` and ``keys``.
 
     Layout: the step is written for one member and ``vmap``-ped inside the inner scan, while
-    everything per block (history, delayed readings, crane tip on the block's grid, metric
-    rows) is kept as [time, member] arrays. A ``vmap`` of a per-member rollout would keep the
+    everything per block (history, delayed readings, crane tip on the block's grid) is kept
+    as [time, member] arrays. A ``vmap`` of a per-member rollout would keep the
     scan carries member-leading ([n, H]) and the scan inputs/outputs time-leading ([B, n]), and
     transpose between them every block: at 1024 members those strided copies took about two
     thirds of the run (profiled).
@@ -234,6 +235,29 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     else:
         consts = ()
 
+    def counted(k):
+        """Whether step k counts in the metrics: inside the run and the evaluation window."""
+        t = k.astype(dtype) * dt
+        return (k < spec.n_steps) & (t >= win.t_start) & (t <= win.t_end)
+
+    def _tension(x):
+        tens = pl.tension(plant, x)
+        return jnp.maximum(tens, 0.0) if spec.rope_model == "slack" else tens
+
+    def _row(x, s, w, u, u_prev, u_cmd):
+        """The metrics' record of one step of one member."""
+        return mt.StepRows(
+            dl=x[0],
+            z=s[0],
+            w=w,
+            winch_speed=plant.winch_radius * jnp.abs(x[3]),
+            tension=_tension(x),
+            u=u,
+            du=jnp.abs(u - u_prev),
+            saturated=jnp.abs(u_cmd) > sensors.u_max,
+            excess=jnp.maximum(jnp.abs(u_cmd) - sensors.u_max, 0.0),
+        )
+
     def crane_in_step(ph, wave_xs, consts):
         """Crane tip at t, t+dt/2, t+dt for the step, and the phasor for the next step."""
         if not rotating:
@@ -246,7 +270,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
 
     def step(c, xs, consts, k):
         """One step of one member."""
-        x, cs, u_prev, s_prev, fs, ph = c
+        x, cs, u_prev, s_prev, fs, ph, acc = c
         wave_xs, delayed, aux_in, noise, filtered = xs
         sample = sampled(k)
         ph, (w0, wave3) = crane_in_step(ph, wave_xs, consts)
@@ -269,12 +293,13 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             du_lim = sensors.rate_max * dt
             u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
         x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)
-        out = (x, u, u_cmd) if spec.limits else (x, u)
+        acc = mt.accumulate(acc, _row(x, s_now, w0, u, u_prev, u_cmd), counted(k))
+        out = (x, u)
         # the crane tip is an output only when the step computes it (a rotating phasor);
         # on a precomputed grid the block already holds it
         crane = (w0, wave3[0][0], wave3[0][1]) if rotating else ()
         out = out + (crane, controller.aux(cs))
-        return (x_new, cs_new, u, s_now if keep_prev else (), fs, ph), out
+        return (x_new, cs_new, u, s_now if keep_prev else (), fs, ph, acc), out
 
     def steps(c, xs):
         *per_member, k = xs
@@ -288,7 +313,6 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
                 lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a),
                 (inner, fstate, hist, aux_hist),
             )
-        u_last = inner[2]
         k = b * B + jnp.arange(B, dtype=jnp.int32)
         t_b = (b * B).astype(dtype) * dt
         if rotating:
@@ -330,12 +354,12 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             fstate_new, filtered = jax.lax.scan(filter_step, fstate, (*crane_r, k))
         else:
             fstate_new, filtered = fstate, ()
+        acc0 = jax.tree.map(members, mt.init(dtype))  # the block's own metric accumulators
         inner_new, out = jax.lax.scan(
-            steps, inner + (ph0,), (wave_xs, delayed, aux_in, noise, filtered, k)
+            steps, inner + (ph0, acc0), (wave_xs, delayed, aux_in, noise, filtered, k)
         )
-        inner_new = inner_new[:-1]
+        inner_new, acc_block = inner_new[:-2], inner_new[-1]
         xr, u = out[0], out[1]  # [B, n] each
-        u_cmd = out[2] if spec.limits else u
         w_r, wd_r, wdd_r = out[-2] if rotating else (wave_xs[0], *wave_xs[1][0])
         aux_hist = dl.push_block(aux_hist, out[-1], b)
         # Failure is checked once per block: a block that ends non-finite or beyond the bound is
@@ -355,25 +379,11 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         # readings and per-step quantities that need no sequence: vectorised, once per block
         s = signals(plant, xr, w_r, wd_r, wdd_r)
         hist = dl.push_block(hist, s, b)
-        tens = pl.tension(plant, xr)
-        if spec.rope_model == "slack":
-            tens = jnp.maximum(tens, 0.0)
-        du = jnp.abs(u - jnp.concatenate([u_last[None], u[:-1]]))
-        t = k.astype(dtype) * dt
-        in_window = (k < spec.n_steps) & (t >= win.t_start) & (t <= win.t_end)  # [B]
-        rows = mt.StepRows(
-            dl=xr[0],
-            z=s[0],
-            w=s[6],
-            winch_speed=plant.winch_radius * jnp.abs(xr[3]),
-            tension=tens,
-            u=u,
-            du=du,
-            saturated=jnp.abs(u_cmd) > sensors.u_max,
-            excess=jnp.maximum(jnp.abs(u_cmd) - sensors.u_max, 0.0),
-        )
-        acc = mt.update(acc, rows, in_window, fail == 0, win.softmax_temp, spec.smooth_max)
-        out = (jnp.stack(s, -1), u, tens) if spec.record else None
+        # the block's metrics count for the members whose block did not fail
+        acc = mt.merge(acc, acc_block, fail == 0)
+        if spec.smooth_max:
+            acc = mt.update_smooth(acc, xr[0], s[0], counted(k), fail == 0, win.softmax_temp)
+        out = (jnp.stack(s, -1), u, _tension(xr)) if spec.record else None
         return (inner, fstate, (hist, aux_hist), acc, fail, k_fail), out
 
     carry, out = _scan_checkpointed(jax.checkpoint(block), carry0, nb)
