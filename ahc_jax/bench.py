@@ -162,21 +162,29 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
     grad_gains = jax.jit(jax.grad(loss))
     # forward mode: one batched JVP per parameter (2 gains + 12 plant parameters)
     grad_fwd = jax.jit(lambda cp, p: value_and_grad(loss_aux, "forward", 64)((cp, p)))
+    # what the tuner uses for a handful of gains ("auto"): one JVP with a tangent per gain
+    grad_gains_fwd = jax.jit(
+        lambda cp, p: value_and_grad(lambda c: (loss(c, p), ()), "forward", 64)(cp)
+    )
     out = {}
     runs = (
         ("forward", fwd),
         ("gradient_gains", grad_gains),
         ("gradient", grad),
         ("gradient_forward_mode", grad_fwd),
+        ("gradient_gains_forward_mode", grad_gains_fwd),
     )
     for name, fn in runs:
         t0 = time.perf_counter()
         compiled = fn.lower(cp, plant).compile()
         c_s = time.perf_counter() - t0
-        jax.block_until_ready(compiled(cp, plant))
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(cp, plant))
-        out[f"{name}_s"] = time.perf_counter() - t0
+        jax.block_until_ready(compiled(cp, plant))  # warm-up
+        times = []
+        for _ in range(2 if name == "forward" or name.startswith("gradient_gains") else 1):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(cp, plant))
+            times.append(time.perf_counter() - t0)
+        out[f"{name}_s"] = min(times)
         out[f"{name}_compile_s"] = c_s
         mem = compiled.memory_analysis()
         if mem is not None:
@@ -184,6 +192,9 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
     out["gradient_gains_over_forward"] = out["gradient_gains_s"] / out["forward_s"]
     out["gradient_over_forward"] = out["gradient_s"] / out["forward_s"]
     out["gradient_forward_mode_over_forward"] = out["gradient_forward_mode_s"] / out["forward_s"]
+    out["gradient_gains_forward_mode_over_forward"] = (
+        out["gradient_gains_forward_mode_s"] / out["forward_s"]
+    )
     out["n_gradient_params"] = len(jax.tree.leaves((cp, plant)))
     n_steps = spec.n_steps
     out["naive_storage_bytes"] = int(n_traj * n_steps * (4 * 4 + 9) * np.dtype(dtype).itemsize)
