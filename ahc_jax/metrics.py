@@ -60,7 +60,7 @@ def window(t_start=0.0, t_end=jnp.inf, softmax_temp=1e-3, dtype=jnp.float64) -> 
 
 
 class StepRows(NamedTuple):
-    """One block of per-step records [B]: what the metrics need."""
+    """One step's record (a scalar per member): what the metrics need."""
 
     dl: jax.Array
     z: jax.Array

@@ -240,18 +240,18 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         t = k.astype(dtype) * dt
         return (k < spec.n_steps) & (t >= win.t_start) & (t <= win.t_end)
 
-    def _tension(x):
+    def rope_tension(x):
         tens = pl.tension(plant, x)
         return jnp.maximum(tens, 0.0) if spec.rope_model == "slack" else tens
 
-    def _row(x, s, w, u, u_prev, u_cmd):
+    def metric_row(x, s, w, u, u_prev, u_cmd):
         """The metrics' record of one step of one member."""
         return mt.StepRows(
             dl=x[0],
             z=s[0],
             w=w,
             winch_speed=plant.winch_radius * jnp.abs(x[3]),
-            tension=_tension(x),
+            tension=rope_tension(x),
             u=u,
             du=jnp.abs(u - u_prev),
             saturated=jnp.abs(u_cmd) > sensors.u_max,
@@ -293,7 +293,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             du_lim = sensors.rate_max * dt
             u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
         x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)
-        acc = mt.accumulate(acc, _row(x, s_now, w0, u, u_prev, u_cmd), counted(k))
+        acc = mt.accumulate(acc, metric_row(x, s_now, w0, u, u_prev, u_cmd), counted(k))
         out = (x, u)
         # the crane tip is an output only when the step computes it (a rotating phasor);
         # on a precomputed grid the block already holds it
@@ -383,7 +383,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         acc = mt.merge(acc, acc_block, fail == 0)
         if spec.smooth_max:
             acc = mt.update_smooth(acc, xr[0], s[0], counted(k), fail == 0, win.softmax_temp)
-        out = (jnp.stack(s, -1), u, _tension(xr)) if spec.record else None
+        out = (jnp.stack(s, -1), u, rope_tension(xr)) if spec.record else None
         return (inner, fstate, (hist, aux_hist), acc, fail, k_fail), out
 
     carry, out = _scan_checkpointed(jax.checkpoint(block), carry0, nb)
