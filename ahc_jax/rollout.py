@@ -294,11 +294,9 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
         x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)
         acc = mt.accumulate(acc, metric_row(x, s_now, w0, u, u_prev, u_cmd), counted(k))
-        out = (x, u)
-        # the crane tip is an output only when the step computes it (a rotating phasor);
-        # on a precomputed grid the block already holds it
-        crane = (w0, wave3[0][0], wave3[0][1]) if rotating else ()
-        out = out + (crane, controller.aux(cs))
+        # the step's readings (9 signals at t_k) are its outputs for the history: only those
+        # of delayed groups that something reads survive dead-code elimination (PD: 2 of 9)
+        out = (s_now, u, controller.aux(cs))
         return (x_new, cs_new, u, s_now if keep_prev else (), fs, ph, acc), out
 
     def steps(c, xs):
@@ -359,9 +357,8 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             steps, inner + (ph0, acc0), (wave_xs, delayed, aux_in, noise, filtered, k)
         )
         inner_new, acc_block = inner_new[:-2], inner_new[-1]
-        xr, u = out[0], out[1]  # [B, n] each
-        w_r, wd_r, wdd_r = out[-2] if rotating else (wave_xs[0], *wave_xs[1][0])
-        aux_hist = dl.push_block(aux_hist, out[-1], b)
+        s, u, aux_rows = out  # the block's readings (9 × [B, n]), inputs [B, n]
+        aux_hist = dl.push_block(aux_hist, aux_rows, b)
         # Failure is checked once per block: a block that ends non-finite or beyond the bound is
         # undone (the run stays frozen at its last good block) and its steps are not counted.
         x_end = inner_new[0]
@@ -376,14 +373,12 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             (inner_new, fstate_new),
             (inner, fstate),
         )
-        # readings and per-step quantities that need no sequence: vectorised, once per block
-        s = signals(plant, xr, w_r, wd_r, wdd_r)
         hist = dl.push_block(hist, s, b)
         # the block's metrics count for the members whose block did not fail
         acc = mt.merge(acc, acc_block, fail == 0)
         if spec.smooth_max:
-            acc = mt.update_smooth(acc, xr[0], s[0], counted(k), fail == 0, win.softmax_temp)
-        out = (jnp.stack(s, -1), u, rope_tension(xr)) if spec.record else None
+            acc = mt.update_smooth(acc, s[2], s[0], counted(k), fail == 0, win.softmax_temp)
+        out = (jnp.stack(s, -1), u, rope_tension(s[2:6])) if spec.record else None
         return (inner, fstate, (hist, aux_hist), acc, fail, k_fail), out
 
     carry, out = _scan_checkpointed(jax.checkpoint(block), carry0, nb)
