@@ -405,9 +405,11 @@ def _held(sample, new, old):
 
 def _cache_block(block: int, row_bytes: int, budget: int = 1 << 20, floor: int = 50) -> int:
     """The engine's block: the largest divisor of the layout's ``block`` whose [block, members]
-    arrays stay within ``budget`` bytes (the per-block metric and history passes then run
-    in the 2 MiB L2 cache instead of memory: PD at 1024 members, 125-step blocks ran 1.4× the
-    1000-step ones, measured), but not below ``floor`` steps (per-block overhead)."""
+    arrays stay within ``budget`` bytes (the per-block passes, the history writes and delayed
+    reads, then run in the 2 MiB L2 cache instead of memory: PD at 1024 members, 125-step
+    blocks ran 1.4× the 1000-step ones, measured when the metrics were still reduced per
+    block; since they are accumulated in the step, 0.25-2 MiB budgets ran within the noise),
+    but not below ``floor`` steps (per-block overhead)."""
     target = budget // max(row_bytes, 1)
     if target >= block:
         return block
