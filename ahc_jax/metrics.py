@@ -94,6 +94,12 @@ class Acc(NamedTuple):
     sum_excess2: jax.Array
 
 
+#: how a block's accumulators combine with the run's (the smooth maxima aside)
+SUM_FIELDS: tuple[str, ...] = ("n", "sum_dl2", "sum_z2", "sum_w2", "n_slack", "sum_u2", "n_sat")
+SUM_FIELDS += ("tv_u", "sum_slack2", "sum_excess2")
+MAX_FIELDS = ("max_dl", "max_z", "max_t", "max_u", "max_speed")
+
+
 def init(dtype) -> Acc:
     z = jnp.zeros((), dtype)
     big = jnp.asarray(jnp.finfo(dtype).max, dtype)
@@ -111,8 +117,9 @@ def _lse_update(lse, v, mask):
 
 def accumulate(acc: Acc, r: StepRows, counted) -> Acc:
     """Fold one step (scalars per member) into a block's accumulators; ``counted``: whether
-    the step is inside the evaluation window and the run. The smooth maxima are left alone
-    (they need a shift per block, see :func:`update_smooth`)."""
+    the step is inside the evaluation window and the run. Left alone: the count ``n`` (the
+    same for every member, so the caller counts a block's steps once, not per member and
+    step) and the smooth maxima (they need a shift per block, see :func:`update_smooth`)."""
     big = jnp.finfo(r.dl.dtype).max
 
     def add(total, v):
@@ -122,7 +129,6 @@ def accumulate(acc: Acc, r: StepRows, counted) -> Acc:
         return jnp.maximum(current, jnp.where(counted, v, -big))
 
     return acc._replace(
-        n=add(acc.n, 1.0),
         sum_dl2=add(acc.sum_dl2, r.dl**2),
         max_dl=peak(acc.max_dl, jnp.abs(r.dl)),
         sum_z2=add(acc.sum_z2, r.z**2),
@@ -144,13 +150,12 @@ def accumulate(acc: Acc, r: StepRows, counted) -> Acc:
 def merge(total: Acc, block: Acc, ok) -> Acc:
     """``total`` with a block's accumulators folded in, for the members ``ok`` (a member whose
     block failed counts nothing from it: its steps may hold inf or NaN)."""
-    sums: tuple[str, ...] = ("n", "sum_dl2", "sum_z2", "sum_w2", "n_slack", "sum_u2", "n_sat")
-    sums += ("tv_u", "sum_slack2", "sum_excess2")
-    maxs = ("max_dl", "max_z", "max_t", "max_u", "max_speed")
-    out = {k: jnp.where(ok, getattr(total, k) + getattr(block, k), getattr(total, k)) for k in sums}
-    for k in maxs:
-        out[k] = jnp.where(ok, jnp.maximum(getattr(total, k), getattr(block, k)), getattr(total, k))
-    out["min_t"] = jnp.where(ok, jnp.minimum(total.min_t, block.min_t), total.min_t)
+    combine = {k: jnp.add for k in SUM_FIELDS} | {k: jnp.maximum for k in MAX_FIELDS}
+    combine["min_t"] = jnp.minimum
+    out = {
+        k: jnp.where(ok, op(getattr(total, k), getattr(block, k)), getattr(total, k))
+        for k, op in combine.items()
+    }
     return total._replace(**out)
 
 

@@ -375,9 +375,11 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         )
         hist = dl.push_block(hist, s, b)
         # the block's metrics count for the members whose block did not fail
+        in_block = counted(k)  # [B]
+        acc_block = acc_block._replace(n=acc_block.n + jnp.sum(in_block.astype(dtype)))
         acc = mt.merge(acc, acc_block, fail == 0)
         if spec.smooth_max:
-            acc = mt.update_smooth(acc, s[2], s[0], counted(k), fail == 0, win.softmax_temp)
+            acc = mt.update_smooth(acc, s[2], s[0], in_block, fail == 0, win.softmax_temp)
         out = (jnp.stack(s, -1), u, rope_tension(s[2:6])) if spec.record else None
         return (inner, fstate, (hist, aux_hist), acc, fail, k_fail), out
 
