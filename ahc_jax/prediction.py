@@ -27,17 +27,18 @@ def _lines(sea, omega_max: float, n_omega: int = N_OMEGA):
     return np.abs(oms), 0.5 * amps**2
 
 
-def autocovariance(sea, lags_s, omega_max: float = 6.0, n_omega: int = N_OMEGA):
-    """R(s) [m²] of the crane-tip heave at lags s [s], integrating S_w on (0, ω_max]."""
+def autocovariance(sea, lags_s, omega_max: float = 6.0, n_omega: int = N_OMEGA, order: int = 0):
+    """R(s) of the crane-tip heave (``order`` 1: of its rate ẇ, spectrum ω² S_w) at lags s [s],
+    integrating on (0, ω_max]."""
     om, var = _lines(sea, omega_max, n_omega)
-    return np.cos(np.outer(np.asarray(lags_s, float), om)) @ var
+    return np.cos(np.outer(np.asarray(lags_s, float), om)) @ (om ** (2 * order) * var)
 
 
-def _history_matrix(sea, p: int, lag_dt: float, omega_max: float, noise_floor: float):
+def _history_matrix(sea, p: int, lag_dt: float, omega_max: float, noise_floor: float, order=0):
     """(lags [p], R(0), Toeplitz matrix [p, p] of p history samples lag_dt apart, with the
     measurement-noise floor on its diagonal): the left side of the normal equations."""
     lags = np.arange(p) * lag_dt
-    r0 = autocovariance(sea, lags, omega_max)
+    r0 = autocovariance(sea, lags, omega_max, order=order)
     toe = r0[np.abs(np.subtract.outer(np.arange(p), np.arange(p)))]
     return lags, r0[0], toe + noise_floor**2 * r0[0] * np.eye(p)
 
@@ -69,6 +70,41 @@ def prediction_error(
 def efficiency_bound(sea: wv.SeaState, delay_s: float, **kw) -> float:
     """Best compensation efficiency any causal controller can reach: 1 − prediction error."""
     return 1.0 - prediction_error(sea, delay_s, **kw)
+
+
+def fir_taps(
+    sea,
+    delay_s: float,
+    n_taps: int,
+    sample_s: float,
+    omega_max: float = 6.0,
+    noise_floor: float = 1e-4,
+) -> np.ndarray:
+    """Taps h [n_taps] of the optimal linear predictor of the crane-tip rate ẇ(t) from the
+    measured rate τ = ``delay_s`` late, sampled every Δ = ``sample_s``: v̂(t) = Σ_j h_j
+    ẇ(t − τ − jΔ) (the law of :class:`ahc_jax.controllers.FIRFeedforward`; the same h predicts
+    ẅ). The normal equations of :func:`prediction_error` for the rate's autocovariance."""
+    _, _, toe = _history_matrix(sea, n_taps, sample_s, omega_max, noise_floor, order=1)
+    rhs = autocovariance(sea, delay_s + np.arange(n_taps) * sample_s, omega_max, order=1)
+    return np.linalg.solve(toe, rhs)
+
+
+def fir_whitening(
+    sea,
+    n_taps: int,
+    sample_s: float,
+    omega_max: float = 6.0,
+    floor: float = 1e-2,
+) -> np.ndarray:
+    """A basis W [n_taps, n_taps] for the FIR taps, h = W θ, in which the predictor's error
+    variance has the identity Hessian: W = L⁻ᵀ, L Lᵀ = T/R(0) + floor²·I, T the Toeplitz
+    autocovariance of the crane-tip rate sampled every Δ (:func:`fir_taps`). The taps of a
+    narrow-band sea are strongly correlated (T's eigenvalues span many decades), so a
+    gradient step in the taps themselves moves mostly along a few directions; ``floor`` (a
+    relative noise level) keeps the weakest directions from being amplified without bound."""
+    _, r0, toe = _history_matrix(sea, n_taps, sample_s, omega_max, floor, order=1)
+    chol = np.linalg.cholesky(toe / r0)
+    return np.linalg.inv(chol).T
 
 
 def wiener_table(

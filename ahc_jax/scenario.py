@@ -24,7 +24,7 @@ from . import metrics as mt
 from . import plant as pl
 from . import rollout as ro
 from . import waves as wv
-from .controllers import REGISTRY
+from .controllers import REGISTRY, FIRFeedforward
 from .controllers.model_based import ModelBased, StaticTable
 
 
@@ -343,11 +343,9 @@ def control_every(sc: Scenario) -> int:
     return every
 
 
-def _wiener_table(sc: Scenario, ctrl):
-    """The Wiener predictor's table for ``ctrl`` (its horizon, history and sampling), designed
-    for the scenario's own sea state: the spectrum of [wave], or a regular wave's lines."""
-    from . import prediction
-
+def _design_sea(sc: Scenario, what: str):
+    """The sea state a predictor is designed for: the spectrum of [wave], or a regular wave's
+    lines (``what`` names the setting that asks, for the error)."""
     typ = (sc.section("wave") or {}).get("type", "regular")
     sea: wv.SeaState | tuple
     if typ in ("jonswap", "pm"):
@@ -357,9 +355,18 @@ def _wiener_table(sc: Scenario, ctrl):
         sea = (np.asarray(wave.amplitudes), np.asarray(wave.omegas))
     else:
         raise ScenarioError(
-            f"[controller] predict = 'wiener': needs a design spectrum, and [wave] type = "
-            f"{typ!r} has none (use jonswap, pm or regular, or predict = 'harmonic')"
+            f"[controller] {what}: needs a design spectrum, and [wave] type = {typ!r} has none "
+            f"(use jonswap, pm or regular)"
         )
+    return sea
+
+
+def _wiener_table(sc: Scenario, ctrl):
+    """The Wiener predictor's table for ``ctrl`` (its horizon, history and sampling), designed
+    for the scenario's own sea state."""
+    from . import prediction
+
+    sea = _design_sea(sc, "predict = 'wiener'")
     m = int(round(ctrl.sample_s / sc.dt))
     every = control_every(sc)
     if m < 1 or m % every:
@@ -372,6 +379,26 @@ def _wiener_table(sc: Scenario, ctrl):
             sea, ctrl.crane_steps * sc.dt, sc.dt, ctrl.history_s, ctrl.sample_s, om_max
         )
     )
+
+
+def _fir_wiener_taps(sc: Scenario, ctrl) -> np.ndarray:
+    """``taps = "wiener"``: the optimal linear predictor of the crane-tip rate over the crane
+    channel's delay, for the scenario's sea state (:func:`ahc_jax.prediction.fir_taps`)."""
+    from . import prediction
+
+    sea = _design_sea(sc, "taps = 'wiener'")
+    om_max = float(sc.section("wave").get("omega_max", 6.0))
+    tau = delays(sc)["crane"]
+    return prediction.fir_taps(sea, tau, ctrl.n_taps, ctrl.sample_s, om_max)
+
+
+def _fir_basis(sc: Scenario, ctrl) -> np.ndarray:
+    """``tune_basis = "whitened"``: the taps' whitening basis for the scenario's sea state."""
+    from . import prediction
+
+    sea = _design_sea(sc, "tune_basis = 'whitened'")
+    om_max = float(sc.section("wave").get("omega_max", 6.0))
+    return prediction.fir_whitening(sea, ctrl.n_taps, ctrl.sample_s, om_max)
 
 
 def make_controller(sc: Scenario, override: str | None = None):
@@ -387,7 +414,9 @@ def make_controller(sc: Scenario, override: str | None = None):
     static_names = {f.name for f in dataclasses.fields(cls)}
     param_names = set(cls.Params._fields)
     _check_keys(
-        "controller", c, (static_names - {"wiener", "control_every"}) | param_names | {"type"}
+        "controller",
+        c,
+        (static_names - {"wiener", "basis", "control_every"}) | param_names | {"type"},
     )
     static = {k: v for k, v in c.items() if k in static_names}
     d = delays(sc)
@@ -409,6 +438,13 @@ def make_controller(sc: Scenario, override: str | None = None):
         ctrl = cls(**static)
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
+    if isinstance(ctrl, FIRFeedforward):
+        try:
+            ctrl.sample_steps(sc.dt)
+        except ValueError as e:
+            raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
+        if ctrl.tune_basis == "whitened":
+            ctrl = dataclasses.replace(ctrl, basis=StaticTable(_fir_basis(sc, ctrl)))
     if isinstance(ctrl, ModelBased) and ctrl.predict == "wiener" and ctrl.crane_steps > 0:
         ctrl = dataclasses.replace(ctrl, wiener=_wiener_table(sc, ctrl))
     plant = pl.make_params("thesis", sc.dtype, **plant_values(sc))
@@ -416,6 +452,8 @@ def make_controller(sc: Scenario, override: str | None = None):
     updates = {}
     for k in param_names & set(c):
         v = c[k]
+        if isinstance(ctrl, FIRFeedforward) and k == "taps" and v == "wiener":
+            v = _fir_wiener_taps(sc, ctrl)
         ref = np.asarray(getattr(params, k))
         try:
             arr = np.asarray(v, dtype=float)

@@ -1,6 +1,8 @@
 """Parameter transforms: the optimiser works on an unconstrained vector θ; the controller sees
 valid values. "log": p = exp(θ) (positive gains); ("bounded", lo, hi): p = lo + (hi − lo)·σ(θ)
-(horizons); "identity". Each controller declares its leaves' transforms
+(horizons); "identity"; ("linear", M): p = M θ for a vector leaf, M a
+:class:`~ahc_jax.controllers.base.StaticTable` (a basis in which the loss is better
+conditioned, e.g. whitened FIR taps). Each controller declares its leaves' transforms
 (:meth:`Controller.transforms`, default "log"); ``[tune] bounds`` overrides them.
 """
 
@@ -18,6 +20,8 @@ def _forward(kind, theta):
         return jnp.exp(theta)
     if kind == "identity":
         return theta
+    if kind[0] == "linear":
+        return jnp.asarray(kind[1].a, theta.dtype) @ theta
     _, lo, hi = kind
     return lo + (hi - lo) * jax.nn.sigmoid(theta)
 
@@ -30,6 +34,8 @@ def _inverse(kind, p):
         return np.log(p)
     if kind == "identity":
         return p
+    if kind[0] == "linear":
+        return np.linalg.solve(kind[1].a, np.ravel(p))
     _, lo, hi = kind
     if np.any(p <= lo) or np.any(p >= hi):
         raise ValueError(f"= {p.tolist()} must lie strictly inside its bounds ({lo}, {hi})")
@@ -42,7 +48,7 @@ class ParamMap:
     """Which params leaves are tuned, their transforms, and the fixed rest."""
 
     names: tuple[str, ...]
-    kinds: tuple  # per name: "log" | "identity" | ("bounded", lo, hi)
+    kinds: tuple  # per name: "log" | "identity" | ("bounded", lo, hi) | ("linear", M)
     shapes: tuple[tuple[int, ...], ...]
 
     @property

@@ -34,6 +34,7 @@ import csv
 import hashlib
 import io as _io
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -417,7 +418,7 @@ def _baseline(
     n = int(theta0.size)
     lam = cmaes.popsize(n)
     gens = max(1, int(c.baseline_budget * grad_rollouts / (lam * c.n_members)))
-    eval_every = max(1, gens // 10)
+    eval_every = max(1, gens // 40)  # a fine curve: the rollouts to reach a loss are read off it
     pop = jax.jit(jax.vmap(lambda th, k, fl: obj(th, k, fl)[0], in_axes=(0, None, None)))
     train_key = jax.random.key(c.seed)
     path = out / "baseline_checkpoint.npz"
@@ -466,6 +467,19 @@ def _baseline(
         speedup, bound = cma_to_grad / grad_to_grad, "="
     else:
         speedup, bound = (lam * c.n_members * gens) / grad_to_grad if grad_to_grad else None, ">="
+    # the other way round (issue 4's target): the rollouts the gradient needs to reach the best
+    # held-out loss CMA-ES found (its mean's held-out loss is not monotone), against the
+    # rollouts CMA-ES took to find it; both read off the held-out curves, so each is an upper
+    # bound by up to one evaluation interval
+    cma_best = min(r[2] for r in curve)
+    cma_to_best = first(curve, cma_best)
+    grad_to_best = first(grad_heldout, cma_best)
+    if grad_to_best is None:
+        at_best = None
+    elif grad_to_best == 0:
+        at_best = math.inf  # the start was already as good
+    else:
+        at_best = cma_to_best / grad_to_best
     return {
         "method": "cma-es",
         "popsize": lam,
@@ -481,6 +495,10 @@ def _baseline(
         "gradient_rollouts_to_reach_baseline_final": grad_to_cma,
         "rollout_ratio_baseline_over_gradient": speedup,
         "rollout_ratio_is": bound,
+        "heldout_best_loss": cma_best,
+        "rollouts_to_reach_best": cma_to_best,
+        "gradient_rollouts_to_reach_baseline_best": grad_to_best,
+        "rollout_ratio_at_baseline_best": at_best,
         "curve": curve,
     }
 
@@ -560,6 +578,12 @@ def main(args) -> int:
             f"[tune] CMA-ES: held-out {bl['heldout_final_loss']:.5g} after {bl['rollouts']} rollouts "
             f"({bl['wall_s']:.0f} s); rollouts ratio CMA/gradient {bl['rollout_ratio_is']} "
             f"{bl['rollout_ratio_baseline_over_gradient']}"
+        )
+        print(
+            f"[tune] CMA-ES best held-out {bl['heldout_best_loss']:.5g} after "
+            f"{bl['rollouts_to_reach_best']} rollouts; the gradient reached it after "
+            f"{bl['gradient_rollouts_to_reach_baseline_best']} (ratio "
+            f"{bl['rollout_ratio_at_baseline_best']})"
         )
     print(
         f"[tune] wrote {args.out}/result.json, tuned.toml, history.csv, loss.png, before_after.png"

@@ -70,6 +70,11 @@ BAD = [
         "predict",
     ),
     ('[controller]\ntype = "smc"\npredict = "wiener"\nsample_s = 0.0\n', "sample_s"),
+    (
+        '[wave]\ntype = "record"\npath = "ok.csv"\n[controller]\ntype = "fir"\ntaps = "wiener"\n',
+        "taps",
+    ),
+    ('[controller]\ntype = "fir"\nsample_s = 0.0105\n', "sample_s"),
 ]
 
 

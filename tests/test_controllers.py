@@ -242,3 +242,110 @@ def test_slower_control_period_keeps_delay_compensation():
     assert np.max(np.abs(dl[t >= 10.0])) < 5e-3
     with pytest.raises(scn.ScenarioError, match="delay_steps = 1000"):
         built(0.003)
+
+
+def _fir_scenario(controller, t_final=20.0, period=None):
+    from ahc_jax import scenario as scn
+
+    raw = {
+        "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0, "rao": {}},
+        "sensors": {"delay": 0.5},
+        "controller": controller,
+        "sim": {"t_final": t_final} | ({"control_period": period} if period else {}),
+    }
+    sc = scn.Scenario("fir", raw)
+    scn.validate(sc)
+    return sc
+
+
+def test_fir_with_a_unit_newest_tap_is_the_plain_feedforward():
+    """taps = (1, 0, …): the FIR law is the feedforward law on the delayed readings, on an
+    ensemble of irregular seas (the same metrics to round-off); with a control period of 5 ms
+    too."""
+    from ahc_jax import scenario as scn
+
+    for period in (None, 0.005):
+        out = []
+        for ctrl in ({"type": "feedforward"}, {"type": "fir", "n_taps": 8, "sample_s": 0.1}):
+            b = scn.build(_fir_scenario(ctrl, 20.0, period), record=False, n_members=3)
+            args = (b.plant, b.ctrl_params, b.wave, b.sensors, b.window, b.key)
+            r = ro.simulate_ensemble(b.controller, b.spec, *args)
+            assert np.all(np.asarray(r.status) == 0)
+            out.append({k: np.asarray(r.metrics[k]) for k in ("rms_payload_heave", "rms_u")})
+        for k in out[0]:
+            np.testing.assert_allclose(out[1][k], out[0][k], rtol=1e-12, err_msg=k)
+        assert np.all(out[0]["rms_u"] > 0.1)
+
+
+def test_fir_taps_are_exact_delays_of_linear_signals():
+    """Tap j of the FIR history reads the crane-tip rate jΔ ago exactly for a signal linear in
+    time (interpolated between samples), once the history has filled; â reads ẅ the same way."""
+    from ahc_jax.controllers import FIRFeedforward
+
+    ctrl = FIRFeedforward(n_taps=5, sample_s=0.02)
+    plant = pl.make_params()
+    dt = 1e-3
+    fs = ctrl.crane_init(None, plant, dt)
+    k = np.arange(400)
+    t = k * dt
+    wd, wdd = 0.3 + 0.7 * t, -1.0 + 2.0 * t
+    for j in range(5):
+        cp = ctrl.default_params(plant, dt)._replace(taps=jnp.zeros(5).at[j].set(1.0))
+
+        def body(fs, x, cp=cp):
+            ti, a, b = x
+            out, fs = ctrl.crane_filter(cp, fs, ro.CraneReading(a * 0.0, a, b), ti, dt)
+            return fs, out
+
+        _, (v, a) = jax.lax.scan(body, fs, (jnp.asarray(t), jnp.asarray(wd), jnp.asarray(wdd)))
+        full = t >= 5 * 0.02
+        np.testing.assert_allclose(
+            np.asarray(v)[full], (0.3 + 0.7 * (t - 0.02 * j))[full], atol=1e-12
+        )
+        np.testing.assert_allclose(
+            np.asarray(a)[full], (-1.0 + 2.0 * (t - 0.02 * j))[full], atol=1e-12
+        )
+
+
+@pytest.mark.parametrize(
+    "bad,needle",
+    [
+        ({"sample_s": 0.2505}, r"\[controller\] sample_s = 0.2505: must be a multiple of the"),
+        ({"n_taps": 0}, r"\[controller\] n_taps = 0: must be an integer >= 1"),
+        ({"taps": [1.0, 0.0]}, r"\[controller\] taps: must be an array of shape \[32\]"),
+    ],
+)
+def test_fir_bad_settings_are_refused_by_name(bad, needle):
+    from ahc_jax import scenario as scn
+
+    with pytest.raises(scn.ScenarioError, match=needle):
+        _fir_scenario({"type": "fir", **bad})
+
+
+def test_fir_wiener_taps_predict_a_regular_wave_and_beat_the_plain_feedforward():
+    """prediction.fir_taps: on one sine the optimal FIR predicts the crane-tip rate over the
+    delay exactly (to the noise floor); on a JONSWAP sea its taps (``taps = "wiener"``) leave
+    less payload heave than the plain feedforward (taps = (1, 0, …)), in the closed loop."""
+    from ahc_jax import prediction
+    from ahc_jax import scenario as scn
+    from ahc_jax import simulate_cmd as simc
+
+    tau, d = 1.0, 0.25
+    h = prediction.fir_taps((np.asarray([0.5]), np.asarray([0.7])), tau, 4, d)
+    t = np.linspace(20.0, 40.0, 501)
+    rate = lambda s: 0.35 * np.cos(0.7 * s + 0.3)  # noqa: E731
+    pred = sum(h[j] * rate(t - tau - j * d) for j in range(4))
+    np.testing.assert_allclose(pred, rate(t), atol=1e-3 * 0.35)
+    eff = {}
+    for taps in ("plain", "wiener"):
+        ctrl = {"type": "fir"} | ({"taps": "wiener"} if taps == "wiener" else {})
+        raw = {
+            "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0, "seed": 2, "rao": {}},
+            "sensors": {"delay": 1.0},
+            "controller": ctrl,
+            "sim": {"t_final": 60.0, "t_eval_start": 15.0},
+        }
+        _, res = simc.run_scenario(scn.Scenario(taps, raw))
+        assert int(res.status) == 0
+        eff[taps] = float(res.metrics["compensation_efficiency"])
+    assert eff["plain"] + 0.3 < eff["wiener"] < simc.efficiency_bound_for(scn.Scenario("b", raw))

@@ -36,27 +36,45 @@ def _sc(controller=SMC, t_final=4.0, delay=0.3, tune=None, wave=JS):
     return sc
 
 
+def _gradients_three_ways(obj, key, h):
+    """(forward-mode, reverse-mode, central-difference) gradients of ``obj`` at its start; the
+    two modes' loss values agree."""
+    theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+    (v, _), g_fwd = jax.jit(value_and_grad(obj, "forward"))(theta, key, 10.0)
+    (v2, _), g_rev = jax.jit(value_and_grad(obj, "reverse"))(theta, key, 10.0)
+    assert float(v) == pytest.approx(float(v2), rel=1e-12)
+    f = jax.jit(lambda th: obj(th, key, 10.0)[0])
+    fd = np.array(
+        [(f(theta.at[i].add(h)) - f(theta.at[i].add(-h))) / (2 * h) for i in range(theta.size)]
+    )
+    return np.asarray(g_fwd), np.asarray(g_rev), fd
+
+
 def test_objective_gradient_matches_finite_differences():
     """Forward-mode and reverse-mode gradients of a weighted, smooth-max loss through the
     delayed closed loop (Smith predictor, harmonic predictor, tanh switching) agree with each
     other and with central differences."""
     loss = LossSpec.make("max_abs_payload_heave", {"rms_u": 0.01, "rms_slack_tension": 1e-6})
     obj = make_objective(_sc(), None, loss, n_members=2)
-    theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
-    key = jax.random.key(3)
-    (v, _), g_fwd = jax.jit(value_and_grad(obj, "forward"))(theta, key, 10.0)
-    (v2, _), g_rev = jax.jit(value_and_grad(obj, "reverse"))(theta, key, 10.0)
-    assert float(v) == pytest.approx(float(v2), rel=1e-12)
+    g_fwd, g_rev, fd = _gradients_three_ways(obj, jax.random.key(3), 1e-4)
     np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-7, atol=1e-12)
-    f = jax.jit(lambda th: obj(th, key, 10.0)[0])
-    h = 1e-4
-    fd = np.array(
-        [(f(theta.at[i].add(h)) - f(theta.at[i].add(-h))) / (2 * h) for i in range(theta.size)]
-    )
     # tanh switching: gradients are not silently zero (φ's is ~1e-8 here: s stays well inside
     # the boundary layer); each component, however small, agrees with the differences
     assert np.all(np.abs(g_fwd) > 1e-12)
     np.testing.assert_allclose(g_fwd, fd, rtol=1e-4, atol=1e-13)
+
+
+def test_fir_taps_gradient_matches_finite_differences():
+    """The many-parameter controller: reverse- and forward-mode gradients w.r.t. the 8 FIR taps
+    and k_pos agree with each other and with central differences of the loss (the gradients
+    run the crane filter per block, the plain loss in the step)."""
+    fir = {"type": "fir", "n_taps": 8, "sample_s": 0.1}
+    obj = make_objective(_sc(fir, t_final=3.0), None, LossSpec.make("rms_payload_heave"), 2)
+    assert obj.param_map.size == 9  # 8 taps and k_pos
+    g_fwd, g_rev, fd = _gradients_three_ways(obj, jax.random.key(5), 1e-5)
+    np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-9, atol=1e-14)
+    assert np.all(np.abs(g_rev[:4]) > 1e-6)  # the newest taps matter over a 3 s run
+    np.testing.assert_allclose(g_rev, fd, rtol=1e-5, atol=1e-10)
 
 
 def test_array_leaf_of_the_wrong_shape_is_rejected():
@@ -185,6 +203,37 @@ def test_transforms_roundtrip_and_bounds():
         make_param_map(b.controller, b.ctrl_params, ["gain"])
 
 
+def test_whitened_fir_basis_roundtrips_and_conditions_the_taps():
+    """tune_basis = "whitened": θ ↔ taps round-trips through the ("linear", W) transform, and
+    W conditions the taps: the normalised autocovariance T of the sampled crane-tip rate (the
+    predictor error's Hessian) has eigenvalues λ spanning many decades for 32 taps of the
+    JONSWAP sea; in θ they are λ/(λ + floor²), so every direction above the floor has one
+    within a factor 2 of 1, and those below it stay small instead of being amplified."""
+    from ahc_jax import prediction
+
+    fir = {"type": "fir", "tune_basis": "whitened", "taps": "wiener"}
+    b = scn.build(_sc(fir, delay=1.0), record=False)
+    pm = make_param_map(b.controller, b.ctrl_params, ["taps"])
+    th = pm.to_theta(b.ctrl_params)
+    back = pm.to_params(jnp.asarray(th), b.ctrl_params)
+    np.testing.assert_allclose(back.taps, b.ctrl_params.taps, rtol=1e-9, atol=1e-9)
+    w = b.controller.basis.a
+    sea = scn.sea_state(_sc(fir, delay=1.0))
+    lags = np.arange(32) * 0.25
+    r = prediction.autocovariance(sea, lags, order=1)
+    t = r[np.abs(np.subtract.outer(np.arange(32), np.arange(32)))] / r[0]
+    lam = np.linalg.eigvalsh(t)
+    signal = lam > 1e-4  # floor² of fir_whitening's default floor 1e-2
+    assert signal.sum() >= 4 and lam[signal].max() / lam[signal].min() > 100
+    mu = np.sort(np.linalg.eigvalsh(w.T @ t @ w))
+    np.testing.assert_allclose(mu, np.sort(lam / (lam + 1e-4)), atol=1e-9)
+    assert np.all(mu[-signal.sum() :] >= 0.5) and np.all(mu <= 1.0 + 1e-12)
+    # the whitened θ is what CMA-ES and Adam move; without the basis the taps themselves
+    plain = scn.build(_sc({"type": "fir"}), record=False)
+    assert plain.controller.basis is None
+    assert make_param_map(plain.controller, plain.ctrl_params).kinds[0] == "identity"
+
+
 def test_cmaes_minimises_a_rotated_quadratic():
     rng = np.random.default_rng(0)
     q, _ = np.linalg.qr(rng.standard_normal((4, 4)))
@@ -231,6 +280,31 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     # the tuned scenario runs and carries the tuned gains
     tuned = scn.load(tmp_path / "full" / "tuned.toml")
     assert tuned.section("controller")["kp"] == pytest.approx(r["params"]["kp"])
+
+
+def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
+    """A many-parameter tune (6 FIR taps) with the CMA-ES baseline: both held-out curves are
+    written, the rollout ratios are read off them consistently, and tuned.toml carries the taps
+    as an array that `ahc simulate` accepts."""
+    fir = {"type": "fir", "n_taps": 6, "sample_s": 0.2}
+    tune = {**TUNE, "params": ["taps"], "learning_rate": 0.05, "baseline": "cma"}
+    res = tn.tune(_sc(fir, t_final=3.0, delay=0.3, tune=tune), tmp_path, progress=False)
+    bl = res["baseline"]
+    assert (tmp_path / "baseline_checkpoint.npz").exists() and bl["popsize"] == cmaes.popsize(6)
+    curve = np.asarray(bl["curve"])
+    assert bl["heldout_best_loss"] == pytest.approx(curve[:, 2].min())
+    assert bl["rollouts_to_reach_best"] == curve[np.argmin(curve[:, 2]), 1]
+    grad = np.asarray(res["heldout_curve"])
+    if bl["gradient_rollouts_to_reach_baseline_best"] is not None:
+        reached = grad[grad[:, 2] <= bl["heldout_best_loss"], 1]
+        assert bl["gradient_rollouts_to_reach_baseline_best"] == reached[0]
+    if bl["rollout_ratio_at_baseline_best"] not in (None, float("inf")):
+        assert bl["rollout_ratio_at_baseline_best"] == pytest.approx(
+            bl["rollouts_to_reach_best"] / bl["gradient_rollouts_to_reach_baseline_best"]
+        )
+    tuned = scn.load(tmp_path / "tuned.toml")
+    assert tuned.section("controller")["taps"] == pytest.approx(res["params"]["taps"])
+    assert len(res["params"]["taps"]) == 6
 
 
 @pytest.mark.parametrize(

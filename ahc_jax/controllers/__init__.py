@@ -6,6 +6,7 @@ from .basic import PD as PD
 from .basic import Feedforward as Feedforward
 from .basic import NoControl as NoControl
 from .basic import OpenLoop as OpenLoop
+from .fir import FIRFeedforward as FIRFeedforward
 from .model_based import NGPC as NGPC
 from .model_based import SMC as SMC
 from .model_based import SMCNGPC as SMCNGPC
@@ -13,5 +14,15 @@ from .model_based import FeedbackLinearisingPD as FeedbackLinearisingPD
 
 REGISTRY: dict[str, type[Controller]] = {
     c.name: c
-    for c in (NoControl, OpenLoop, PD, Feedforward, FeedbackLinearisingPD, SMC, NGPC, SMCNGPC)
+    for c in (
+        NoControl,
+        OpenLoop,
+        PD,
+        Feedforward,
+        FIRFeedforward,
+        FeedbackLinearisingPD,
+        SMC,
+        NGPC,
+        SMCNGPC,
+    )
 }

@@ -27,10 +27,12 @@ step); otherwise it runs in the step.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
 
 import jax
+import numpy as np
 
 
 class Measurement(NamedTuple):
@@ -94,9 +96,33 @@ class Controller:
 
     def transforms(self) -> dict:
         """How a tuner keeps each params leaf valid: "log" (positive, the default),
-        "identity", or ("bounded", lo, hi)."""
+        "identity", ("bounded", lo, hi), or ("linear", M): leaf = M θ (a vector leaf tuned in
+        another basis)."""
         return {}
 
     def tunable(self) -> tuple[str, ...]:
         """Names of the params leaves a tuner may change (default: all)."""
         return tuple(self.Params._fields)
+
+
+class StaticTable:
+    """A constant array held as a static controller setting (hashed by its bytes, so the
+    controller stays a valid static jit argument); it enters the graph as a constant."""
+
+    def __init__(self, a):
+        self.a = np.ascontiguousarray(a, float)
+        self._h = hash((self.a.shape, hashlib.sha1(self.a.tobytes()).hexdigest()))
+
+    def __hash__(self):
+        return self._h
+
+    def __eq__(self, other):
+        return (
+            isinstance(other, StaticTable)
+            and self._h == other._h
+            and self.a.shape == other.a.shape
+            and bool(np.array_equal(self.a, other.a))
+        )
+
+    def __repr__(self):
+        return f"StaticTable{self.a.shape}"

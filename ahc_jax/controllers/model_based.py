@@ -21,18 +21,16 @@ e^(i) carries the crane tip's own time derivatives. Crane-tip jerk comes from th
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .. import lie
 from .. import plant as pl
-from .base import Controller, CraneReading
+from .base import Controller, CraneReading, StaticTable
 
 SWITCHING = ("sgn", "sat", "tanh")
 
@@ -75,29 +73,6 @@ def switch(s, phi, kind: str):
 
 
 PREDICTORS = ("none", "taylor", "harmonic", "wiener")
-
-
-class StaticTable:
-    """A constant array held as a static controller setting (hashed by its bytes, so the
-    controller stays a valid static jit argument); it enters the graph as a constant."""
-
-    def __init__(self, a):
-        self.a = np.ascontiguousarray(a, float)
-        self._h = hash((self.a.shape, hashlib.sha1(self.a.tobytes()).hexdigest()))
-
-    def __hash__(self):
-        return self._h
-
-    def __eq__(self, other):
-        return (
-            isinstance(other, StaticTable)
-            and self._h == other._h
-            and self.a.shape == other.a.shape
-            and bool(np.array_equal(self.a, other.a))
-        )
-
-    def __repr__(self):
-        return f"StaticTable{self.a.shape}"
 
 
 class ModelState(NamedTuple):

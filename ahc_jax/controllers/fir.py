@@ -1,0 +1,117 @@
+"""Crane-tip feedforward through a tunable FIR predictor (``type = "fir"``).
+
+The :class:`~ahc_jax.controllers.basic.Feedforward` law u = −(ẇ + T_w ẅ + k_pos·top)/(r_w K_w)
+cancels the crane tip through the winch lag, but under a delay τ it cancels the motion of τ
+ago. Here ẇ and ẅ are replaced by the outputs of one linear filter of the measured (delayed)
+crane-tip rate and acceleration histories::
+
+    v̂(t) = Σ_j h_j ẇ_m(t − jΔ),     â(t) = Σ_j h_j ẅ_m(t − jΔ),     j = 0 … p−1
+
+with the taps h (``taps``, a params leaf of ``n_taps`` entries, one every ``sample_s`` = Δ):
+the same filter on both, so â is the derivative of v̂. The history is sampled every Δ; tap 0 is
+the present reading and tap j ≥ 1 is interpolated linearly between the two samples around
+t − jΔ, so v̂ is continuous in time and each tap an exact delay of jΔ for signals linear over Δ. h = (1, 0, …) is the plain feedforward; the predictor
+that cancels the delay is for a tuner to find (h enters u linearly, so for the linear plant
+the RMS loss is quadratic in h: a smooth, many-parameter problem, where a gradient pays off).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .base import Controller, CraneReading, Measurement, StaticTable
+
+
+class FIRParams(NamedTuple):
+    taps: jax.Array  # [n_taps] weights of the crane-tip history, newest first
+    k_pos: jax.Array  # 1/s: slow pull-back of the rope top to its rest depth
+
+
+class FIRState(NamedTuple):
+    """The sampled histories of the measured ẇ and ẅ, newest first ([n_taps] each)."""
+
+    wd: jax.Array
+    wdd: jax.Array
+
+
+@dataclass(frozen=True)
+class FIRFeedforward(Controller):
+    """u = −(v̂ + T_w â + k_pos (r_w ψ + w))/(r_w K_w), v̂ and â the FIR of the module doc."""
+
+    n_taps: int = 32
+    sample_s: float = 0.25
+    tune_basis: str = "taps"  # what a tuner moves: the taps, or "whitened" coordinates
+    basis: StaticTable | None = None  # [n_taps, n_taps] taps = B θ ("whitened"; set by the
+    # scenario from the design sea state, :func:`ahc_jax.prediction.fir_whitening`)
+    control_every: int = 1  # steps per controller update: the sampling must fall on updates
+    name: ClassVar[str] = "fir"
+    Params: ClassVar = FIRParams
+
+    def __post_init__(self):
+        if isinstance(self.n_taps, bool) or not isinstance(self.n_taps, int) or self.n_taps < 1:
+            raise ValueError(f"controller.n_taps = {self.n_taps!r}: must be an integer >= 1")
+        v = self.sample_s
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+            raise ValueError(f"controller.sample_s = {v!r}: must be > 0")
+        if self.tune_basis not in ("taps", "whitened"):
+            raise ValueError(
+                f"controller.tune_basis = {self.tune_basis!r}: use 'taps' or 'whitened'"
+            )
+        if not isinstance(self.control_every, int) or self.control_every < 1:
+            raise ValueError(f"controller.control_every = {self.control_every!r}: must be >= 1")
+
+    def sample_steps(self, dt: float) -> int:
+        """m: simulation steps per sample of the history (ValueError unless Δ is a whole number
+        of control periods: the history must be shifted on a controller update)."""
+        m = int(round(self.sample_s / dt))
+        if m < 1 or abs(m * dt - self.sample_s) > 1e-9 * self.sample_s or m % self.control_every:
+            raise ValueError(
+                f"controller.sample_s = {self.sample_s}: must be a multiple of the control "
+                f"period ({self.control_every * dt:g} s)"
+            )
+        return m
+
+    def default_params(self, plant, dt):
+        dtype = plant.equivalent_mass.dtype
+        taps = jnp.zeros(self.n_taps, dtype).at[0].set(1.0)
+        return FIRParams(taps, jnp.asarray(0.2, dtype))
+
+    def transforms(self):
+        if self.tune_basis == "taps":
+            return {"taps": "identity"}
+        if self.basis is None:
+            raise ValueError(
+                "controller.tune_basis = 'whitened': needs its basis (ahc_jax.prediction."
+                "fir_whitening of a design sea state; the scenario builds it from [wave])"
+            )
+        return {"taps": ("linear", self.basis)}
+
+    def crane_init(self, params, plant, dt):
+        z = jnp.zeros(self.n_taps, plant.equivalent_mass.dtype)
+        return FIRState(z, z)
+
+    def crane_filter(self, params, state: FIRState, meas: CraneReading, t, dt):
+        """((v̂, â), the updated histories) from this step's crane-tip readings."""
+        m = self.sample_steps(dt)
+        i = jnp.round(t / dt).astype(jnp.int32) % m
+        alpha = i.astype(meas.wd.dtype) / m  # fraction of Δ since the last sample
+
+        def line(hist, now):
+            hist = jnp.where(i == 0, jnp.concatenate([now[None], hist[:-1]]), hist)
+            # t − jΔ lies between the samples hist[j] and hist[j − 1], α of the way to the newer
+            at = (1.0 - alpha) * hist[1:] + alpha * hist[:-1]
+            return hist, jnp.concatenate([now[None], at])  # ≈ signal(t − jΔ), j = 0 … p−1
+
+        wd_hist, wd_at = line(state.wd, meas.wd)
+        wdd_hist, wdd_at = line(state.wdd, meas.wdd)
+        return (params.taps @ wd_at, params.taps @ wdd_at), FIRState(wd_hist, wdd_hist)
+
+    def step(self, params, state, meas: Measurement, plant, t, dt):
+        v, a = meas.filtered
+        top = plant.winch_radius * meas.psi + meas.w
+        u = -(v + plant.winch_time_constant * a + params.k_pos * top)
+        return u / (plant.winch_radius * plant.winch_gain), state
