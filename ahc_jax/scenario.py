@@ -25,7 +25,8 @@ from . import plant as pl
 from . import rollout as ro
 from . import waves as wv
 from .controllers import REGISTRY, FIRFeedforward
-from .controllers.model_based import ModelBased, StaticTable
+from .controllers.base import StaticTable
+from .controllers.model_based import ModelBased
 
 
 class ScenarioError(ValueError):
@@ -343,9 +344,9 @@ def control_every(sc: Scenario) -> int:
     return every
 
 
-def _design_sea(sc: Scenario, what: str):
+def _design_sea(sc: Scenario, what: str, instead: str = ""):
     """The sea state a predictor is designed for: the spectrum of [wave], or a regular wave's
-    lines (``what`` names the setting that asks, for the error)."""
+    lines (``what`` names the setting that asks, ``instead`` an alternative, for the error)."""
     typ = (sc.section("wave") or {}).get("type", "regular")
     sea: wv.SeaState | tuple
     if typ in ("jonswap", "pm"):
@@ -356,7 +357,7 @@ def _design_sea(sc: Scenario, what: str):
     else:
         raise ScenarioError(
             f"[controller] {what}: needs a design spectrum, and [wave] type = {typ!r} has none "
-            f"(use jonswap, pm or regular)"
+            f"(use jonswap, pm or regular{instead})"
         )
     return sea
 
@@ -366,7 +367,7 @@ def _wiener_table(sc: Scenario, ctrl):
     for the scenario's own sea state."""
     from . import prediction
 
-    sea = _design_sea(sc, "predict = 'wiener'")
+    sea = _design_sea(sc, "predict = 'wiener'", ", or predict = 'harmonic'")
     m = int(round(ctrl.sample_s / sc.dt))
     every = control_every(sc)
     if m < 1 or m % every:

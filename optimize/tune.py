@@ -34,7 +34,6 @@ import csv
 import hashlib
 import io as _io
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -474,12 +473,8 @@ def _baseline(
     cma_best = min(r[2] for r in curve)
     cma_to_best = first(curve, cma_best)
     grad_to_best = first(grad_heldout, cma_best)
-    if grad_to_best is None:
-        at_best = None
-    elif grad_to_best == 0:
-        at_best = math.inf  # the start was already as good
-    else:
-        at_best = cma_to_best / grad_to_best
+    # (None when the gradient never got there, or when the start was already as good)
+    at_best = cma_to_best / grad_to_best if grad_to_best else None
     return {
         "method": "cma-es",
         "popsize": lam,

@@ -298,7 +298,7 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
     if bl["gradient_rollouts_to_reach_baseline_best"] is not None:
         reached = grad[grad[:, 2] <= bl["heldout_best_loss"], 1]
         assert bl["gradient_rollouts_to_reach_baseline_best"] == reached[0]
-    if bl["rollout_ratio_at_baseline_best"] not in (None, float("inf")):
+    if bl["rollout_ratio_at_baseline_best"] is not None:
         assert bl["rollout_ratio_at_baseline_best"] == pytest.approx(
             bl["rollouts_to_reach_best"] / bl["gradient_rollouts_to_reach_baseline_best"]
         )

@@ -106,6 +106,12 @@ class Feedforward(Controller):
         return FeedforwardParams(jnp.asarray(0.2, plant.equivalent_mass.dtype))
 
     def step(self, params, state, meas: Measurement, plant, t, dt):
-        top = plant.winch_radius * meas.psi + meas.w
-        u = -(meas.wd + plant.winch_time_constant * meas.wdd + params.k_pos * top)
-        return u / (plant.winch_radius * plant.winch_gain), state
+        return cancel_crane_tip(plant, meas, meas.wd, meas.wdd, params.k_pos), state
+
+
+def cancel_crane_tip(plant, meas: Measurement, wd, wdd, k_pos):
+    """The feedforward law u = −(ẇ + T_w ẅ + k_pos (r_w ψ + w))/(r_w K_w) for a crane-tip rate
+    and acceleration (measured, or predicted), with the measured rope top r_w ψ + w."""
+    top = plant.winch_radius * meas.psi + meas.w
+    u = -(wd + plant.winch_time_constant * wdd + k_pos * top)
+    return u / (plant.winch_radius * plant.winch_gain)

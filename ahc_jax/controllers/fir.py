@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from .base import Controller, CraneReading, Measurement, StaticTable
+from .basic import cancel_crane_tip
 
 
 class FIRParams(NamedTuple):
@@ -112,6 +113,4 @@ class FIRFeedforward(Controller):
 
     def step(self, params, state, meas: Measurement, plant, t, dt):
         v, a = meas.filtered
-        top = plant.winch_radius * meas.psi + meas.w
-        u = -(v + plant.winch_time_constant * a + params.k_pos * top)
-        return u / (plant.winch_radius * plant.winch_gain), state
+        return cancel_crane_tip(plant, meas, v, a, params.k_pos), state
