@@ -76,6 +76,11 @@ CASES: list[tuple[str, dict, Any, Any, float | None, str]] = [
     ("smc-tuned-js6-delay", _js(6.0), 1.0, "smc-payload-harmonic-js9-delay", None, "-"),
     ("smc-tuned-wiener-js9-delay", _js(9.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     ("smc-tuned-wiener-js6-delay", _js(6.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
+    # crane-tip feedforward through a 32-tap FIR predictor: the spectrum's optimal predictor
+    # (designed for each sea), and the taps tuned on Tp 9 s (jonswap-tp9-delay-fir.toml)
+    ("fir-wiener-js9-delay", _js(9.0), 1.0, {"type": "fir", "taps": "wiener"}, None, "-"),
+    ("fir-tuned-js9-delay", _js(9.0), 1.0, "fir-js9-delay", None, "-"),
+    ("fir-tuned-js6-delay", _js(6.0), 1.0, "fir-js9-delay", None, "-"),
 ]
 EXTRA_ROWS = (
     "max_abs_payload_heave",
@@ -122,9 +127,9 @@ def _gains(b, source=None) -> str:
         for k, v in zip(p._fields, p, strict=True)
     ]
     c = b.controller
-    skip = {"wiener"} | (
-        set() if getattr(c, "predict", "") == "wiener" else {"history_s", "sample_s"}
-    )
+    # the predictors' tables are not printed, nor the Wiener sampling of a controller without it
+    unused = getattr(c, "predict", "wiener") != "wiener"
+    skip = {"wiener", "basis"} | ({"history_s", "sample_s"} if unused else set())
     static = {
         k: v
         for k, v in vars(c).items()
