@@ -226,3 +226,32 @@ def test_runner_is_shared_across_sea_states_unless_the_controller_is_designed_fo
         cfg = sw.parse(sc)
         keys[pred] = {sw._runner_key(sw.cell_scenario(sc, cfg, c)) for c in sw.cells(cfg)}
     assert len(keys["harmonic"]) == 1 and len(keys["wiener"]) == 2
+
+
+def test_shipped_configs_parse_and_build():
+    """Every config shipped in sweeps/configs and optimize/configs is a valid scenario: each
+    sweep cell builds (its controller, predictor tables and tap bases included), and each tune
+    config's [tune] section and its parameter map are accepted."""
+    from pathlib import Path
+
+    from optimize import tune as tn
+    from optimize.transforms import make_param_map
+
+    root = Path(__file__).resolve().parents[1]
+    sweeps = sorted((root / "sweeps" / "configs").glob("*.toml"))
+    tunes = sorted((root / "optimize" / "configs").glob("*.toml"))
+    assert len(sweeps) >= 3 and len(tunes) >= 4
+    for path in sweeps:
+        sc = scn.load(path)
+        cfg = sw.parse(sc)
+        seen = set()
+        for cell in sw.cells(cfg):
+            if cell["controller"] in seen:
+                continue
+            seen.add(cell["controller"])
+            scn.build(sw.cell_scenario(sc, cfg, cell), record=False)
+    for path in tunes:
+        sc = scn.load(path)
+        c = tn.TuneConfig.from_scenario(sc)
+        b = scn.build(sc, record=False)
+        assert make_param_map(b.controller, b.ctrl_params, c.params, c.bounds).size >= 4
