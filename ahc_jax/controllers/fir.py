@@ -11,9 +11,10 @@ with the taps h (``taps``, a params leaf of ``n_taps`` entries, one every ``samp
 the same filter on both, so â is the derivative of v̂. The history is sampled every Δ; tap 0 is
 the present reading and tap j ≥ 1 is interpolated linearly between the two samples around
 t − jΔ, so v̂ is continuous in time and each tap is an exact delay of jΔ for signals linear
-over Δ. h = (1, 0, …) is the plain feedforward; the predictor that cancels the delay is for a tuner to
-find (h enters u linearly, so for the linear plant without actuator limits the mean-square
-payload heave is quadratic in h: a smooth, many-parameter problem, where a gradient pays off).
+over Δ. h = (1, 0, …) is the plain feedforward; the predictor that cancels the delay is for a
+tuner to find (h enters u linearly, so for the linear plant without actuator limits the
+mean-square payload heave is quadratic in h: a smooth, many-parameter problem, where a
+gradient pays off).
 """
 
 from __future__ import annotations
