@@ -411,8 +411,7 @@ def _cache_block(block: int, row_bytes: int, budget: int = 1 << 20, floor: int =
     reads, then run in the 2 MiB L2 cache instead of memory: PD at 1024 members, 125-step
     blocks ran 1.4× the 1000-step ones, measured when the metrics were still reduced per
     block; with them in the step, in one process: 0.5, 1 and 2 MiB within 10 % of each other,
-    0.25 MiB about 1.2× slower),
-    but not below ``floor`` steps (per-block overhead)."""
+    0.25 MiB about 1.2× slower), but not below ``floor`` steps (per-block overhead)."""
     target = budget // max(row_bytes, 1)
     if target >= block:
         return block

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -103,6 +104,16 @@ class Controller:
     def tunable(self) -> tuple[str, ...]:
         """Names of the params leaves a tuner may change (default: all)."""
         return tuple(self.Params._fields)
+
+
+def sample_phase(t, dt: float, m: int):
+    """Steps since the last sampling instant of a history sampled every m steps (0 on one)."""
+    return jnp.round(t / dt).astype(jnp.int32) % m
+
+
+def shift_in(register, now, phase):
+    """A tap register (newest first) with ``now`` shifted in on a sampling instant."""
+    return jnp.where(phase == 0, jnp.concatenate([now[None], register[:-1]]), register)
 
 
 class StaticTable:

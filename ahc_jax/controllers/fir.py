@@ -25,7 +25,7 @@ from typing import ClassVar, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .base import Controller, CraneReading, Measurement, StaticTable
+from .base import Controller, CraneReading, Measurement, StaticTable, sample_phase, shift_in
 from .basic import cancel_crane_tip
 
 
@@ -48,7 +48,7 @@ class FIRFeedforward(Controller):
     n_taps: int = 32
     sample_s: float = 0.25
     tune_basis: str = "taps"  # what a tuner moves: the taps, or "whitened" coordinates
-    basis: StaticTable | None = None  # [n_taps, n_taps] taps = B θ ("whitened"; set by the
+    basis: StaticTable | None = None  # [n_taps, n_taps] taps = W θ ("whitened"; set by the
     # scenario from the design sea state, :func:`ahc_jax.prediction.fir_whitening`)
     control_every: int = 1  # steps per controller update: the sampling must fall on updates
     name: ClassVar[str] = "fir"
@@ -100,11 +100,11 @@ class FIRFeedforward(Controller):
     def crane_filter(self, params, state: FIRState, meas: CraneReading, t, dt):
         """((v̂, â), the updated histories) from this step's crane-tip readings."""
         m = self.sample_steps(dt)
-        i = jnp.round(t / dt).astype(jnp.int32) % m
+        i = sample_phase(t, dt, m)
         alpha = i.astype(meas.wd.dtype) / m  # fraction of Δ since the last sample
 
         def line(hist, now):
-            hist = jnp.where(i == 0, jnp.concatenate([now[None], hist[:-1]]), hist)
+            hist = shift_in(hist, now, i)
             # t − jΔ lies between the samples hist[j] and hist[j − 1], α of the way to the newer
             at = (1.0 - alpha) * hist[1:] + alpha * hist[:-1]
             return hist, jnp.concatenate([now[None], at])  # ≈ signal(t − jΔ), j = 0 … p−1

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from .. import lie
 from .. import plant as pl
-from .base import Controller, CraneReading, StaticTable
+from .base import Controller, CraneReading, StaticTable, sample_phase, shift_in
 
 SWITCHING = ("sgn", "sat", "tanh")
 
@@ -274,8 +274,8 @@ class ModelBased(Controller):
         table = self._wiener_table()
         if table is not None:
             m, _, p = table.shape
-            i = jnp.round(t / dt).astype(jnp.int32) % m
-            taps = jnp.where(i == 0, jnp.concatenate([meas.w[None], taps[:-1]]), taps)
+            i = sample_phase(t, dt, m)
+            taps = shift_in(taps, meas.w, i)
             c = jnp.asarray(table, meas.w.dtype)[i] @ taps  # (w, ẇ, ẅ, w⃛)
             ready = t >= tau + p * m * dt
             crane = jax.tree.map(
