@@ -19,7 +19,6 @@ numeric is an argument, so new parameter values never recompile):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -176,7 +175,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     # blocks sized to the cache: a truncation window of k spec blocks is k·split engine blocks
     row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize
     split = lay.block // _cache_block(lay.block, row_bytes, spec.block_bytes)
-    lay = dataclasses.replace(lay, block=lay.block // split)
+    lay = dl.with_block(lay, lay.block // split)
     B, H, Ha = lay.block, lay.history, lay.aux_history
     nb = math.ceil(spec.n_steps / B)
     never = jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from ahc_jax import cli
+from ahc_jax import delay as dl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from optimize import LossSpec, cmaes, make_objective, value_and_grad
@@ -148,6 +149,9 @@ def test_cache_sized_blocks_change_nothing():
     assert ro._cache_block(1000, 8 * 1024) == 125  # 1 MiB budget
     assert ro._cache_block(1000, 8 * 16) == 1000
     assert ro._cache_block(997, 8 * 1024) == 997  # no divisor in [50, 128]: kept
+    # a split block keeps the fewest whole blocks that hold the delay (1 s at 1 ms: 1001 rows)
+    lay = dl.DelayLayout((1000, 0, 1000, 1000), 1000, 2000, 400, 1000)
+    assert dl.with_block(lay, 50) == dl.DelayLayout((1000, 0, 1000, 1000), 50, 1050, 400, 450)
     loss = LossSpec.make("rms_rope_extension")
     key = jax.random.key(0)
     out = []
