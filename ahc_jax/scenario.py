@@ -24,9 +24,8 @@ from . import metrics as mt
 from . import plant as pl
 from . import rollout as ro
 from . import waves as wv
-from .controllers import REGISTRY, FIRFeedforward
-from .controllers.base import StaticTable
-from .controllers.model_based import ModelBased
+from .controllers import REGISTRY
+from .controllers.base import Design
 
 
 class ScenarioError(ValueError):
@@ -362,44 +361,15 @@ def _design_sea(sc: Scenario, what: str, instead: str = ""):
     return sea
 
 
-def _wiener_table(sc: Scenario, ctrl):
-    """The Wiener predictor's table for ``ctrl`` (its horizon, history and sampling), designed
-    for the scenario's own sea state."""
-    from . import prediction
-
-    sea = _design_sea(sc, "predict = 'wiener'", ", or predict = 'harmonic'")
-    m = int(round(ctrl.sample_s / sc.dt))
-    every = control_every(sc)
-    if m < 1 or m % every:
-        raise ScenarioError(
-            f"[controller] sample_s = {ctrl.sample_s}: must be a multiple of the control period"
-        )
-    om_max = float(sc.section("wave").get("omega_max", 6.0))
-    return StaticTable(
-        prediction.wiener_table(
-            sea, ctrl.crane_steps * sc.dt, sc.dt, ctrl.history_s, ctrl.sample_s, om_max
-        )
+def design(sc: Scenario) -> Design:
+    """What the scenario's controller is designed for (:meth:`Controller.designed`)."""
+    return Design(
+        dt=sc.dt,
+        control_every=control_every(sc),
+        delays=delays(sc),
+        omega_max=float((sc.section("wave") or {}).get("omega_max", 6.0)),
+        sea_state=lambda what, instead: _design_sea(sc, what, instead),
     )
-
-
-def _fir_wiener_taps(sc: Scenario, ctrl) -> np.ndarray:
-    """``taps = "wiener"``: the optimal linear predictor of the crane-tip rate over the crane
-    channel's delay, for the scenario's sea state (:func:`ahc_jax.prediction.fir_taps`)."""
-    from . import prediction
-
-    sea = _design_sea(sc, "taps = 'wiener'")
-    om_max = float(sc.section("wave").get("omega_max", 6.0))
-    tau = delays(sc)["crane"]
-    return prediction.fir_taps(sea, tau, ctrl.n_taps, ctrl.sample_s, om_max)
-
-
-def _fir_basis(sc: Scenario, ctrl) -> np.ndarray:
-    """``tune_basis = "whitened"``: the taps' whitening basis for the scenario's sea state."""
-    from . import prediction
-
-    sea = _design_sea(sc, "tune_basis = 'whitened'")
-    om_max = float(sc.section("wave").get("omega_max", 6.0))
-    return prediction.fir_whitening(sea, ctrl.n_taps, ctrl.sample_s, om_max)
 
 
 def make_controller(sc: Scenario, override: str | None = None):
@@ -417,10 +387,11 @@ def make_controller(sc: Scenario, override: str | None = None):
     _check_keys(
         "controller",
         c,
-        (static_names - {"wiener", "basis", "control_every"}) | param_names | {"type"},
+        (static_names - set(cls.design_fields) - {"control_every"}) | param_names | {"type"},
     )
     static = {k: v for k, v in c.items() if k in static_names}
-    d = delays(sc)
+    dsg = design(sc)
+    d = dsg.delays
     if (
         "delay_steps" in static_names
         and static.get("predict", "none") != "none"
@@ -431,30 +402,21 @@ def make_controller(sc: Scenario, override: str | None = None):
     if "crane_delay_steps" in static_names and "crane_delay_steps" not in c:
         static["crane_delay_steps"] = int(round(d["crane"] / sc.dt))
     if "control_every" in static_names:
-        static["control_every"] = control_every(sc)
+        static["control_every"] = dsg.control_every
     u_max = sc.section("plant").get("max_winch_speed")
     if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
         static["u_limit"] = float(u_max)  # the controller knows its actuator's limit
     try:
-        ctrl = cls(**static)
+        ctrl = cls(**static).designed(dsg)
+    except ScenarioError:
+        raise
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
-    if isinstance(ctrl, FIRFeedforward):
-        try:
-            ctrl.sample_steps(sc.dt)
-        except ValueError as e:
-            raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
-        if ctrl.tune_basis == "whitened":
-            ctrl = dataclasses.replace(ctrl, basis=StaticTable(_fir_basis(sc, ctrl)))
-    if isinstance(ctrl, ModelBased) and ctrl.predict == "wiener" and ctrl.crane_steps > 0:
-        ctrl = dataclasses.replace(ctrl, wiener=_wiener_table(sc, ctrl))
     plant = pl.make_params("thesis", sc.dtype, **plant_values(sc))
     params = ctrl.default_params(plant, sc.dt)
     updates = {}
     for k in param_names & set(c):
-        v = c[k]
-        if isinstance(ctrl, FIRFeedforward) and k == "taps" and v == "wiener":
-            v = _fir_wiener_taps(sc, ctrl)
+        v = ctrl.design_value(k, c[k], dsg)
         ref = np.asarray(getattr(params, k))
         try:
             arr = np.asarray(v, dtype=float)

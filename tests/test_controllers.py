@@ -349,3 +349,34 @@ def test_fir_wiener_taps_predict_a_regular_wave_and_beat_the_plain_feedforward()
         assert int(res.status) == 0
         eff[taps] = float(res.metrics["compensation_efficiency"])
     assert eff["plain"] + 0.3 < eff["wiener"] < simc.efficiency_bound_for(scn.Scenario("b", raw))
+
+
+def test_designed_by_hand_equals_the_scenario_and_names_what_is_missing():
+    """Controller.designed / design_value: the design-time tables (Wiener predictor, FIR taps
+    and whitening basis) built from a hand-made Design equal those a scenario builds, and a
+    Design without a sea state is refused naming the setting that asked for one."""
+    from ahc_jax import prediction
+    from ahc_jax import scenario as scn
+    from ahc_jax.controllers import FIRFeedforward
+    from ahc_jax.controllers.base import Design
+
+    sea = wv.sea_state(3.0, 9.0, None, (0.8, 0.2))  # the scenario's [wave]: DNV γ, RAO
+    design = Design(0.001, 1, {"crane": 0.5}, 6.0, lambda what, instead: sea)
+    sc = _fir_scenario({"type": "fir", "taps": "wiener", "tune_basis": "whitened"})
+    ctrl, params = scn.make_controller(sc)
+    by_hand = FIRFeedforward(tune_basis="whitened").designed(design)
+    assert by_hand == ctrl and by_hand.basis is not None
+    taps = by_hand.design_value("taps", "wiener", design)
+    np.testing.assert_allclose(np.asarray(params.taps), taps, rtol=1e-12)
+    np.testing.assert_array_equal(
+        taps, prediction.fir_taps(sea, 0.5, by_hand.n_taps, by_hand.sample_s, 6.0)
+    )
+    assert by_hand.design_value("taps", [1.0, 2.0], design) == [1.0, 2.0]  # given: kept
+    smc = SMC(output="payload", predict="wiener", delay_steps=500, crane_delay_steps=500)
+    sc = _fir_scenario({"type": "smc", "output": "payload", "predict": "wiener"})
+    assert smc.designed(design) == scn.make_controller(sc)[0]
+    with pytest.raises(ValueError, match=r"controller.predict = 'wiener': needs a design sea"):
+        smc.designed(Design(0.001))
+    with pytest.raises(ValueError, match=r"controller.taps = 'wiener': needs a design sea"):
+        by_hand.design_value("taps", "wiener", Design(0.001))
+    assert FIRFeedforward().designed(Design(0.001)) == FIRFeedforward()  # nothing to design

@@ -23,12 +23,20 @@ crane-tip readings, so when that channel is delayed the engine may run it for a 
 before the block's steps, in a small scan of its own (``SimSpec.prefilter``, set under
 derivatives: the filter's transcendentals then stay out of the closed loop's differentiated
 step); otherwise it runs in the step.
+
+Some settings are designed, not given: tables computed once from what the controller is
+designed for (the step, the control period, the channel delays, the sea state). A scenario
+describes that as a :class:`Design` and asks the controller for them::
+
+    ctrl = ctrl.designed(design)                  # static tables set (design_fields)
+    leaf = ctrl.design_value("taps", "wiener", design)   # a params leaf given by name
 """
 
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, NamedTuple
 
 import jax
@@ -61,11 +69,36 @@ class CraneReading(NamedTuple):
 
 
 @dataclass(frozen=True)
+class Design:
+    """What a controller is designed for: the simulation step, the control period, the
+    channel groups' delays, and the design sea state (built by the scenario from [wave])."""
+
+    dt: float
+    control_every: int = 1
+    delays: Mapping[str, float] = field(default_factory=dict)  # s per group (delay.GROUPS)
+    omega_max: float = 6.0  # rad/s: the band of the synthesised spectrum
+    # (what, instead) -> a SeaState, or a regular wave's (amplitudes, omegas); raises when
+    # there is none, naming the setting that asked (what) and an alternative (instead)
+    sea_state: Callable[[str, str], Any] | None = None
+
+    def sea(self, what: str, instead: str = ""):
+        """The design sea state, asked for by the setting ``what`` (named in the error)."""
+        if self.sea_state is None:
+            raise ValueError(f"controller.{what}: needs a design sea state")
+        return self.sea_state(what, instead)
+
+    def delay(self, group: str) -> float:
+        return float(self.delays.get(group, 0.0))
+
+
+@dataclass(frozen=True)
 class Controller:
     """Base class; subclasses set ``name`` and ``Params`` and override the three methods."""
 
     name: ClassVar[str] = "base"
     Params: ClassVar[Any] = None
+    #: static fields set by :meth:`designed`, not settings a user gives
+    design_fields: ClassVar[tuple[str, ...]] = ()
 
     def default_params(self, plant, dt: float):
         raise NotImplementedError
@@ -100,6 +133,16 @@ class Controller:
         "identity", ("bounded", lo, hi), or ("linear", M): leaf = M θ (a vector leaf tuned in
         another basis)."""
         return {}
+
+    def designed(self, design: Design) -> Controller:
+        """This controller with its design-time tables (``design_fields``) set for ``design``;
+        ValueError naming the setting when a setting does not fit it. Default: itself."""
+        return self
+
+    def design_value(self, name: str, value, design: Design):
+        """The params leaf ``name`` given in a scenario as ``value``: a designed value asked
+        for by name (``taps = "wiener"``) comes back as its array, anything else as given."""
+        return value
 
     def tunable(self) -> tuple[str, ...]:
         """Names of the params leaves a tuner may change (default: all)."""

@@ -19,13 +19,22 @@ gradient pays off).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from .base import Controller, CraneReading, Measurement, StaticTable, sample_phase, shift_in
+from .base import (
+    Controller,
+    CraneReading,
+    Design,
+    Measurement,
+    StaticTable,
+    sample_phase,
+    shift_in,
+)
 from .basic import cancel_crane_tip
 
 
@@ -48,11 +57,12 @@ class FIRFeedforward(Controller):
     n_taps: int = 32
     sample_s: float = 0.25
     tune_basis: str = "taps"  # what a tuner moves: the taps, or "whitened" coordinates
-    basis: StaticTable | None = None  # [n_taps, n_taps] taps = W θ ("whitened"; set by the
-    # scenario from the design sea state, :func:`ahc_jax.prediction.fir_whitening`)
+    basis: StaticTable | None = None  # [n_taps, n_taps] taps = W θ ("whitened"; designed
+    # for the sea state, :func:`ahc_jax.prediction.fir_whitening`, see :meth:`designed`)
     control_every: int = 1  # steps per controller update: the sampling must fall on updates
     name: ClassVar[str] = "fir"
     Params: ClassVar = FIRParams
+    design_fields: ClassVar = ("basis",)
 
     def __post_init__(self):
         if isinstance(self.n_taps, bool) or not isinstance(self.n_taps, int) or self.n_taps < 1:
@@ -77,6 +87,29 @@ class FIRFeedforward(Controller):
                 f"period ({self.control_every * dt:g} s)"
             )
         return m
+
+    def designed(self, design: Design) -> FIRFeedforward:
+        """Checks the sampling against the control period; ``tune_basis = "whitened"``: the
+        whitening basis of the design sea state's crane-tip rate."""
+        self.sample_steps(design.dt)
+        if self.tune_basis != "whitened":
+            return self
+        from .. import prediction
+
+        sea = design.sea("tune_basis = 'whitened'")
+        w = prediction.fir_whitening(sea, self.n_taps, self.sample_s, design.omega_max)
+        return dataclasses.replace(self, basis=StaticTable(w))
+
+    def design_value(self, name, value, design: Design):
+        """``taps = "wiener"``: the optimal linear predictor of the crane-tip rate over the
+        crane channel's delay for the design sea state (:func:`ahc_jax.prediction.fir_taps`)."""
+        if name != "taps" or not (isinstance(value, str) and value == "wiener"):
+            return value
+        from .. import prediction
+
+        sea = design.sea("taps = 'wiener'")
+        tau = design.delay("crane")
+        return prediction.fir_taps(sea, tau, self.n_taps, self.sample_s, design.omega_max)
 
     def default_params(self, plant, dt):
         dtype = plant.equivalent_mass.dtype

@@ -21,6 +21,7 @@ e^(i) carries the crane tip's own time derivatives. Crane-tip jerk comes from th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 
 from .. import lie
 from .. import plant as pl
-from .base import Controller, CraneReading, StaticTable, sample_phase, shift_in
+from .base import Controller, CraneReading, Design, StaticTable, sample_phase, shift_in
 
 SWITCHING = ("sgn", "sat", "tanh")
 
@@ -123,7 +124,7 @@ class ModelBased(Controller):
     history_s: float = 8.0
     sample_s: float = 0.2
     smith: str = "transition"  # "plain": x̂ = x_model + δ(t − τ); "transition": + Φ(τ) δ(t − τ)
-    wiener: StaticTable | None = None  # [m, 4, p] (set by the scenario for predict = "wiener")
+    wiener: StaticTable | None = None  # [m, 4, p] (predict = "wiener": see :meth:`designed`)
     u_limit: float = math.inf  # |u| the winch can deliver: commands are clipped to it, so the
     # internal model is driven by what the plant really gets (set from [plant] max_winch_speed)
     control_every: int = 1  # simulation steps per controller update ([sim] control_period / dt):
@@ -191,6 +192,31 @@ class ModelBased(Controller):
             return eye
         a = jax.jacfwd(lambda x: pl.drift(plant, x))(jnp.zeros(4, eye.dtype))
         return jax.scipy.linalg.expm(a * (self.delay_steps * dt))
+
+    design_fields: ClassVar = ("wiener",)
+
+    def designed(self, design: Design) -> ModelBased:
+        """``predict = "wiener"``: the predictor's table for its horizon, history and sampling,
+        designed for the design sea state."""
+        if self.predict != "wiener" or self.crane_steps == 0:
+            return self
+        from .. import prediction
+
+        sea = design.sea("predict = 'wiener'", ", or predict = 'harmonic'")
+        m = int(round(self.sample_s / design.dt))
+        if m < 1 or m % self.control_every:
+            raise ValueError(
+                f"controller.sample_s = {self.sample_s}: must be a multiple of the control period"
+            )
+        table = prediction.wiener_table(
+            sea,
+            self.crane_steps * design.dt,
+            design.dt,
+            self.history_s,
+            self.sample_s,
+            design.omega_max,
+        )
+        return dataclasses.replace(self, wiener=StaticTable(table))
 
     def _wiener_table(self):
         """The Wiener predictor's [m, 4, p] coefficients when it is in use, else None."""
