@@ -8,6 +8,7 @@ call, with ``block_until_ready``; ratios are against the baseline run in the sam
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -145,12 +146,16 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
     """Reverse-mode gradient of mean RMS Δl against the forward pass: w.r.t. the two PD gains
     (``gradient_gains``: what tuning asks for) and w.r.t. the gains and all 12 plant
     parameters (``gradient``: each parameter used inside the step adds its own cotangent
-    accumulation to every backward step)."""
+    accumulation to every backward step). The default checkpointing (SimSpec.checkpoint
+    "auto": nested super-blocks at this size) and, for the gains, blocks alone
+    (``gradient_gains_blocks``: memory growing with the steps)."""
     ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, dtype)
 
-    def loss(cp, plant):
+    def loss(cp, plant, spec=spec):
         r = ro._ensemble(ctrl, spec, plant, cp, waves, sens, win, keys)
         return jnp.mean(r.metrics["rms_rope_extension"])
+
+    blocks = dataclasses.replace(spec, checkpoint="blocks")
 
     def loss_aux(args):
         return loss(*args), ()
@@ -160,6 +165,7 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
     fwd = jax.jit(loss)
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
     grad_gains = jax.jit(jax.grad(loss))
+    grad_gains_blocks = jax.jit(jax.grad(lambda cp, p: loss(cp, p, blocks)))
     # forward mode: one batched JVP per parameter (2 gains + 12 plant parameters)
     grad_fwd = jax.jit(lambda cp, p: value_and_grad(loss_aux, "forward", 64)((cp, p)))
     # what the tuner uses for a handful of gains ("auto"): one JVP with a tangent per gain
@@ -170,6 +176,7 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
     runs = (
         ("forward", fwd),
         ("gradient_gains", grad_gains),
+        ("gradient_gains_blocks", grad_gains_blocks),
         ("gradient", grad),
         ("gradient_forward_mode", grad_fwd),
         ("gradient_gains_forward_mode", grad_gains_fwd),
@@ -190,6 +197,7 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
         if mem is not None:
             out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0))
     out["gradient_gains_over_forward"] = out["gradient_gains_s"] / out["forward_s"]
+    out["gradient_gains_blocks_over_forward"] = out["gradient_gains_blocks_s"] / out["forward_s"]
     out["gradient_over_forward"] = out["gradient_s"] / out["forward_s"]
     out["gradient_forward_mode_over_forward"] = out["gradient_forward_mode_s"] / out["forward_s"]
     out["gradient_gains_forward_mode_over_forward"] = (

@@ -5,9 +5,11 @@ controller state, the sensor history and the metric accumulators; per block it e
 crane tip on the block's RK4 grid (t_k, t_k + dt/2, t_k + dt) in one vectorised call, slices
 the delayed readings out of the history, runs the inner scan over the B steps (which also
 accumulates the block's metrics), appends the block's readings to the history and merges the
-block's metrics into the run's. Blocks are
-``jax.checkpoint``-ed and grouped √-wise into super-blocks, so reverse-mode memory grows with
-√(number of blocks), not with the number of steps.
+block's metrics into the run's. Each block's steps are ``jax.checkpoint``-ed apart from the
+ring reads and writes (linear slices), so under reverse mode a block stores only its small
+carry and the rows it reads, not the rings; for long runs the blocks are also grouped √-wise
+into checkpointed super-blocks, so that memory grows with √(number of blocks)
+(``SimSpec.checkpoint``).
 
 Entry points (each jitted once; the controller and :class:`SimSpec` are static, everything
 numeric is an argument, so new parameter values never recompile):
@@ -79,6 +81,19 @@ class SimSpec:
     # sin/cos into every tangent consumer, and the tuner's forward-mode gradient ran 1.25–1.4×
     # faster without them there; a plain forward pass is 5–20 % slower (the extra loop)
     prefilter: bool = False
+    # reverse-mode checkpointing: "blocks" stores each block's inputs (its small carry and the
+    # delayed rows it reads: memory grows with the number of steps) and recomputes the block;
+    # "nested" also groups the blocks √-wise into super-blocks that store only their carry
+    # (memory grows with √steps, one more forward pass: PD, 256 members × 100 s, 151 MB and
+    # 7.1-7.4x the forward pass against 446 MB and 5.8-5.9x); "auto": "blocks" when the
+    # blocks' inputs would stay within `checkpoint_bytes` (an upper bound: every delayed
+    # signal counted), else "nested". Results do not depend on it
+    checkpoint: str = "auto"
+    checkpoint_bytes: int = 1 << 28
+
+    def __post_init__(self):
+        if self.checkpoint not in ("auto", "blocks", "nested"):
+            raise ValueError(f"checkpoint = {self.checkpoint!r}: use 'auto', 'blocks' or 'nested'")
 
 
 def make_spec(
@@ -303,6 +318,8 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         return each(lambda c_, x_, m_: step(c_, x_, m_, k), c, tuple(per_member), consts)
 
     def block(carry, b):
+        """Block b: its delayed readings out of the rings, its steps (:func:`block_core`,
+        checkpointed), its readings into the rings."""
         inner, fstate, (hist, aux_hist), acc, fail, k_fail = carry
         if spec.truncate_blocks:
             cut = (b % (spec.truncate_blocks * split)) == 0
@@ -310,6 +327,23 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
                 lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a),
                 (inner, fstate, hist, aux_hist),
             )
+        # None for the signals of undelayed groups (zeros, made in the core: an input of the
+        # checkpointed core is stored per block under reverse mode)
+        delayed = dl.read_block(hist, lay, sensors.frac, b, undelayed=None) if H else None
+        aux_in = dl.read_aux(aux_hist, lay, b) if Ha else ()
+        (inner, fstate, acc, fail, k_fail), (s, aux_rows, out) = block_core(
+            (inner, fstate, acc, fail, k_fail), delayed, aux_in, b
+        )
+        aux_hist = dl.push_block(aux_hist, aux_rows, b)
+        hist = dl.push_block(hist, s, b)
+        return (inner, fstate, (hist, aux_hist), acc, fail, k_fail), out
+
+    @jax.checkpoint
+    def block_core(carry, delayed, aux_in, b):
+        """The steps of block b from its delayed readings. Checkpointed: under reverse mode a
+        block stores its inputs (the small carry and the B + 1 rows it reads, not the rings:
+        they are read and written outside, by linear slices) and recomputes the rest."""
+        inner, fstate, acc, fail, k_fail = carry
         k = b * B + jnp.arange(B, dtype=jnp.int32)
         t_b = (b * B).astype(dtype) * dt
         if rotating:
@@ -325,11 +359,8 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
                 w[0:-1:2],
                 tuple((wd[i : 2 * B + i : 2], wdd[i : 2 * B + i : 2]) for i in range(3)),
             )
-        if H:
-            delayed = dl.read_block(hist, lay, sensors.frac, b)
-        else:
-            delayed = tuple(jnp.zeros((B,) + mshape, dtype) for _ in range(dl.N_SIGNALS))
-        aux_in = dl.read_aux(aux_hist, lay, b) if Ha else ()
+        zeros = jnp.zeros((B,) + mshape, dtype)
+        delayed = tuple(zeros if d is None else d for d in (delayed or (None,) * dl.N_SIGNALS))
         if spec.noise:
             z = each(
                 lambda q: jax.random.normal(jax.random.fold_in(q, b), (dl.N_SIGNALS, B), dtype),
@@ -357,7 +388,6 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         )
         inner_new, acc_block = inner_new[:-2], inner_new[-1]
         s, u, aux_rows = out  # the block's readings (9 × [B, n]), inputs [B, n]
-        aux_hist = dl.push_block(aux_hist, aux_rows, b)
         # Failure is checked once per block: a block that ends non-finite or beyond the bound is
         # undone (the run stays frozen at its last good block) and its steps are not counted.
         x_end = inner_new[0]
@@ -372,7 +402,6 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             (inner_new, fstate_new),
             (inner, fstate),
         )
-        hist = dl.push_block(hist, s, b)
         # the block's metrics count for the members whose block did not fail
         in_block = counted(k)  # [B]
         acc_block = acc_block._replace(n=acc_block.n + jnp.sum(in_block.astype(dtype)))
@@ -380,9 +409,10 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         if spec.smooth_max:
             acc = mt.update_smooth(acc, s[2], s[0], in_block, fail == 0, win.softmax_temp)
         out = (jnp.stack(s, -1), u, rope_tension(s[2:6])) if spec.record else None
-        return (inner, fstate, (hist, aux_hist), acc, fail, k_fail), out
+        return (inner, fstate, acc, fail, k_fail), (s, aux_rows, out)
 
-    carry, out = _scan_checkpointed(jax.checkpoint(block), carry0, nb)
+    n_read = sum(lay.delayed[g] for g in dl.SIGNAL_GROUP) + len(aux0)
+    carry, out = _scan_checkpointed(block, carry0, nb, _nested(spec, nb, B, row_bytes, n_read))
     _, _, _, acc, status, k_fail = carry
     t_fail = jnp.where(status > 0, k_fail.astype(dtype) * dt, jnp.inf)
     m = mt.finalize(acc, dt, win.softmax_temp)
@@ -418,11 +448,23 @@ def _cache_block(block: int, row_bytes: int, budget: int = 1 << 20, floor: int =
     return max(fits) if fits else block
 
 
-def _scan_checkpointed(block, carry, nb: int):
-    """scan(block, carry, arange(nb)) as √nb super-blocks of √nb checkpointed blocks.
+def _nested(spec: SimSpec, nb: int, block: int, row_bytes: int, n_read: int) -> bool:
+    """Whether the blocks are grouped into checkpointed super-blocks (``spec.checkpoint``):
+    under "auto" when the rows that nb blocks of ``block`` steps read (n_read signals of
+    ``row_bytes`` per step) would exceed ``spec.checkpoint_bytes``."""
+    if spec.checkpoint != "auto":
+        return spec.checkpoint == "nested"
+    return nb * (block + 1) * row_bytes * n_read > spec.checkpoint_bytes
+
+
+def _scan_checkpointed(block, carry, nb: int, nested: bool = True):
+    """scan(block, carry, arange(nb)), ``nested``: as √nb checkpointed super-blocks of √nb
+    blocks (each block checkpoints its own core).
 
     Extra padded blocks (when nb is not a product) run past n_steps and are masked out.
     """
+    if not nested:
+        return jax.lax.scan(block, carry, jnp.arange(nb))
     per = max(1, math.isqrt(nb))
     if per * per < nb:
         per += 1

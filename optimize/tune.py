@@ -218,7 +218,14 @@ def tune(
         )
 
     fwd = _placed(obj, obj)
-    vg = _placed(obj, obj.value_and_grad(c.gradient))
+    # "auto": both modes are timed at the start and the cheaper one is used (forward mode only
+    # for up to 16 parameters: beyond, a JVP per parameter costs more than reverse mode)
+    n_theta = int(theta0.size)
+    if c.gradient != "auto":
+        modes: tuple[str, ...] = (c.gradient,)
+    else:
+        modes = ("forward", "reverse") if n_theta <= 16 else ("reverse",)
+    vgs = {m: _placed(obj, obj.value_and_grad(m)) for m in modes}
     heldout_losses = _heldout_losses(obj, c)
     train_key = jax.random.key(c.seed)
     opt, lr_fn = _optimizer(c)
@@ -244,14 +251,17 @@ def tune(
         # machine's noise (single calls gave 4.0-5.7 forward passes for the same gradient)
         k0 = jax.random.fold_in(train_key, 0)
         jax.block_until_ready(fwd(theta0, k0, fail_loss))
-        first = jax.block_until_ready(vg(theta0, k0, fail_loss))  # also step 0's gradient
-        t_f = t_g = np.inf
+        firsts = {m: jax.block_until_ready(vg(theta0, k0, fail_loss)) for m, vg in vgs.items()}
+        t_f, t_g = np.inf, dict.fromkeys(vgs, np.inf)
         for _ in range(COST_REPEATS):
             timer.lap()
             jax.block_until_ready(fwd(theta0, k0, fail_loss))
             t_f = min(t_f, timer.lap())
-            jax.block_until_ready(vg(theta0, k0, fail_loss))
-            t_g = min(t_g, timer.lap())
+            for m, vg in vgs.items():
+                jax.block_until_ready(vg(theta0, k0, fail_loss))
+                t_g[m] = min(t_g[m], timer.lap())
+        used = min(t_g, key=lambda m: t_g[m])
+        first = firsts[used]  # also step 0's gradient
         opt_state = opt.init(theta0)
         state = {
             "step": np.asarray(0),
@@ -262,7 +272,9 @@ def tune(
             "thetas": np.asarray(theta0)[None],
             "wall": np.asarray(0.0),
             "fail_loss": np.asarray(fail_loss),
-            "cost_ratio": np.asarray(t_g / t_f),
+            "cost_ratio": np.asarray(t_g[used] / t_f),
+            "mode_costs": np.asarray([t_g.get(m, np.nan) / t_f for m in ("forward", "reverse")]),
+            "mode": np.asarray(used),
             "forward_s": np.asarray(t_f),
             "initial_failed": np.asarray(np.mean(~np.isfinite(m0))),
             "digest": np.asarray(digest),
@@ -271,6 +283,13 @@ def tune(
         }
     fail_loss = float(state["fail_loss"])
     ratio = float(state["cost_ratio"])
+    used = str(state["mode"])
+    if used not in vgs:
+        raise scn.ScenarioError(
+            f"--resume: the checkpoint used gradient = {used!r}, [tune] asks for {c.gradient!r}"
+        )
+    vg = vgs[used]
+    mode_costs = dict(zip(("forward", "reverse"), np.asarray(state["mode_costs"]), strict=True))
     theta = jnp.asarray(state["theta"], sc.dtype)
     _, unravel_opt = jax.flatten_util.ravel_pytree(opt.init(theta0))
     opt_state = unravel_opt(jnp.asarray(state["opt"]))
@@ -281,7 +300,7 @@ def tune(
     start = int(state["step"])
     say(
         f"[tune] {obj.built.controller.name}: tuning {', '.join(obj.param_map.names)} "
-        f"on '{c.loss}'; gradient = {ratio:.2f} forward passes; "
+        f"on '{c.loss}'; gradient ({used} mode) = {ratio:.2f} forward passes; "
         f"held-out loss at start {heldout[0][2]:.5g}"
     )
 
@@ -367,6 +386,11 @@ def tune(
         "weights": c.weights,
         "loss_terms": dict(loss_spec.terms),
         "gradient_mode": c.gradient,
+        "gradient_mode_used": used,
+        # each mode timed at the start, in forward passes (None: not timed)
+        "gradient_mode_costs": {
+            m: (None if not np.isfinite(v) else float(v)) for m, v in mode_costs.items()
+        },
         "gradient_cost_in_forward_passes": ratio,
         "forward_s": float(state["forward_s"]),
         "fail_loss": fail_loss,

@@ -164,6 +164,30 @@ def test_cache_sized_blocks_change_nothing():
     np.testing.assert_allclose(out[1], out[0], rtol=1e-10)
 
 
+def test_checkpointing_schemes_give_the_same_gradients():
+    """SimSpec.checkpoint: blocks alone or √-nested super-blocks, the same loss and
+    reverse-mode gradient (Smith predictor with its own delay line, truncation windows);
+    "auto" nests once the blocks' stored rows would pass checkpoint_bytes."""
+    spec = ro.SimSpec(dt=1e-3, n_steps=100_000)
+    assert not ro._nested(spec, 50, 500, 2048, 2)  # 50 blocks x 501 rows x 2 KB x 2: 103 MB
+    assert ro._nested(spec, 200, 500, 2048, 2)  # 410 MB: over the 256 MiB
+    assert ro._nested(dataclasses.replace(spec, checkpoint="nested"), 2, 500, 8, 1)
+    assert not ro._nested(dataclasses.replace(spec, checkpoint="blocks"), 10**6, 500, 8, 9)
+    with pytest.raises(ValueError, match="checkpoint = 'none'"):
+        dataclasses.replace(spec, checkpoint="none")
+    loss = LossSpec.make("rms_payload_heave")
+    obj = make_objective(_sc(t_final=4.0), ["lam", "k", "eta"], loss, 2, truncate_s=1.5)
+    theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+    base = obj.built.spec
+    out = []
+    for scheme in ("blocks", "nested"):
+        obj.built.spec = dataclasses.replace(base, checkpoint=scheme)
+        (v, _), g = jax.jit(value_and_grad(obj, "reverse"))(theta, jax.random.key(0), 10.0)
+        out.append(np.asarray([float(v), *np.asarray(g)]))
+    assert np.all(out[0][1:] != 0)
+    np.testing.assert_allclose(out[1], out[0], rtol=1e-10)
+
+
 @pytest.mark.parametrize(
     "controller,sensors,sim",
     [
@@ -264,7 +288,9 @@ PD_POOR = {"type": "pd", "output": "payload", "kp": 0.05, "kd": 0.01}
 
 
 def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
-    sc = _sc(PD_POOR, t_final=4.0, delay=0.0, tune=TUNE)
+    # one gradient mode: under "auto" each run picks the cheaper by timing at its start (and a
+    # resumed run keeps its own pick, from the checkpoint: tested below)
+    sc = _sc(PD_POOR, t_final=4.0, delay=0.0, tune={**TUNE, "gradient": "reverse"})
     full = tn.tune(sc, tmp_path / "full", progress=False)
     assert full["heldout_final_loss"] < 0.9 * full["heldout_initial_loss"]
     # a run killed after 3 steps, resumed, ends exactly where the uninterrupted run ended
@@ -284,6 +310,24 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     # the tuned scenario runs and carries the tuned gains
     tuned = scn.load(tmp_path / "full" / "tuned.toml")
     assert tuned.section("controller")["kp"] == pytest.approx(r["params"]["kp"])
+    assert r["gradient_mode_used"] == "reverse" and r["gradient_mode_costs"]["forward"] is None
+
+
+def test_auto_gradient_mode_is_timed_and_kept_on_resume(tmp_path):
+    """gradient = "auto": both modes are timed at the start and the cheaper is used; a killed
+    run resumes with the mode it picked (stored in its checkpoint), whatever the timing now."""
+    sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune=TUNE)
+    with pytest.raises(KeyboardInterrupt):
+        tn.tune(sc, tmp_path, progress=False, _stop_after=2)
+    ck = dict(np.load(tmp_path / "checkpoint.npz"))
+    costs = dict(zip(("forward", "reverse"), ck["mode_costs"], strict=True))
+    assert all(c > 0 for c in costs.values()) and str(ck["mode"]) == min(costs, key=costs.get)
+    other = "forward" if str(ck["mode"]) == "reverse" else "reverse"
+    ck["mode"] = np.asarray(other)  # as if the other had been the cheaper at the start
+    np.savez(tmp_path / "checkpoint.npz", **ck)
+    res = tn.tune(sc, tmp_path, resume=True, progress=False)
+    assert res["gradient_mode_used"] == other
+    assert res["gradient_mode_costs"] == pytest.approx(costs)
 
 
 def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
