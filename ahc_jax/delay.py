@@ -75,8 +75,10 @@ def with_aux(layout: DelayLayout, aux_steps: int) -> DelayLayout:
 def with_block(layout: DelayLayout, block: int) -> DelayLayout:
     """The layout advanced in blocks of ``block`` steps (a divisor of its block), the rings
     resized to the fewest whole blocks that hold each delay (a shorter block, a shorter ring)."""
-    aux = _rows(layout.aux_steps, block) if layout.aux_steps >= 1 else 0
-    return DelayLayout(layout.steps, block, _rows(max(layout.steps), block), layout.aux_steps, aux)
+    history = _rows(max(layout.steps), block)
+    return DelayLayout(
+        layout.steps, block, history, layout.aux_steps, _rows(layout.aux_steps, block)
+    )
 
 
 def plan(

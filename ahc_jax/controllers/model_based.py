@@ -129,6 +129,7 @@ class ModelBased(Controller):
     # internal model is driven by what the plant really gets (set from [plant] max_winch_speed)
     control_every: int = 1  # simulation steps per controller update ([sim] control_period / dt):
     # the internal model, the jerk difference and the forgetting advance by that period
+    design_fields: ClassVar = ("wiener",)
 
     def __post_init__(self):
         if self.output not in ("rope", "payload"):
@@ -192,8 +193,6 @@ class ModelBased(Controller):
             return eye
         a = jax.jacfwd(lambda x: pl.drift(plant, x))(jnp.zeros(4, eye.dtype))
         return jax.scipy.linalg.expm(a * (self.delay_steps * dt))
-
-    design_fields: ClassVar = ("wiener",)
 
     def designed(self, design: Design) -> ModelBased:
         """``predict = "wiener"``: the predictor's table for its horizon, history and sampling,
