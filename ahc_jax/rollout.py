@@ -21,6 +21,7 @@ numeric is an argument, so new parameter values never recompile):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -510,6 +511,14 @@ def _entry(fn, doc):
 
 
 def _grid(controller, spec, plants, ctrl_params, waves, sensors, win, keys):
+    # the engine sizes its blocks and its reverse-mode storage for one member axis; under the
+    # vmap over parameter sets every such array is one of n_sets, so the budgets are split
+    n_sets = jax.tree.leaves(plants)[0].shape[0]
+    spec = dataclasses.replace(
+        spec,
+        block_bytes=max(1, spec.block_bytes // n_sets),
+        checkpoint_bytes=max(1, spec.checkpoint_bytes // n_sets),
+    )
     f = lambda p, c: _ensemble(controller, spec, p, c, waves, sensors, win, keys)  # noqa: E731
     return jax.vmap(f)(plants, ctrl_params)
 
