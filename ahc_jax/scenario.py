@@ -365,7 +365,6 @@ def design(sc: Scenario) -> Design:
     """What the scenario's controller is designed for (:meth:`Controller.designed`)."""
     return Design(
         dt=sc.dt,
-        control_every=control_every(sc),
         delays=delays(sc),
         omega_max=float((sc.section("wave") or {}).get("omega_max", 6.0)),
         sea_state=lambda what, instead: _design_sea(sc, what, instead),
@@ -402,7 +401,7 @@ def make_controller(sc: Scenario, override: str | None = None):
     if "crane_delay_steps" in static_names and "crane_delay_steps" not in c:
         static["crane_delay_steps"] = int(round(d["crane"] / sc.dt))
     if "control_every" in static_names:
-        static["control_every"] = dsg.control_every
+        static["control_every"] = control_every(sc)
     u_max = sc.section("plant").get("max_winch_speed")
     if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
         static["u_limit"] = float(u_max)  # the controller knows its actuator's limit

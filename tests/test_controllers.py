@@ -361,7 +361,7 @@ def test_designed_by_hand_equals_the_scenario_and_names_what_is_missing():
     from ahc_jax.controllers.base import Design
 
     sea = wv.sea_state(3.0, 9.0, None, (0.8, 0.2))  # the scenario's [wave]: DNV γ, RAO
-    design = Design(0.001, 1, {"crane": 0.5}, 6.0, lambda what, instead: sea)
+    design = Design(0.001, {"crane": 0.5}, 6.0, lambda what, instead: sea)
     sc = _fir_scenario({"type": "fir", "taps": "wiener", "tune_basis": "whitened"})
     ctrl, params = scn.make_controller(sc)
     by_hand = FIRFeedforward(tune_basis="whitened").designed(design)

@@ -25,7 +25,7 @@ derivatives: the filter's transcendentals then stay out of the closed loop's dif
 step); otherwise it runs in the step.
 
 Some settings are designed, not given: tables computed once from what the controller is
-designed for (the step, the control period, the channel delays, the sea state). A scenario
+designed for (the step, the channel delays, the sea state). A scenario
 describes that as a :class:`Design` and asks the controller for them::
 
     ctrl = ctrl.designed(design)                  # static tables set (design_fields)
@@ -70,11 +70,11 @@ class CraneReading(NamedTuple):
 
 @dataclass(frozen=True)
 class Design:
-    """What a controller is designed for: the simulation step, the control period, the
-    channel groups' delays, and the design sea state (built by the scenario from [wave])."""
+    """What a controller is designed for: the simulation step, the channel groups' delays, and
+    the design sea state (built by the scenario from [wave]). The control period is the
+    controller's own setting (``control_every``)."""
 
     dt: float
-    control_every: int = 1
     delays: Mapping[str, float] = field(default_factory=dict)  # s per group (delay.GROUPS)
     omega_max: float = 6.0  # rad/s: the band of the synthesised spectrum
     # (what, instead) -> a SeaState, or a regular wave's (amplitudes, omegas); raises when
@@ -147,6 +147,18 @@ class Controller:
     def tunable(self) -> tuple[str, ...]:
         """Names of the params leaves a tuner may change (default: all)."""
         return tuple(self.Params._fields)
+
+
+def check_positive(name: str, v) -> None:
+    """ValueError naming ``controller.<name>`` unless ``v`` is a number > 0."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+        raise ValueError(f"controller.{name} = {v!r}: must be > 0")
+
+
+def check_control_every(v) -> None:
+    """ValueError unless ``v`` (simulation steps per controller update) is an integer >= 1."""
+    if not isinstance(v, int) or v < 1:
+        raise ValueError(f"controller.control_every = {v!r}: must be >= 1")
 
 
 def sample_phase(t, dt: float, m: int):

@@ -32,6 +32,8 @@ from .base import (
     Design,
     Measurement,
     StaticTable,
+    check_control_every,
+    check_positive,
     sample_phase,
     shift_in,
 )
@@ -67,15 +69,12 @@ class FIRFeedforward(Controller):
     def __post_init__(self):
         if isinstance(self.n_taps, bool) or not isinstance(self.n_taps, int) or self.n_taps < 1:
             raise ValueError(f"controller.n_taps = {self.n_taps!r}: must be an integer >= 1")
-        v = self.sample_s
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-            raise ValueError(f"controller.sample_s = {v!r}: must be > 0")
+        check_positive("sample_s", self.sample_s)
         if self.tune_basis not in ("taps", "whitened"):
             raise ValueError(
                 f"controller.tune_basis = {self.tune_basis!r}: use 'taps' or 'whitened'"
             )
-        if not isinstance(self.control_every, int) or self.control_every < 1:
-            raise ValueError(f"controller.control_every = {self.control_every!r}: must be >= 1")
+        check_control_every(self.control_every)
 
     def sample_steps(self, dt: float) -> int:
         """m: simulation steps per sample of the history (ValueError unless Δ is a whole number

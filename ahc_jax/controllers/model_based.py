@@ -31,7 +31,16 @@ import jax.numpy as jnp
 
 from .. import lie
 from .. import plant as pl
-from .base import Controller, CraneReading, Design, StaticTable, sample_phase, shift_in
+from .base import (
+    Controller,
+    CraneReading,
+    Design,
+    StaticTable,
+    check_control_every,
+    check_positive,
+    sample_phase,
+    shift_in,
+)
 
 SWITCHING = ("sgn", "sat", "tanh")
 
@@ -142,17 +151,14 @@ class ModelBased(Controller):
             )
         if self.smith not in ("plain", "transition"):
             raise ValueError(f"controller.smith = {self.smith!r}: use 'plain' or 'transition'")
-        if not isinstance(self.control_every, int) or self.control_every < 1:
-            raise ValueError(f"controller.control_every = {self.control_every!r}: must be >= 1")
+        check_control_every(self.control_every)
         if self.compensating and self.delay_steps % self.control_every:
             raise ValueError(
                 f"controller.delay_steps = {self.delay_steps}: the compensated delay must be a "
                 f"whole number of control periods ({self.control_every} steps)"
             )
-        for name in ("history_s", "sample_s"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-                raise ValueError(f"controller.{name} = {getattr(self, name)!r}: must be > 0")
+        check_positive("history_s", self.history_s)
+        check_positive("sample_s", self.sample_s)
 
     def relative_degree(self, plant=None) -> int:
         """Static (shapes depend on it): the output's relative degree (tested in test_plant)."""
