@@ -74,8 +74,12 @@ class SimSpec:
     # (bounded when the closed loop amplifies sensitivities over time); 0: exact gradients.
     truncate_blocks: int = 0
     # the engine splits the layout's blocks so that a [block, members] array stays within
-    # this many bytes (see _cache_block); results do not depend on it
+    # `block_bytes`, and to at most `block_steps` steps while a [block, members] array of that
+    # many steps holds at least `block_min_bytes` (see _cache_block); results do not depend
+    # on them
     block_bytes: int = 1 << 20
+    block_steps: int = 128
+    block_min_bytes: int = 1 << 15
     # run the controller's crane-tip filter once per block in a scan of its own, before the
     # block's steps, when that channel is delayed (Controller.crane_filter). Results do not
     # depend on it. Under derivatives it is faster: inside the step XLA CPU fuses the filter's
@@ -190,7 +194,9 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     lay = dl.with_aux(spec.layout, controller.aux_delay())
     # blocks sized to the cache: a truncation window of k spec blocks is k·split engine blocks
     row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize
-    split = lay.block // _cache_block(lay.block, row_bytes, spec.block_bytes)
+    split = lay.block // _cache_block(
+        lay.block, row_bytes, spec.block_bytes, spec.block_steps, spec.block_min_bytes
+    )
     lay = dl.with_block(lay, lay.block // split)
     B, H, Ha = lay.block, lay.history, lay.aux_history
     nb = math.ceil(spec.n_steps / B)
@@ -435,18 +441,39 @@ def _held(sample, new, old):
     return jax.tree.map(lambda a, b: jnp.where(sample, a, b), new, old)
 
 
-def _cache_block(block: int, row_bytes: int, budget: int = 1 << 20, floor: int = 50) -> int:
+def _cache_block(
+    block: int,
+    row_bytes: int,
+    budget: int = 1 << 20,
+    steps: int = 128,
+    min_bytes: int = 1 << 15,
+    floor: int = 50,
+) -> int:
     """The engine's block: the largest divisor of the layout's ``block`` whose [block, members]
-    arrays stay within ``budget`` bytes (the per-block passes, the history writes and delayed
-    reads, then run in the 2 MiB L2 cache instead of memory: PD at 1024 members, 125-step
-    blocks ran 1.4× the 1000-step ones, measured when the metrics were still reduced per
-    block; with them in the step, in one process: 0.5, 1 and 2 MiB within 10 % of each other,
-    0.25 MiB about 1.2× slower), but not below ``floor`` steps (per-block overhead)."""
+    arrays stay within ``budget`` bytes and, when ``steps`` rows of them hold at least
+    ``min_bytes``, within ``steps`` steps; not below ``floor`` steps (per-block overhead)
+    unless the block has no divisor in between (then its smallest divisor from ``floor``).
+
+    Measured, PD, 1 s delay (1000-step layout blocks), float64, CPU time in one process:
+
+    - The byte budget: the per-block passes, the history writes and delayed reads then run in
+      the 2 MiB L2 cache instead of memory. At 1024 members 125-step blocks ran 1.4× the
+      1000-step ones; 0.5, 1 and 2 MiB within 10 % of each other, 0.25 MiB 1.2× slower.
+    - The step cap: a block's reverse-mode pass stores its steps' residuals (about 26 [block,
+      members] arrays). 125-step against 500- to 1000-step blocks: 256 members × 100 s, the
+      forward pass 1.14× and the gradient 1.17× faster (nested checkpoints; blocks alone
+      1.09×); 64 members × 60 s, 1.28× and 1.32×; 32 members 1.08× and 1.18×. With small
+      rows the per-block overhead wins: at 8 members 125-step blocks ran the forward pass
+      1.25× and the gradient 1.18× slower, hence ``min_bytes`` (32 KiB: 32 members at
+      float64)."""
     target = budget // max(row_bytes, 1)
+    if steps * row_bytes >= min_bytes:
+        target = min(target, steps)
     if target >= block:
         return block
-    fits = [d for d in range(floor, target + 1) if block % d == 0]
-    return max(fits) if fits else block
+    divisors = [d for d in range(floor, block + 1) if block % d == 0]
+    fits = [d for d in divisors if d <= target]
+    return max(fits) if fits else min(divisors, default=block)
 
 
 def _nested(spec: SimSpec, nb: int, block: int, row_bytes: int, n_read: int) -> bool:
@@ -517,6 +544,7 @@ def _grid(controller, spec, plants, ctrl_params, waves, sensors, win, keys):
     spec = dataclasses.replace(
         spec,
         block_bytes=max(1, spec.block_bytes // n_sets),
+        block_min_bytes=max(1, spec.block_min_bytes // n_sets),
         checkpoint_bytes=max(1, spec.checkpoint_bytes // n_sets),
     )
     f = lambda p, c: _ensemble(controller, spec, p, c, waves, sensors, win, keys)  # noqa: E731

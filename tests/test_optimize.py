@@ -145,23 +145,30 @@ def test_truncation_limits_the_gradient_horizon():
 
 def test_cache_sized_blocks_change_nothing():
     """The engine splits the layout's blocks to keep [block, members] arrays in the cache
-    (SimSpec.block_bytes): losses, gradients and the truncation window must not move."""
+    (SimSpec.block_bytes, block_steps): losses, gradients and the truncation window must not
+    move."""
     assert ro._cache_block(1000, 8 * 1024) == 125  # 1 MiB budget
-    assert ro._cache_block(1000, 8 * 16) == 1000
+    assert ro._cache_block(1000, 8 * 256) == 125  # 128-step cap
+    assert ro._cache_block(1000, 8 * 32) == 125  # 128 rows of 32 members: 32 KiB
+    assert ro._cache_block(1000, 8 * 16) == 1000  # 16 KiB: no cap
     assert ro._cache_block(997, 8 * 1024) == 997  # no divisor in [50, 128]: kept
+    assert ro._cache_block(1000, 8 * 1024, 1 << 18) == 50  # none within 32: the smallest
     # a split block keeps the fewest whole blocks that hold the delay (1 s at 1 ms: 1001 rows)
     lay = dl.DelayLayout((1000, 0, 1000, 1000), 1000, 2000, 400, 1000)
     assert dl.with_block(lay, 50) == dl.DelayLayout((1000, 0, 1000, 1000), 50, 1050, 400, 450)
     loss = LossSpec.make("rms_rope_extension")
     key = jax.random.key(0)
     out = []
-    for block_bytes in (1 << 30, 2 * 8 * 60):  # 300-step blocks (0.3 s delay); split into 60
+    # 300-step blocks (0.3 s delay): whole, split into 60 by the budget, into 100 by the cap
+    sizes = ({"block_bytes": 1 << 30}, {"block_bytes": 2 * 8 * 60})
+    for size in sizes + ({"block_steps": 100, "block_min_bytes": 1},):
         obj = make_objective(_sc(t_final=3.0), ["lam", "eta"], loss, 2, truncate_s=0.6)
-        obj.built.spec = dataclasses.replace(obj.built.spec, block_bytes=block_bytes)
+        obj.built.spec = dataclasses.replace(obj.built.spec, **size)
         theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
         (v, _), g = jax.jit(value_and_grad(obj, "reverse"))(theta, key, 10.0)
         out.append(np.asarray([float(v), *np.asarray(g)]))
     np.testing.assert_allclose(out[1], out[0], rtol=1e-10)
+    np.testing.assert_allclose(out[2], out[0], rtol=1e-10)
 
 
 def test_checkpointing_schemes_give_the_same_gradients():
