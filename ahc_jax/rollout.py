@@ -95,10 +95,16 @@ class SimSpec:
     # signal counted), else "nested". Results do not depend on it
     checkpoint: str = "auto"
     checkpoint_bytes: int = 1 << 28
+    # how many copies of every [block, members] array an outer vmap makes (simulate_grid's
+    # parameter sets, the CMA-ES population): the block sizes and the checkpoint budget are
+    # chosen for arrays that many times wider. Results do not depend on it
+    batch: int = 1
 
     def __post_init__(self):
         if self.checkpoint not in ("auto", "blocks", "nested"):
             raise ValueError(f"checkpoint = {self.checkpoint!r}: use 'auto', 'blocks' or 'nested'")
+        if self.batch < 1:
+            raise ValueError(f"batch = {self.batch!r}: must be >= 1")
 
 
 def make_spec(
@@ -193,7 +199,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     mshape: tuple = (jax.tree.leaves(waves)[0].shape[0],) if batched else ()  # member axis
     lay = dl.with_aux(spec.layout, controller.aux_delay())
     # blocks sized to the cache: a truncation window of k spec blocks is k·split engine blocks
-    row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize
+    row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize * spec.batch
     split = lay.block // _cache_block(
         lay.block, row_bytes, spec.block_bytes, spec.block_steps, spec.block_min_bytes
     )
@@ -538,15 +544,9 @@ def _entry(fn, doc):
 
 
 def _grid(controller, spec, plants, ctrl_params, waves, sensors, win, keys):
-    # the engine sizes its blocks and its reverse-mode storage for one member axis; under the
-    # vmap over parameter sets every such array is one of n_sets, so the budgets are split
+    # under the vmap over parameter sets every [block, members] array is one of n_sets
     n_sets = jax.tree.leaves(plants)[0].shape[0]
-    spec = dataclasses.replace(
-        spec,
-        block_bytes=max(1, spec.block_bytes // n_sets),
-        block_min_bytes=max(1, spec.block_min_bytes // n_sets),
-        checkpoint_bytes=max(1, spec.checkpoint_bytes // n_sets),
-    )
+    spec = dataclasses.replace(spec, batch=spec.batch * n_sets)
     f = lambda p, c: _ensemble(controller, spec, p, c, waves, sensors, win, keys)  # noqa: E731
     return jax.vmap(f)(plants, ctrl_params)
 

@@ -93,6 +93,12 @@ class Objective:
     n_members: int
     mesh: jax.sharding.Mesh | None = dataclasses.field(default=None, hash=False, compare=False)
 
+    def batched(self, k: int) -> Objective:
+        """This objective for use under a vmap of ``k`` θ (SimSpec.batch): the same values,
+        the rollout's blocks sized for arrays k times wider."""
+        spec = dataclasses.replace(self.built.spec, batch=self.built.spec.batch * k)
+        return dataclasses.replace(self, built=dataclasses.replace(self.built, spec=spec))
+
     def members(self, key, n):
         """(waves, noise keys) for n members from one key (traceable)."""
         wave = scn.make_wave(self.sc, key, n_members=n)

@@ -442,7 +442,8 @@ def _baseline(
     lam = cmaes.popsize(n)
     gens = max(1, int(c.baseline_budget * grad_rollouts / (lam * c.n_members)))
     eval_every = max(1, gens // 40)  # a fine curve: the rollouts to reach a loss are read off it
-    pop = jax.jit(jax.vmap(lambda th, k, fl: obj(th, k, fl)[0], in_axes=(0, None, None)))
+    pobj = obj.batched(lam)  # the engine sizes its blocks for the population's vmap
+    pop = jax.jit(jax.vmap(lambda th, k, fl: pobj(th, k, fl)[0], in_axes=(0, None, None)))
     train_key = jax.random.key(c.seed)
     path = out / "baseline_checkpoint.npz"
     if path.exists():

@@ -153,22 +153,27 @@ def test_cache_sized_blocks_change_nothing():
     assert ro._cache_block(1000, 8 * 16) == 1000  # 16 KiB: no cap
     assert ro._cache_block(997, 8 * 1024) == 997  # no divisor in [50, 128]: kept
     assert ro._cache_block(1000, 8 * 1024, 1 << 18) == 50  # none within 32: the smallest
+    assert ro._cache_block(300, 16 * 64) == 100  # 2 members under a vmap of 64 (batch)
     # a split block keeps the fewest whole blocks that hold the delay (1 s at 1 ms: 1001 rows)
     lay = dl.DelayLayout((1000, 0, 1000, 1000), 1000, 2000, 400, 1000)
     assert dl.with_block(lay, 50) == dl.DelayLayout((1000, 0, 1000, 1000), 50, 1050, 400, 450)
     loss = LossSpec.make("rms_rope_extension")
     key = jax.random.key(0)
     out = []
-    # 300-step blocks (0.3 s delay): whole, split into 60 by the budget, into 100 by the cap
+    # 300-step blocks (0.3 s delay): whole, split into 60 by the budget, into 100 by the cap,
+    # into 100 by the default cap once an outer vmap of 64 (SimSpec.batch) widens the arrays
     sizes = ({"block_bytes": 1 << 30}, {"block_bytes": 2 * 8 * 60})
-    for size in sizes + ({"block_steps": 100, "block_min_bytes": 1},):
+    for size in sizes + ({"block_steps": 100, "block_min_bytes": 1}, {"batch": 64}):
         obj = make_objective(_sc(t_final=3.0), ["lam", "eta"], loss, 2, truncate_s=0.6)
         obj.built.spec = dataclasses.replace(obj.built.spec, **size)
         theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
         (v, _), g = jax.jit(value_and_grad(obj, "reverse"))(theta, key, 10.0)
         out.append(np.asarray([float(v), *np.asarray(g)]))
     np.testing.assert_allclose(out[1], out[0], rtol=1e-10)
-    np.testing.assert_allclose(out[2], out[0], rtol=1e-10)
+    for other in out[2:]:
+        np.testing.assert_allclose(other, out[0], rtol=1e-10)
+    with pytest.raises(ValueError, match="batch = 0"):
+        dataclasses.replace(obj.built.spec, batch=0)
 
 
 def test_checkpointing_schemes_give_the_same_gradients():
