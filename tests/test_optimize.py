@@ -169,8 +169,7 @@ def test_cache_sized_blocks_change_nothing():
         theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
         (v, _), g = jax.jit(value_and_grad(obj, "reverse"))(theta, key, 10.0)
         out.append(np.asarray([float(v), *np.asarray(g)]))
-    np.testing.assert_allclose(out[1], out[0], rtol=1e-10)
-    for other in out[2:]:
+    for other in out[1:]:
         np.testing.assert_allclose(other, out[0], rtol=1e-10)
     with pytest.raises(ValueError, match="batch = 0"):
         dataclasses.replace(obj.built.spec, batch=0)
