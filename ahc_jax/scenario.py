@@ -346,7 +346,7 @@ def control_every(sc: Scenario) -> int:
 def _design_sea(sc: Scenario, what: str, instead: str = ""):
     """The sea state a predictor is designed for: the spectrum of [wave], or a regular wave's
     lines (``what`` names the setting that asks, ``instead`` an alternative, for the error)."""
-    typ = (sc.section("wave") or {}).get("type", "regular")
+    typ = sc.section("wave").get("type", "regular")
     sea: wv.SeaState | tuple
     if typ in ("jonswap", "pm"):
         sea = sea_state(sc)
@@ -366,7 +366,7 @@ def design(sc: Scenario) -> Design:
     return Design(
         dt=sc.dt,
         delays=delays(sc),
-        omega_max=float((sc.section("wave") or {}).get("omega_max", 6.0)),
+        omega_max=float(sc.section("wave").get("omega_max", 6.0)),
         sea_state=lambda what, instead: _design_sea(sc, what, instead),
     )
 
