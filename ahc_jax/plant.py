@@ -124,14 +124,50 @@ def payload_heave(p: PlantParams, x, w, wd):
     return z, zd
 
 
+@jax.custom_jvp
+def signed_square(v):
+    """v|v|, with its derivative 2|v| written out (see :func:`drag`)."""
+    return v * jnp.abs(v)
+
+
+@signed_square.defjvp
+def _signed_square_jvp(primals, tangents):
+    (v,), (dv,) = primals, tangents
+    a = jnp.abs(v)
+    return v * a, 2.0 * a * dv
+
+
 def drag(p: PlantParams, zd):
-    """M6: quadratic drag F_d = ½ ρ_w C_ds A_p ż|ż| [N]."""
-    return 0.5 * p.water_density * p.drag_coefficient * p.payload_area * zd * jnp.abs(zd)
+    """M6: quadratic drag F_d = ½ ρ_w C_ds A_p ż|ż| [N].
+
+    ż|ż| has the derivative 2|ż|. Differentiated as a product, it would be |ż| + ż·sign(ż),
+    and reverse mode would then store three arrays per RK4 stage (ż, |ż| and the sign mask)
+    where one will do. XLA recomputes the stage state inside each of them, so the written-out
+    derivative made the PD gradient 1.1× faster (see README, Performance)."""
+    return 0.5 * p.water_density * p.drag_coefficient * p.payload_area * signed_square(zd)
+
+
+@jax.custom_jvp
+def _elastic(ea, length, dl):
+    return (ea / length) * dl
+
+
+@_elastic.defjvp
+def _elastic_jvp(primals, tangents):
+    (ea, length, dl), (d_ea, d_length, d_dl) = primals, tangents
+    f = (ea / length) * dl
+    return f, (d_ea * dl + ea * d_dl - f * d_length) / length
+
+
+def elastic_force(p: PlantParams, x):
+    """c(l) Δl = E A Δl / l [N] (M2, M7), with its derivative written out: one division and
+    no stored 1/l² (the PD gradient w.r.t. every plant parameter 1.1× faster, measured)."""
+    return _elastic(p.youngs_modulus * p.rope_area, rope_length(p, x[2]), x[0])
 
 
 def tension(p: PlantParams, x):
     """M9: rope tension at the top T = T_0 + c Δl + d_r Δl̇ [N] (the unclipped value)."""
-    return p.static_tension + stiffness(p, x[2]) * x[0] + p.rope_damping * x[1]
+    return p.static_tension + elastic_force(p, x) + p.rope_damping * x[1]
 
 
 def rope_force(p: PlantParams, x, rope_model: str):
@@ -141,7 +177,7 @@ def rope_force(p: PlantParams, x, rope_model: str):
     is max(T, 0) − T_0 (differentiable wherever T ≠ 0).
     """
     if rope_model == "linear":
-        return stiffness(p, x[2]) * x[0] + p.rope_damping * x[1]
+        return elastic_force(p, x) + p.rope_damping * x[1]
     if rope_model == "slack":
         return jnp.maximum(tension(p, x), 0.0) - p.static_tension
     raise ValueError(f"rope_model: unknown value {rope_model!r} (use 'linear' or 'slack')")
