@@ -28,6 +28,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.extend.core import Literal
 
 from . import delay as dl
 from . import metrics as mt
@@ -87,12 +88,13 @@ class SimSpec:
     # faster without them there; a plain forward pass is 5–20 % slower (the extra loop)
     prefilter: bool = False
     # reverse-mode checkpointing: "blocks" stores each block's inputs (its small carry and the
-    # delayed rows it reads: memory grows with the number of steps) and recomputes the block;
-    # "nested" also groups the blocks √-wise into super-blocks that store only their carry
-    # (memory grows with √steps, one more forward pass: PD, 256 members × 100 s, 151 MB and
-    # 7.1-7.4x the forward pass against 446 MB and 5.8-5.9x); "auto": "blocks" when the
-    # blocks' inputs would stay within `checkpoint_bytes` (an upper bound: every delayed
-    # signal counted), else "nested". Results do not depend on it
+    # delayed rows the controller reads: memory grows with the number of steps) and
+    # recomputes the block; "nested" also groups the blocks into super-blocks that store only
+    # their carry and rings (memory grows with √steps, one more forward pass); "auto": blocks
+    # alone while their inputs fit in `checkpoint_bytes`, else the fewest blocks in
+    # super-blocks that let the rest fit (see _checkpoint_plan; PD, 256 members × 100 s:
+    # 237 MB and 4.97x the forward pass, against 427 MB and 4.78x for blocks alone).
+    # Results do not depend on it
     checkpoint: str = "auto"
     checkpoint_bytes: int = 1 << 28
     # how many copies of every [block, members] array an outer vmap makes (simulate_grid's
@@ -424,8 +426,18 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         out = (jnp.stack(s, -1), u, rope_tension(s[2:6])) if spec.record else None
         return (inner, fstate, acc, fail, k_fail), (s, aux_rows, out)
 
-    n_read = sum(lay.delayed[g] for g in dl.SIGNAL_GROUP) + len(aux0)
-    carry, out = _scan_checkpointed(block, carry0, nb, _nested(spec, nb, B, row_bytes, n_read))
+    def controller_reads(*r):
+        filtered = crane_filter(fstate0, r[slice(*dl.GROUP_COLUMNS["crane"])], 0)[0]
+        meas = Measurement(*r, aux=controller.aux(cstate0), filtered=filtered)
+        return controller.step(ctrl_params, cstate0, meas, model, zero, dt)
+
+    # the delayed rows a block stores under reverse mode: those of the signals the controller
+    # reads (PD: 2 of 9), and its own delayed signals
+    read = _reads(controller_reads, (zero,) * dl.N_SIGNALS)
+    n_read = sum(lay.delayed[g] and r for g, r in zip(dl.SIGNAL_GROUP, read, strict=True))
+    n_read += len(aux0)
+    plan = _checkpoint_plan(spec, nb, B, row_bytes, n_read, max(H, Ha))
+    carry, out = _scan_checkpointed(block, carry0, nb, *plan)
     _, _, _, acc, status, k_fail = carry
     t_fail = jnp.where(status > 0, k_fail.astype(dtype) * dt, jnp.inf)
     m = mt.finalize(acc, dt, win.softmax_temp)
@@ -482,28 +494,60 @@ def _cache_block(
     return max(fits) if fits else min(divisors, default=block)
 
 
-def _nested(spec: SimSpec, nb: int, block: int, row_bytes: int, n_read: int) -> bool:
-    """Whether the blocks are grouped into checkpointed super-blocks (``spec.checkpoint``):
-    under "auto" when the rows that nb blocks of ``block`` steps read (n_read signals of
-    ``row_bytes`` per step) would exceed ``spec.checkpoint_bytes``."""
-    if spec.checkpoint != "auto":
-        return spec.checkpoint == "nested"
-    return nb * (block + 1) * row_bytes * n_read > spec.checkpoint_bytes
+def _reads(f, args) -> list[bool]:
+    """Which of the arrays ``args`` f reads: an upper bound, from its jaxpr (an equation whose
+    result is unused still counts)."""
+    jaxpr = jax.make_jaxpr(f)(*args).jaxpr
+    used = [v for e in jaxpr.eqns for v in e.invars] + list(jaxpr.outvars)
+    used_ids = {id(v) for v in used if not isinstance(v, Literal)}
+    return [id(v) in used_ids for v in jaxpr.invars]
 
 
-def _scan_checkpointed(block, carry, nb: int, nested: bool = True):
-    """scan(block, carry, arange(nb)), ``nested``: as √nb checkpointed super-blocks of √nb
-    blocks (each block checkpoints its own core).
+def _checkpoint_plan(
+    spec: SimSpec, nb: int, block: int, row_bytes: int, n_read: int, history: int
+) -> tuple[int, int]:
+    """(blocks per super-block, super-blocks): how reverse mode checkpoints the nb blocks
+    (``spec.checkpoint``). The first per × n_super blocks are grouped into checkpointed
+    super-blocks, which store their rings (``history`` rows of n_read signals, ``row_bytes``
+    per row); the rest, the tail, store each block's inputs (its ``block + 1`` rows).
 
-    Extra padded blocks (when nb is not a product) run past n_steps and are masked out.
-    """
-    if not nested:
-        return jax.lax.scan(block, carry, jnp.arange(nb))
-    per = max(1, math.isqrt(nb))
-    if per * per < nb:
-        per += 1
-    n_super = math.ceil(nb / per)
-    if n_super <= 1:
+    "blocks": no super-blocks; "nested": all blocks in them (what does not fill the last one
+    is the tail); "auto": no super-blocks while every block's inputs fit in
+    ``spec.checkpoint_bytes``, else the fewest blocks in super-blocks that let the rest fit.
+    Each super-block is run once more under reverse mode, so the extra forward pass costs the
+    share of the blocks in super-blocks: PD, 256 members × 100 s in 256 MiB, 6 super-blocks
+    of 78 of the 800 blocks (measured, see README)."""
+    if spec.checkpoint == "blocks":
+        return 1, 0
+    per_block = (block + 1) * row_bytes * n_read
+    ring = history * row_bytes * n_read
+    if spec.checkpoint == "nested":
+        return _super_blocks(nb, ring / per_block)
+    if nb * per_block <= spec.checkpoint_bytes:
+        return 1, 0
+    for n_head in range(1, nb + 1):
+        per, n_super = _super_blocks(n_head, ring / per_block)
+        tail = nb - per * n_super
+        if (tail + per) * per_block + n_super * ring <= spec.checkpoint_bytes:
+            return per, n_super
+    return _super_blocks(nb, ring / per_block)
+
+
+def _super_blocks(n_head: int, ratio: float) -> tuple[int, int]:
+    """(blocks per super-block, super-blocks) of a head of n_head blocks, the super-block's
+    stored rings ``ratio`` times a block's stored rows: per ≈ √(n_head · ratio) minimises
+    n_super · ratio + per (its memory, counted in blocks' rows) at n_super · per ≈ n_head."""
+    per = min(n_head, max(1, round(math.sqrt(n_head * max(ratio, 1.0)))))
+    return per, n_head // per
+
+
+def _scan_checkpointed(block, carry, nb: int, per: int = 1, n_super: int = 0):
+    """scan(block, carry, arange(nb)): the first per × n_super blocks in checkpointed
+    super-blocks of ``per`` blocks (each block also checkpoints its own core), the rest in a
+    plain scan (see :func:`_checkpoint_plan`)."""
+    head = per * n_super
+    assert head <= nb, (per, n_super, nb)
+    if head == 0:
         return jax.lax.scan(block, carry, jnp.arange(nb))
 
     @jax.checkpoint
@@ -512,7 +556,11 @@ def _scan_checkpointed(block, carry, nb: int, nested: bool = True):
 
     carry, out = jax.lax.scan(super_block, carry, jnp.arange(n_super))
     if out is not None:
-        out = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:nb], out)
+        out = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
+    if head < nb:
+        carry, tail = jax.lax.scan(block, carry, head + jnp.arange(nb - head))
+        if out is not None:
+            out = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), out, tail)
     return carry, out
 
 

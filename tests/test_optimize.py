@@ -175,28 +175,55 @@ def test_cache_sized_blocks_change_nothing():
         dataclasses.replace(obj.built.spec, batch=0)
 
 
-def test_checkpointing_schemes_give_the_same_gradients():
-    """SimSpec.checkpoint: blocks alone or √-nested super-blocks, the same loss and
-    reverse-mode gradient (Smith predictor with its own delay line, truncation windows);
-    "auto" nests once the blocks' stored rows would pass checkpoint_bytes."""
+def test_checkpointing_schemes_give_the_same_gradients(monkeypatch):
+    """SimSpec.checkpoint: blocks alone, √-nested super-blocks, or super-blocks for the first
+    blocks only, the same loss and reverse-mode gradient (Smith predictor with its own delay
+    line, truncation windows), and the same recorded run; "auto" puts the fewest blocks into
+    super-blocks that keep the stored rows within checkpoint_bytes."""
     spec = ro.SimSpec(dt=1e-3, n_steps=100_000)
-    assert not ro._nested(spec, 50, 500, 2048, 2)  # 50 blocks x 501 rows x 2 KB x 2: 103 MB
-    assert ro._nested(spec, 200, 500, 2048, 2)  # 410 MB: over the 256 MiB
-    assert ro._nested(dataclasses.replace(spec, checkpoint="nested"), 2, 500, 8, 1)
-    assert not ro._nested(dataclasses.replace(spec, checkpoint="blocks"), 10**6, 500, 8, 9)
+    mib = 1 << 20
+    assert ro._checkpoint_plan(spec, 50, 500, 2048, 2, 1500) == (1, 0)  # 103 MB: blocks alone
+    # 200 blocks: 410 MB. 108 of them in 6 super-blocks of 18 (6 × 6.1 MB of rings), the
+    # other 92 store their rows (2 MB each) beside those of the super-block being undone
+    per, n_super = ro._checkpoint_plan(spec, 200, 500, 2048, 2, 1500)
+    assert (per, n_super) == (18, 6)
+    assert (200 - 18 * 6 + 18) * 501 * 4096 + 6 * 1500 * 4096 <= 256 * mib
+    assert (200 - 18 * 5 + 18) * 501 * 4096 + 5 * 1500 * 4096 > 256 * mib  # one fewer: over
+    per, n_super = ro._checkpoint_plan(
+        dataclasses.replace(spec, checkpoint="nested"), 200, 500, 2048, 2, 1500
+    )
+    assert (per, n_super) == (24, 8)  # √(200 · 1500/501) ≈ 24 per super-block; 8 left over
+    assert ro._checkpoint_plan(
+        dataclasses.replace(spec, checkpoint="blocks"), 10**6, 500, 8, 9, 1500
+    ) == (1, 0)
+    # the readings a block stores: those the controller reads (PD: payload heave and rate)
+    assert ro._reads(lambda a, b, c: a * 2.0 + jnp.sin(c), (1.0, 2.0, 3.0)) == [True, False, True]
     with pytest.raises(ValueError, match="checkpoint = 'none'"):
         dataclasses.replace(spec, checkpoint="none")
     loss = LossSpec.make("rms_payload_heave")
     obj = make_objective(_sc(t_final=4.0), ["lam", "k", "eta"], loss, 2, truncate_s=1.5)
     theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
     base = obj.built.spec
-    out = []
-    for scheme in ("blocks", "nested"):
-        obj.built.spec = dataclasses.replace(base, checkpoint=scheme)
+    plan = ro._checkpoint_plan
+    out, traj = [], []
+    for scheme in ("blocks", "nested", "head"):
+        if scheme == "head":  # 2 blocks in one super-block, the rest plain
+            monkeypatch.setattr(ro, "_checkpoint_plan", lambda s, nb, *a: (2, 1))
+        obj.built.spec = dataclasses.replace(
+            base, checkpoint="nested" if scheme == "head" else scheme
+        )
         (v, _), g = jax.jit(value_and_grad(obj, "reverse"))(theta, jax.random.key(0), 10.0)
         out.append(np.asarray([float(v), *np.asarray(g)]))
+        b = scn.build(_sc(t_final=4.0))
+        b.spec = dataclasses.replace(b.spec, checkpoint=obj.built.spec.checkpoint)
+        traj.append(np.asarray(ro.simulate(*b.args()).traj.x))
+    monkeypatch.setattr(ro, "_checkpoint_plan", plan)
     assert np.all(out[0][1:] != 0)
-    np.testing.assert_allclose(out[1], out[0], rtol=1e-10)
+    for other in out[1:]:
+        np.testing.assert_allclose(other, out[0], rtol=1e-10)
+    assert traj[0].shape == (4000, 4)
+    for other in traj[1:]:
+        np.testing.assert_array_equal(other, traj[0])
 
 
 @pytest.mark.parametrize(
