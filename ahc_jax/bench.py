@@ -147,8 +147,9 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
     (``gradient_gains``: what tuning asks for) and w.r.t. the gains and all 12 plant
     parameters (``gradient``: each parameter used inside the step adds its own cotangent
     accumulation to every backward step). The default checkpointing (SimSpec.checkpoint
-    "auto": nested super-blocks at this size) and, for the gains, blocks alone
-    (``gradient_gains_blocks``: memory growing with the steps)."""
+    "auto": at this size the first blocks in super-blocks, the rest alone, within 256 MiB)
+    and, for the gains, blocks alone (``gradient_gains_blocks``: memory growing with the
+    steps)."""
     ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, dtype)
 
     def loss(cp, plant, spec=spec):
