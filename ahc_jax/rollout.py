@@ -93,7 +93,7 @@ class SimSpec:
     # their carry and rings (memory grows with √steps, one more forward pass); "auto": blocks
     # alone while their inputs fit in `checkpoint_bytes`, else the fewest blocks in
     # super-blocks that let the rest fit (see _checkpoint_plan; PD, 256 members × 100 s:
-    # 237 MB and 4.97x the forward pass, against 427 MB and 4.78x for blocks alone).
+    # 237 MB and 4.9-5.1x the forward pass, against 427 MB and 4.5-4.8x for blocks alone).
     # Results do not depend on it
     checkpoint: str = "auto"
     checkpoint_bytes: int = 1 << 28
@@ -515,8 +515,8 @@ def _checkpoint_plan(
     is the tail); "auto": no super-blocks while every block's inputs fit in
     ``spec.checkpoint_bytes``, else the fewest blocks in super-blocks that let the rest fit.
     Each super-block is run once more under reverse mode, so the extra forward pass costs the
-    share of the blocks in super-blocks: PD, 256 members × 100 s in 256 MiB, 6 super-blocks
-    of 78 of the 800 blocks (measured, see README)."""
+    share of the blocks in super-blocks: PD, 256 members × 100 s in 256 MiB, 7 super-blocks
+    of 62 of the 800 blocks, 237 MB (measured, see README)."""
     if spec.checkpoint == "blocks":
         return 1, 0
     per_block = (block + 1) * row_bytes * n_read
