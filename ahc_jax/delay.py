@@ -128,12 +128,12 @@ def _ring_rows(h, b, block: int, lag: int, m: int):
     return jnp.concatenate([first[r:], second[: m - (B - r)]])
 
 
-def read_block(hist, layout: DelayLayout, frac, b, undelayed="zeros") -> tuple:
+def read_block(hist, layout: DelayLayout, frac, b, zeros: bool = True) -> tuple:
     """Delayed readings for block b: history (9 rings [H] or [H, n]) -> 9 arrays [B] or
     [B, n] (time is axis 0; a trailing member axis is kept, so rows are contiguous).
 
     Step j's reading sits at row j mod H; rows of steps before 0 hold the first reading.
-    Signals of undelayed groups are zero (``undelayed=None``: None); the step fills them
+    Signals of undelayed groups are zero (``zeros=False``: None); the step fills them
     (:func:`fill_undelayed`).
     """
     B = layout.block
@@ -142,7 +142,7 @@ def read_block(hist, layout: DelayLayout, frac, b, undelayed="zeros") -> tuple:
         g = SIGNAL_GROUP[i]
         n = layout.steps[g]
         if n < 1:
-            out.append(None if undelayed is None else jnp.zeros((B,) + h.shape[1:], h.dtype))
+            out.append(jnp.zeros((B,) + h.shape[1:], h.dtype) if zeros else None)
             continue
         rows = _ring_rows(h, b, B, n + 1, B + 1)  # s[k − n − 1] … s[k − n], k in the block
         a, prev = rows[1:], rows[:-1]

@@ -160,8 +160,9 @@ def _elastic_jvp(primals, tangents):
 
 
 def elastic_force(p: PlantParams, x):
-    """c(l) Δl = E A Δl / l [N] (M2, M7), with its derivative written out: one division and
-    no stored 1/l² (the PD gradient w.r.t. every plant parameter 1.1× faster, measured)."""
+    """c(l) Δl = E A Δl / l [N] (M2, M7), with its derivative written out: a tangent with one
+    division by l and nothing stored but l and the force, where the quotient rule also stores
+    1/l² (the PD gradient w.r.t. every plant parameter 1.1× faster, measured)."""
     return _elastic(p.youngs_modulus * p.rope_area, rope_length(p, x[2]), x[0])
 
 

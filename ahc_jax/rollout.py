@@ -344,7 +344,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             )
         # None for the signals of undelayed groups (zeros, made in the core: an input of the
         # checkpointed core is stored per block under reverse mode)
-        delayed = dl.read_block(hist, lay, sensors.frac, b, undelayed=None) if H else None
+        delayed = dl.read_block(hist, lay, sensors.frac, b, zeros=False) if H else None
         aux_in = dl.read_aux(aux_hist, lay, b) if Ha else ()
         (inner, fstate, acc, fail, k_fail), (s, aux_rows, out) = block_core(
             (inner, fstate, acc, fail, k_fail), delayed, aux_in, b
@@ -521,16 +521,17 @@ def _checkpoint_plan(
         return 1, 0
     per_block = (block + 1) * row_bytes * n_read
     ring = history * row_bytes * n_read
+    ratio = ring / per_block if per_block else 1.0  # nothing read: nothing stored
     if spec.checkpoint == "nested":
-        return _super_blocks(nb, ring / per_block)
+        return _super_blocks(nb, ratio)
     if nb * per_block <= spec.checkpoint_bytes:
         return 1, 0
     for n_head in range(1, nb + 1):
-        per, n_super = _super_blocks(n_head, ring / per_block)
+        per, n_super = _super_blocks(n_head, ratio)
         tail = nb - per * n_super
         if (tail + per) * per_block + n_super * ring <= spec.checkpoint_bytes:
             return per, n_super
-    return _super_blocks(nb, ring / per_block)
+    return _super_blocks(nb, ratio)
 
 
 def _super_blocks(n_head: int, ratio: float) -> tuple[int, int]:

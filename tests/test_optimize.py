@@ -193,6 +193,10 @@ def test_checkpointing_schemes_give_the_same_gradients(monkeypatch):
         dataclasses.replace(spec, checkpoint="nested"), 200, 500, 2048, 2, 1500
     )
     assert (per, n_super) == (24, 8)  # √(200 · 1500/501) ≈ 24 per super-block; 8 left over
+    nothing_read = ro._checkpoint_plan(
+        dataclasses.replace(spec, checkpoint="nested"), 8, 125, 16, 0, 0
+    )
+    assert nothing_read == (3, 2)  # no delayed rows stored: √8 per super-block
     assert ro._checkpoint_plan(
         dataclasses.replace(spec, checkpoint="blocks"), 10**6, 500, 8, 9, 1500
     ) == (1, 0)
