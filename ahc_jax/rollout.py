@@ -5,11 +5,13 @@ controller state, the sensor history and the metric accumulators; per block it e
 crane tip on the block's RK4 grid (t_k, t_k + dt/2, t_k + dt) in one vectorised call, slices
 the delayed readings out of the history, runs the inner scan over the B steps (which also
 accumulates the block's metrics), appends the block's readings to the history and merges the
-block's metrics into the run's. Each block's steps are ``jax.checkpoint``-ed apart from the
-ring reads and writes (linear slices), so under reverse mode a block stores only its small
-carry and the rows it reads, not the rings; for long runs the blocks are also grouped √-wise
-into checkpointed super-blocks, so that memory grows with √(number of blocks)
-(``SimSpec.checkpoint``).
+block's metrics into the run's. A controller that updates every m > 1 steps
+(``[sim] control_period``) runs once per period: the inner scan is then over the block's
+B/m periods, each the update and a scan of m plant steps under the held input. Each
+block's steps are ``jax.checkpoint``-ed apart from the ring reads and writes (linear
+slices), so under reverse mode a block stores only its small carry and the rows it reads,
+not the rings; for long runs the blocks are also grouped √-wise into checkpointed
+super-blocks, so that memory grows with √(number of blocks) (``SimSpec.checkpoint``).
 
 Entry points (each jitted once; the controller and :class:`SimSpec` are static, everything
 numeric is an argument, so new parameter values never recompile):
@@ -37,6 +39,10 @@ from . import waves as wv
 from .controllers.base import Controller, CraneReading, Measurement
 
 STATUS = {0: "ok", 1: "nonfinite", 2: "diverged"}
+
+#: scan a block period by period when the controller updates every m > 1 steps (False: step
+#: by step, the update held by a select; the same results, tested)
+_BY_PERIOD = True
 
 
 class SensorParams(NamedTuple):
@@ -202,11 +208,15 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     lay = dl.with_aux(spec.layout, controller.aux_delay())
     # blocks sized to the cache: a truncation window of k spec blocks is k·split engine blocks
     row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize * spec.batch
+    # the controller's period in steps: blocks are chosen to hold whole periods where they can
+    m_ctrl = spec.control_every
+    whole = m_ctrl if lay.block % m_ctrl == 0 else 1
     split = lay.block // _cache_block(
-        lay.block, row_bytes, spec.block_bytes, spec.block_steps, spec.block_min_bytes
+        lay.block, row_bytes, spec.block_bytes, spec.block_steps, spec.block_min_bytes, whole
     )
     lay = dl.with_block(lay, lay.block // split)
     B, H, Ha = lay.block, lay.history, lay.aux_history
+    by_period = _BY_PERIOD and m_ctrl > 1 and B % m_ctrl == 0
     nb = math.ceil(spec.n_steps / B)
     never = jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32)
     zero = jnp.zeros((), dtype)
@@ -297,13 +307,19 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         e0, e1, e2 = (wv.phasor_eval(wave, q) for q in (ph, p1, p2))
         return p2, (e0[0], ((e0[1], e0[2]), (e1[1], e1[2]), (e2[1], e2[2])))
 
-    def step(c, xs, consts, k):
-        """One step of one member."""
-        x, cs, u_prev, s_prev, fs, ph, acc = c
-        wave_xs, delayed, aux_in, noise, filtered = xs
-        sample = sampled(k)
-        ph, (w0, wave3) = crane_in_step(ph, wave_xs, consts)
-        s_now = signals(plant, x, w0, *wave3[0])
+    def crane_now(ph, wave_xs, consts):
+        """Crane tip w, (ẇ, ẅ) at the step's start (the controller's instant)."""
+        if not rotating:
+            return wave_xs[0], wave_xs[1][0]
+        e0 = wv.phasor_eval(consts[0], ph)
+        return e0[0], (e0[1], e0[2])
+
+    def control(c, xs, k, w0, wave0):
+        """The control law at step k for one member: (command, controller state, filter
+        state), before holding and limits."""
+        x, cs, _, s_prev, fs, _, _ = c
+        _, delayed, aux_in, noise, filtered = xs
+        s_now = signals(plant, x, w0, *wave0)
         reading = dl.fill_undelayed(
             delayed, s_now, s_prev if keep_prev else s_now, lay, sensors.frac
         )
@@ -313,24 +329,105 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             filtered, fs = crane_filter(fs, tuple(reading[i] for i in crane_idx), k)
         meas = Measurement(*reading, aux=aux_in, filtered=filtered)
         u_cmd, cs_new = controller.step(ctrl_params, cs, meas, model, k * dt, dt)
-        u_cmd = _held(sample, u_cmd, u_prev)
-        cs_new = _held(sample, cs_new, cs)
+        return u_cmd, cs_new, fs
+
+    def limited(u_cmd, u_prev):
+        """The applied input: the command within the actuator's limits."""
         u = u_cmd
         if spec.limits:
             u = jnp.clip(u, -sensors.u_max, sensors.u_max)
         if spec.limits and spec.rate_limited:
             du_lim = sensors.rate_max * dt
             u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
+        return u
+
+    def advance(p, k, crane, u, u_cmd):
+        """The plant's step k for one member under input u: its part of the carry
+        (x, u_prev, s_prev, ph, acc) with the step's metrics, and its readings and input."""
+        x, u_prev, _, _, acc = p
+        ph, (w0, wave3) = crane
+        s_now = signals(plant, x, w0, *wave3[0])
         x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)
         acc = mt.accumulate(acc, metric_row(x, s_now, w0, u, u_prev, u_cmd), counted(k))
         # the step's readings (9 signals at t_k) are its outputs for the history: only those
         # of delayed groups that something reads survive dead-code elimination (PD: 2 of 9)
-        out = (s_now, u, controller.aux(cs))
-        return (x_new, cs_new, u, s_now if keep_prev else (), fs, ph, acc), out
+        return (x_new, u, s_now if keep_prev else (), ph, acc), (s_now, u)
+
+    def step(c, xs, consts, k):
+        """One step of one member (the controller updates where k is a sample)."""
+        x, cs, u_prev, s_prev, fs, ph, acc = c
+        sample = sampled(k)
+        crane = crane_in_step(ph, xs[0], consts)
+        w0, wave3 = crane[1]
+        u_cmd, cs_new, fs_new = control(c, xs, k, w0, wave3[0])
+        u_cmd = _held(sample, u_cmd, u_prev)
+        cs_new = _held(sample, cs_new, cs)
+        u = limited(u_cmd, u_prev)
+        (x, u, s_prev, ph, acc), (s_now, u) = advance(
+            (x, u_prev, s_prev, ph, acc), k, crane, u, u_cmd
+        )
+        return (x, cs_new, u, s_prev, fs_new, ph, acc), (s_now, u, controller.aux(cs))
 
     def steps(c, xs):
         *per_member, k = xs
         return each(lambda c_, x_, m_: step(c_, x_, m_, k), c, tuple(per_member), consts)
+
+    def sampled_step(c, xs, consts, k):
+        """The controller's update at sample step k for one member: (input, command,
+        controller state, filter state), held over the period."""
+        u_cmd, cs_new, fs_new = control(c, xs, k, *crane_now(c[5], xs[0], consts))
+        return limited(u_cmd, c[2]), u_cmd, cs_new, fs_new
+
+    def held_step(p, xs, consts, u, u_cmd, k, first):
+        """A step of the period under the held input (its command counts at the first step;
+        after it the command is the held input, as in :func:`step`)."""
+        crane = crane_in_step(p[3], xs[0], consts)
+        return advance(p, k, crane, u, jnp.where(first, u_cmd, u))
+
+    def period(c, xs):
+        """One control period of m steps (leaves [m, ...]): the controller once, at its first
+        step, then the plant's m steps under the held input; the controller's and the
+        filter's states are not carried through them."""
+        *per_member, k = xs
+        x, cs, u_prev, s_prev, fs, ph, acc = c
+        first = jax.tree.map(lambda a: a[0], tuple(per_member))
+        u, u_cmd, cs_new, fs_new = each(
+            lambda c_, x_, m_: sampled_step(c_, x_, m_, k[0]), c, first, consts
+        )
+
+        def held(p, xs_j):
+            *pm, k_j, j = xs_j
+            return each(
+                lambda p_, x_, m_, u_, uc_: held_step(p_, x_, m_, u_, uc_, k_j, j == 0),
+                p,
+                tuple(pm),
+                consts,
+                u,
+                u_cmd,
+            )
+
+        (x, u, s_prev, ph, acc), (s, u_rows) = jax.lax.scan(
+            held, (x, u_prev, s_prev, ph, acc), (*per_member, k, jnp.arange(m_ctrl))
+        )
+        # the controller's own delayed signals: the state before the update, then the held one
+        aux_rows: tuple = ()
+        if aux0:
+            old, new = each(controller.aux, cs), each(controller.aux, cs_new)
+            aux_rows = tuple(
+                jnp.concatenate([a[None], jnp.broadcast_to(b, (m_ctrl - 1,) + b.shape)])
+                for a, b in zip(old, new, strict=True)
+            )
+        return (x, cs_new, u, s_prev, fs_new, ph, acc), (s, u_rows, aux_rows)
+
+    def scan_steps(c, xs):
+        """The block's steps: step by step, or period by period when the controller updates
+        every m_ctrl > 1 steps and the block holds whole periods (the control law then runs
+        once per period, not every step with its result discarded)."""
+        if not by_period:
+            return jax.lax.scan(steps, c, xs)
+        xs = jax.tree.map(lambda a: a.reshape((B // m_ctrl, m_ctrl) + a.shape[1:]), xs)
+        c, out = jax.lax.scan(period, c, xs)
+        return c, jax.tree.map(lambda a: a.reshape((B,) + a.shape[2:]), out)
 
     def block(carry, b):
         """Block b: its delayed readings out of the rings, its steps (:func:`block_core`,
@@ -398,8 +495,8 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         else:
             fstate_new, filtered = fstate, ()
         acc0 = jax.tree.map(members, mt.init(dtype))  # the block's own metric accumulators
-        inner_new, out = jax.lax.scan(
-            steps, inner + (ph0, acc0), (wave_xs, delayed, aux_in, noise, filtered, k)
+        inner_new, out = scan_steps(
+            inner + (ph0, acc0), (wave_xs, delayed, aux_in, noise, filtered, k)
         )
         inner_new, acc_block = inner_new[:-2], inner_new[-1]
         s, u, aux_rows = out  # the block's readings (9 × [B, n]), inputs [B, n]
@@ -465,12 +562,15 @@ def _cache_block(
     budget: int = 1 << 20,
     steps: int = 128,
     min_bytes: int = 1 << 15,
+    multiple: int = 1,
     floor: int = 50,
 ) -> int:
     """The engine's block: the largest divisor of the layout's ``block`` whose [block, members]
     arrays stay within ``budget`` bytes and, when ``steps`` rows of them hold at least
     ``min_bytes``, within ``steps`` steps; not below ``floor`` steps (per-block overhead)
     unless the block has no divisor in between (then its smallest divisor from ``floor``).
+    Only multiples of ``multiple`` are taken (the controller's period, a divisor of ``block``:
+    a block then holds whole periods).
 
     Measured, PD, 1 s delay (1000-step layout blocks), float64, CPU time in one process:
 
@@ -489,7 +589,7 @@ def _cache_block(
         target = min(target, steps)
     if target >= block:
         return block
-    divisors = [d for d in range(floor, block + 1) if block % d == 0]
+    divisors = [d for d in range(floor, block + 1) if block % d == 0 and d % multiple == 0]
     fits = [d for d in divisors if d <= target]
     return max(fits) if fits else min(divisors, default=block)
 

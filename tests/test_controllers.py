@@ -244,6 +244,63 @@ def test_slower_control_period_keeps_delay_compensation():
         built(0.003)
 
 
+def test_a_control_period_scans_period_by_period(monkeypatch):
+    """With [sim] control_period = 10 ms the engine runs the control law once per period (a
+    scan of periods, each the update then 10 plant steps under the held input) instead of every
+    step with the result discarded: the same metrics, time history and reverse-mode gradient
+    as step by step, with noise, a winch limit, a rate limit, a fractional delay below one
+    step on the winch encoder and the Smith predictor's own delay line (SMC+NGPC)."""
+    from ahc_jax import scenario as scn
+
+    raw = {
+        "plant": {"preset": "thesis", "max_winch_speed": 4.0},
+        "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0, "rao": {}},
+        "sensors": {
+            "delay": 0.5,
+            "delay_winch": 0.0004,
+            "rate_limit": 200.0,
+            "noise_payload": 1e-3,
+            "noise_crane": 1e-3,
+        },
+        "controller": {"type": "smc+ngpc", "output": "payload", "predict": "harmonic"},
+        "sim": {"t_final": 4.0, "control_period": 0.01},
+    }
+    sc = scn.Scenario("period", raw)
+    scn.validate(sc)
+    runs = {}
+    for by_period in (True, False):
+        monkeypatch.setattr(ro, "_BY_PERIOD", by_period)
+        b = scn.build(sc, record=True, n_members=3)
+        assert b.spec.control_every == 10 and b.spec.noise and b.spec.rate_limited
+
+        def run(cp, b=b):
+            args = (b.plant, cp, b.wave, b.sensors, b.window, b.key)
+            return ro._ensemble(b.controller, b.spec, *args)
+
+        def loss(cp, run=run):
+            return jnp.mean(run(cp).metrics["rms_payload_heave"])
+
+        # fresh functions per variant: the engine reads _BY_PERIOD when it traces
+        res = jax.jit(run)(b.ctrl_params)
+        grad = jax.jit(jax.grad(loss))(b.ctrl_params)
+        runs[by_period] = (res, grad)
+    (a, ga), (c, gc) = runs[True], runs[False]
+    assert np.array_equal(np.asarray(a.status), np.asarray(c.status))
+    assert np.all(np.asarray(a.status) == 0)
+    for k in a.metrics:
+        np.testing.assert_allclose(a.metrics[k], c.metrics[k], rtol=1e-10, atol=1e-14, err_msg=k)
+    for name in ("x", "u", "z", "tension"):
+        np.testing.assert_allclose(
+            getattr(a.traj, name), getattr(c.traj, name), rtol=1e-10, atol=1e-12, err_msg=name
+        )
+    # the input is held over each period: 10 equal values per update
+    u = np.asarray(a.traj.u)[0]
+    assert np.array_equal(u.reshape(-1, 10), np.repeat(u[::10, None], 10, axis=1))
+    for x, y in zip(jax.tree.leaves(ga), jax.tree.leaves(gc), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-8, atol=1e-14)
+    assert any(float(np.max(np.abs(g))) > 0 for g in jax.tree.leaves(ga))
+
+
 def _fir_scenario(controller, t_final=20.0, period=None):
     from ahc_jax import scenario as scn
 

@@ -154,6 +154,9 @@ def test_cache_sized_blocks_change_nothing():
     assert ro._cache_block(997, 8 * 1024) == 997  # no divisor in [50, 128]: kept
     assert ro._cache_block(1000, 8 * 1024, 1 << 18) == 50  # none within 32: the smallest
     assert ro._cache_block(300, 16 * 64) == 100  # 2 members under a vmap of 64 (batch)
+    # a 10-step control period: whole periods per block (100, not 125)
+    assert ro._cache_block(1000, 8 * 1024, multiple=10) == 100
+    assert ro._cache_block(1000, 8 * 16, multiple=10) == 1000
     # a split block keeps the fewest whole blocks that hold the delay (1 s at 1 ms: 1001 rows)
     lay = dl.DelayLayout((1000, 0, 1000, 1000), 1000, 2000, 400, 1000)
     assert dl.with_block(lay, 50) == dl.DelayLayout((1000, 0, 1000, 1000), 50, 1050, 400, 450)
