@@ -362,10 +362,10 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         u_cmd, cs_new, fs_new = control(c, xs, k, w0, wave3[0])
         u_cmd = _held(sample, u_cmd, u_prev)
         cs_new = _held(sample, cs_new, cs)
-        u = limited(u_cmd, u_prev)
-        (x, u, s_prev, ph, acc), (s_now, u) = advance(
-            (x, u_prev, s_prev, ph, acc), k, crane, u, u_cmd
+        p, (s_now, u) = advance(
+            (x, u_prev, s_prev, ph, acc), k, crane, limited(u_cmd, u_prev), u_cmd
         )
+        x, u, s_prev, ph, acc = p
         return (x, cs_new, u, s_prev, fs_new, ph, acc), (s_now, u, controller.aux(cs))
 
     def steps(c, xs):
