@@ -307,19 +307,14 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         e0, e1, e2 = (wv.phasor_eval(wave, q) for q in (ph, p1, p2))
         return p2, (e0[0], ((e0[1], e0[2]), (e1[1], e1[2]), (e2[1], e2[2])))
 
-    def crane_now(ph, wave_xs, consts):
-        """Crane tip w, (ẇ, ẅ) at the step's start (the controller's instant)."""
-        if not rotating:
-            return wave_xs[0], wave_xs[1][0]
-        e0 = wv.phasor_eval(consts[0], ph)
-        return e0[0], (e0[1], e0[2])
-
-    def control(c, xs, k, w0, wave0):
-        """The control law at step k for one member: (command, controller state, filter
-        state), before holding and limits."""
+    def control(c, xs, k, crane):
+        """The control law at step k for one member, from the crane tip at the step's start
+        (of :func:`crane_in_step`): (command, controller state, filter state), before holding
+        and limits."""
         x, cs, _, s_prev, fs, _, _ = c
         _, delayed, aux_in, noise, filtered = xs
-        s_now = signals(plant, x, w0, *wave0)
+        _, (w0, wave3) = crane
+        s_now = signals(plant, x, w0, *wave3[0])
         reading = dl.fill_undelayed(
             delayed, s_now, s_prev if keep_prev else s_now, lay, sensors.frac
         )
@@ -358,8 +353,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         x, cs, u_prev, s_prev, fs, ph, acc = c
         sample = sampled(k)
         crane = crane_in_step(ph, xs[0], consts)
-        w0, wave3 = crane[1]
-        u_cmd, cs_new, fs_new = control(c, xs, k, w0, wave3[0])
+        u_cmd, cs_new, fs_new = control(c, xs, k, crane)
         u_cmd = _held(sample, u_cmd, u_prev)
         cs_new = _held(sample, cs_new, cs)
         p, (s_now, u) = advance(
@@ -375,7 +369,8 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     def sampled_step(c, xs, consts, k):
         """The controller's update at sample step k for one member: (input, command,
         controller state, filter state), held over the period."""
-        u_cmd, cs_new, fs_new = control(c, xs, k, *crane_now(c[5], xs[0], consts))
+        # (the phasor's rotation to the step's end is dead code here, removed by XLA)
+        u_cmd, cs_new, fs_new = control(c, xs, k, crane_in_step(c[5], xs[0], consts))
         return limited(u_cmd, c[2]), u_cmd, cs_new, fs_new
 
     def held_step(p, xs, consts, u, u_cmd, k, first):
@@ -389,7 +384,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         step, then the plant's m steps under the held input; the controller's and the
         filter's states are not carried through them."""
         *per_member, k = xs
-        x, cs, u_prev, s_prev, fs, ph, acc = c
+        x, cs, u_prev, s_prev, _, ph, acc = c
         first = jax.tree.map(lambda a: a[0], tuple(per_member))
         u, u_cmd, cs_new, fs_new = each(
             lambda c_, x_, m_: sampled_step(c_, x_, m_, k[0]), c, first, consts
