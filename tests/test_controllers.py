@@ -368,11 +368,16 @@ def test_fir_taps_are_exact_delays_of_linear_signals():
     "bad,needle",
     [
         ({"sample_s": 0.2505}, r"\[controller\] sample_s = 0.2505: must be a multiple of the"),
+        # the Wiener crane-tip predictor's history goes through the same check
+        (
+            {"type": "smc", "predict": "wiener", "sample_s": 0.2005},
+            r"\[controller\] sample_s = 0.2005: must be a multiple of the control period",
+        ),
         ({"n_taps": 0}, r"\[controller\] n_taps = 0: must be an integer >= 1"),
         ({"taps": [1.0, 0.0]}, r"\[controller\] taps: must be an array of shape \[32\]"),
     ],
 )
-def test_fir_bad_settings_are_refused_by_name(bad, needle):
+def test_fir_and_sampled_history_bad_settings_are_refused_by_name(bad, needle):
     from ahc_jax import scenario as scn
 
     with pytest.raises(scn.ScenarioError, match=needle):

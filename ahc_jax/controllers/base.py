@@ -161,6 +161,18 @@ def check_control_every(v) -> None:
         raise ValueError(f"controller.control_every = {v!r}: must be >= 1")
 
 
+def sample_steps(sample_s: float, dt: float, control_every: int) -> int:
+    """m: simulation steps per sample of a tap history taken every ``sample_s`` (ValueError
+    unless that is a whole number of control periods: the history is shifted on an update)."""
+    m = int(round(sample_s / dt))
+    if m < 1 or abs(m * dt - sample_s) > 1e-9 * sample_s or m % control_every:
+        raise ValueError(
+            f"controller.sample_s = {sample_s}: must be a multiple of the control "
+            f"period ({control_every * dt:g} s)"
+        )
+    return m
+
+
 def sample_phase(t, dt: float, m: int):
     """Steps since the last sampling instant of a history sampled every m steps (0 on one)."""
     return jnp.round(t / dt).astype(jnp.int32) % m

@@ -35,6 +35,7 @@ from .base import (
     check_control_every,
     check_positive,
     sample_phase,
+    sample_steps,
     shift_in,
 )
 from .basic import cancel_crane_tip
@@ -76,21 +77,10 @@ class FIRFeedforward(Controller):
             )
         check_control_every(self.control_every)
 
-    def sample_steps(self, dt: float) -> int:
-        """m: simulation steps per sample of the history (ValueError unless Δ is a whole number
-        of control periods: the history must be shifted on a controller update)."""
-        m = int(round(self.sample_s / dt))
-        if m < 1 or abs(m * dt - self.sample_s) > 1e-9 * self.sample_s or m % self.control_every:
-            raise ValueError(
-                f"controller.sample_s = {self.sample_s}: must be a multiple of the control "
-                f"period ({self.control_every * dt:g} s)"
-            )
-        return m
-
     def designed(self, design: Design) -> FIRFeedforward:
         """Checks the sampling against the control period; ``tune_basis = "whitened"``: the
         whitening basis of the design sea state's crane-tip rate."""
-        self.sample_steps(design.dt)
+        sample_steps(self.sample_s, design.dt, self.control_every)
         if self.tune_basis != "whitened":
             return self
         from .. import prediction
@@ -131,7 +121,7 @@ class FIRFeedforward(Controller):
 
     def crane_filter(self, params, state: FIRState, meas: CraneReading, t, dt):
         """((v̂, â), the updated histories) from this step's crane-tip readings."""
-        m = self.sample_steps(dt)
+        m = sample_steps(self.sample_s, dt, self.control_every)
         i = sample_phase(t, dt, m)
         alpha = i.astype(meas.wd.dtype) / m  # fraction of Δ since the last sample
 

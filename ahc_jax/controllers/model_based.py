@@ -39,6 +39,7 @@ from .base import (
     check_control_every,
     check_positive,
     sample_phase,
+    sample_steps,
     shift_in,
 )
 
@@ -208,11 +209,7 @@ class ModelBased(Controller):
         from .. import prediction
 
         sea = design.sea("predict = 'wiener'", ", or predict = 'harmonic'")
-        m = int(round(self.sample_s / design.dt))
-        if m < 1 or m % self.control_every:
-            raise ValueError(
-                f"controller.sample_s = {self.sample_s}: must be a multiple of the control period"
-            )
+        sample_steps(self.sample_s, design.dt, self.control_every)
         table = prediction.wiener_table(
             sea,
             self.crane_steps * design.dt,
