@@ -95,10 +95,9 @@ EXTRA_ROWS = (
 def tuned(name: str) -> tuple[dict, dict, str]:
     """(controller table, plant overrides, provenance) of a gain set found by ``ahc tune``
     and shipped in ``ahc_jax/defaults/tuned.toml``."""
-    import tomllib
-    from importlib import resources
+    from .defaults import gain_sets
 
-    d = tomllib.loads(resources.files("ahc_jax.defaults").joinpath("tuned.toml").read_text())[name]
+    d = gain_sets()[name]
     src = (
         f"tuned by `ahc tune {d['config']}` ({d['steps']} steps; held-out loss "
         f"{d['heldout_initial_loss']:.4g} from poor gains, {d['heldout_package_default_loss']:.4g} "

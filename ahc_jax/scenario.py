@@ -87,6 +87,30 @@ def _num(section: str, key: str, v, positive=False, nonneg=False) -> float:
     return v
 
 
+def expand_tuned(table: dict, where: str) -> dict:
+    """A controller table whose ``tuned = NAME`` names a gain set shipped in
+    ``ahc_jax/defaults/tuned.toml``: that set's controller table, with the table's other keys
+    on top (so a gain can still be overridden). The set's plant settings (e.g. the winch limit
+    it was tuned under) are not applied: the scenario's [plant] stays the scenario's."""
+    if "tuned" not in table:
+        return dict(table)
+    from .defaults import gain_sets
+
+    name, sets = table["tuned"], gain_sets()
+    if not isinstance(name, str) or name not in sets:
+        raise ScenarioError(
+            f"{where} tuned = {name!r}: not a shipped gain set (use one of {', '.join(sets)})"
+        )
+    base = dict(sets[name]["controller"])
+    rest = {k: v for k, v in table.items() if k != "tuned"}
+    if rest.get("type", base["type"]) != base["type"]:
+        raise ScenarioError(
+            f"{where} type = {rest['type']!r}: the gain set tuned = {name!r} is for "
+            f"type {base['type']!r}"
+        )
+    return base | rest
+
+
 @dataclass
 class Scenario:
     """A validated scenario; ``raw`` is the TOML as a dict (recorded in every output)."""
@@ -96,7 +120,9 @@ class Scenario:
     base_dir: Path = field(default_factory=Path.cwd)
 
     def section(self, s: str) -> dict:
-        return dict(self.raw.get(s, {}))
+        """A copy of section s; [controller] with a ``tuned`` gain set expanded."""
+        d = dict(self.raw.get(s, {}))
+        return expand_tuned(d, "[controller]") if s == "controller" else d
 
     @property
     def dtype(self):

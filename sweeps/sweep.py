@@ -113,6 +113,8 @@ def parse(sc: scn.Scenario) -> dict:
         given = c
         if isinstance(c, str):
             c = dict(ctrl_section) if ctrl_section.get("type") == c else {"type": c}
+        elif isinstance(c, dict):
+            c = scn.expand_tuned(c, "[sweep] controllers:")
         if not isinstance(c, dict) or c.get("type") not in REGISTRY:
             raise scn.ScenarioError(
                 f"[sweep] controllers: {given!r}: use controller names ({', '.join(sorted(REGISTRY))}) "

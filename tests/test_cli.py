@@ -75,6 +75,8 @@ BAD = [
         "taps",
     ),
     ('[controller]\ntype = "fir"\nsample_s = 0.0105\n', "sample_s"),
+    ('[controller]\ntuned = "nope"\n', "tuned"),
+    ('[controller]\ntype = "pd"\ntuned = "fir-js9-delay"\n', "type"),
 ]
 
 

@@ -438,3 +438,28 @@ def test_shipped_tuned_gains_are_valid_scenarios():
         assert tuned
         for k in tuned:
             np.testing.assert_allclose(getattr(b.ctrl_params, k), ctrl[k], rtol=1e-12)
+
+
+def test_a_controller_table_names_a_shipped_gain_set():
+    """``tuned = NAME`` in [controller] (and in a sweep's controller tables) expands to that
+    gain set's controller table from ahc_jax/defaults/tuned.toml; keys beside it override."""
+    from ahc_jax.defaults import gain_sets
+    from sweeps import sweep as sw
+
+    entry = gain_sets()["smc-payload-wiener-js9-delay"]["controller"]
+    raw = {
+        "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0, "rao": {}},
+        "sensors": {"delay": 1.0},
+        "controller": {"tuned": "smc-payload-wiener-js9-delay", "eta": 2.0},
+        "sim": {"t_final": 5.0},
+    }
+    sc = scn.Scenario("named", raw)
+    scn.validate(sc)
+    b = scn.build(sc, record=False)
+    assert b.controller.name == "smc" and b.controller.predict == "wiener"
+    for k in ("lam", "k", "phi"):
+        np.testing.assert_allclose(getattr(b.ctrl_params, k), entry[k], rtol=1e-15)
+    np.testing.assert_allclose(b.ctrl_params.eta, 2.0)
+    sweep = {"controllers": [{"name": "w", "tuned": "smc-payload-wiener-js9-delay"}]}
+    cfg = sw.parse(scn.Scenario("s", raw | {"sweep": sweep}))
+    assert cfg["controllers"] == [("w", dict(entry))]
