@@ -463,3 +463,10 @@ def test_a_controller_table_names_a_shipped_gain_set():
     sweep = {"controllers": [{"name": "w", "tuned": "smc-payload-wiener-js9-delay"}]}
     cfg = sw.parse(scn.Scenario("s", raw | {"sweep": sweep}))
     assert cfg["controllers"] == [("w", dict(entry))]
+    # result files record the gain set as it was (tuned.toml may be regenerated later)
+    from ahc_jax import outputs as io
+
+    recorded = io.meta(raw | {"sweep": sweep})["gain_sets"]
+    assert list(recorded) == ["smc-payload-wiener-js9-delay"]
+    assert recorded["smc-payload-wiener-js9-delay"]["controller"] == entry
+    assert "gain_sets" not in io.meta({"controller": {"type": "pd"}})
