@@ -5,9 +5,10 @@ controller state, the sensor history and the metric accumulators; per block it e
 crane tip on the block's RK4 grid (t_k, t_k + dt/2, t_k + dt) in one vectorised call, slices
 the delayed readings out of the history, runs the inner scan over the B steps (which also
 accumulates the block's metrics), appends the block's readings to the history and merges the
-block's metrics into the run's. A controller that updates every m > 1 steps
-(``[sim] control_period``) runs once per period: the inner scan is then over the block's
-B/m periods, each the update and a scan of m plant steps under the held input. Each
+block's metrics into the run's. A controller with a crane-tip filter that updates every m > 1
+steps (``[sim] control_period``) runs once per period: the inner scan is then over the block's
+B/m periods, each the update and a scan of m plant steps under the held input (the other laws
+run step by step with the update held: that was faster for them, measured). Each
 block's steps are ``jax.checkpoint``-ed apart from the ring reads and writes (linear
 slices), so under reverse mode a block stores only its small carry and the rows it reads,
 not the rings; for long runs the blocks are also grouped √-wise into checkpointed
@@ -216,7 +217,6 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     )
     lay = dl.with_block(lay, lay.block // split)
     B, H, Ha = lay.block, lay.history, lay.aux_history
-    by_period = _BY_PERIOD and m_ctrl > 1 and B % m_ctrl == 0
     nb = math.ceil(spec.n_steps / B)
     never = jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32)
     zero = jnp.zeros((), dtype)
@@ -247,6 +247,11 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     filtering = bool(jax.tree.leaves(jax.eval_shape(crane_filter, fstate0, (zero,) * 3, 0)))
     # the filter reads only the crane tip: delayed, its readings are known a block ahead
     prefilter = filtering and spec.prefilter and lay.delayed[dl.GROUPS.index("crane")]
+    # a block of whole periods is scanned period by period where that pays: measured (CPU
+    # time, 128 members × 20 s, 10 ms period), the laws with a crane-tip filter ran 1.6–2.1×
+    # faster so (harmonic, Wiener, FIR), those without 0.85–0.99× (PD, feedforward, FL-PD,
+    # SMC, SMC+NGPC): their law costs less than the inner loop
+    by_period = _BY_PERIOD and m_ctrl > 1 and B % m_ctrl == 0 and filtering
     aux0 = tuple(jnp.full((Ha,) + mshape, v, dtype) for v in controller.aux(cstate0))
     keep_prev = not all(lay.delayed) and spec.needs_prev
     # inner carry (member-leading): plant state, controller state, held input, previous reading
