@@ -27,26 +27,15 @@ def versions() -> dict[str, str]:
     return out
 
 
-def _gain_set_names(x) -> list[str]:
-    """The ``tuned = NAME`` gain sets a configuration refers to, anywhere in it."""
-    if isinstance(x, dict):
-        own = [x["tuned"]] if isinstance(x.get("tuned"), str) else []
-        return own + [n for v in x.values() for n in _gain_set_names(v)]
-    if isinstance(x, list):
-        return [n for v in x for n in _gain_set_names(v)]
-    return []
-
-
 def meta(config: dict[str, Any] | None = None, **extra) -> dict[str, Any]:
     """What every result file records: when, the command, the configuration, package
     versions, the device, and the shipped gain sets the configuration names (their gains and
     provenance as they were when it ran: ``tuned.toml`` can be regenerated later)."""
     import jax
 
-    from .defaults import gain_sets
+    from .defaults import used_by
 
-    names = dict.fromkeys(_gain_set_names(config or {}))
-    sets = {n: gain_sets()[n] for n in names if n in gain_sets()}
+    sets = used_by(config or {})
     return {
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "command": " ".join(sys.argv),

@@ -111,6 +111,19 @@ def expand_tuned(table: dict, where: str) -> dict:
     return base | rest
 
 
+def digest(sc: Scenario) -> str:
+    """A short hash of the configuration (and of the shipped gain sets it names, which
+    ``tuned.toml`` may change), by which a resumed run recognises its own checkpoints."""
+    import hashlib
+    import json
+
+    from .defaults import used_by
+
+    sets = used_by(sc.raw)
+    what = [sc.raw, sets] if sets else sc.raw
+    return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 @dataclass
 class Scenario:
     """A validated scenario; ``raw`` is the TOML as a dict (recorded in every output)."""

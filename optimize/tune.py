@@ -31,9 +31,7 @@ configuration ships with it.
 from __future__ import annotations
 
 import csv
-import hashlib
 import io as _io
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -159,10 +157,6 @@ class TuneConfig:
         return c
 
 
-def _digest(sc: scn.Scenario) -> str:
-    return hashlib.sha256(json.dumps(sc.raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
 def _optimizer(c: TuneConfig):
     if c.schedule == "cosine":
         lr = optax.warmup_cosine_decay_schedule(
@@ -210,7 +204,7 @@ def tune(
     except ValueError as e:
         raise scn.ScenarioError(str(e)) from None
     ck_path = out / "checkpoint.npz"
-    digest = _digest(sc)
+    digest = scn.digest(sc)
     if ck_path.exists() and not resume:
         raise scn.ScenarioError(
             f"--out {out}: holds a checkpoint of an earlier run; pass --resume to continue it "

@@ -24,7 +24,6 @@ metrics; a finished cell is never recomputed, so a killed sweep resumes where it
 from __future__ import annotations
 
 import csv
-import hashlib
 import io as _io
 import itertools
 import json
@@ -209,10 +208,6 @@ def _runner_key(cell_sc: scn.Scenario, controller=None) -> tuple:
     return controller, sections
 
 
-def _digest(sc) -> str:
-    return hashlib.sha256(json.dumps(sc.raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
 def summarise(m: dict[str, np.ndarray], crit: dict) -> dict:
     ok = m["status"] == 0
     n = ok.size
@@ -238,7 +233,7 @@ def summarise(m: dict[str, np.ndarray], crit: dict) -> dict:
 def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
     out = Path(out)
     cfg = parse(sc)
-    digest = _digest(sc)
+    digest = scn.digest(sc)
     meta_path = out / "meta.json"
     if meta_path.exists():
         old = json.loads(meta_path.read_text())

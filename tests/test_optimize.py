@@ -440,7 +440,7 @@ def test_shipped_tuned_gains_are_valid_scenarios():
             np.testing.assert_allclose(getattr(b.ctrl_params, k), ctrl[k], rtol=1e-12)
 
 
-def test_a_controller_table_names_a_shipped_gain_set():
+def test_a_controller_table_names_a_shipped_gain_set(monkeypatch):
     """``tuned = NAME`` in [controller] (and in a sweep's controller tables) expands to that
     gain set's controller table from ahc_jax/defaults/tuned.toml; keys beside it override."""
     from ahc_jax.defaults import gain_sets
@@ -470,3 +470,20 @@ def test_a_controller_table_names_a_shipped_gain_set():
     assert list(recorded) == ["smc-payload-wiener-js9-delay"]
     assert recorded["smc-payload-wiener-js9-delay"]["controller"] == entry
     assert "gain_sets" not in io.meta({"controller": {"type": "pd"}})
+    # a resumed tune or sweep recognises its checkpoints by a digest that covers the named
+    # sets (tuned.toml may be regenerated in between); without one it is the raw config's
+    import copy
+    import hashlib
+    import json
+
+    from ahc_jax import defaults
+
+    plain = scn.Scenario("p", {"controller": {"type": "pd"}})
+    text = json.dumps(plain.raw, sort_keys=True, default=str).encode()
+    assert scn.digest(plain) == hashlib.sha256(text).hexdigest()[:16]
+    named = scn.Scenario("n", raw)
+    before = scn.digest(named)
+    changed = copy.deepcopy(defaults.gain_sets())
+    changed["smc-payload-wiener-js9-delay"]["controller"]["lam"] = 1.0
+    monkeypatch.setattr(defaults, "gain_sets", lambda: changed)
+    assert scn.digest(named) != before

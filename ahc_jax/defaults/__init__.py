@@ -16,3 +16,23 @@ from importlib import resources
 def gain_sets() -> dict[str, dict]:
     """Every shipped gain set by name (read once; callers copy what they change)."""
     return tomllib.loads(resources.files(__name__).joinpath("tuned.toml").read_text())
+
+
+def named_in(config) -> list[str]:
+    """The gain sets a configuration names (``tuned = NAME`` anywhere in it), in order, once."""
+
+    def walk(x):
+        if isinstance(x, dict):
+            own = [x["tuned"]] if isinstance(x.get("tuned"), str) else []
+            return own + [n for v in x.values() for n in walk(v)]
+        if isinstance(x, list):
+            return [n for v in x for n in walk(v)]
+        return []
+
+    return list(dict.fromkeys(walk(config)))
+
+
+def used_by(config) -> dict[str, dict]:
+    """The shipped gain sets a configuration names, by name (unknown names left out)."""
+    sets = gain_sets()
+    return {n: sets[n] for n in named_in(config) if n in sets}
