@@ -6,6 +6,7 @@ Every bad input raises :class:`ScenarioError` whose message names the section an
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import math
@@ -101,7 +102,7 @@ def expand_tuned(table: dict, where: str) -> dict:
         raise ScenarioError(
             f"{where} tuned = {name!r}: not a shipped gain set (use one of {', '.join(sets)})"
         )
-    base = dict(sets[name]["controller"])
+    base = copy.deepcopy(sets[name]["controller"])  # the cached set stays as shipped
     rest = {k: v for k, v in table.items() if k != "tuned"}
     if rest.get("type", base["type"]) != base["type"]:
         raise ScenarioError(
