@@ -209,31 +209,9 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     lay = dl.with_aux(spec.layout, controller.aux_delay())
     # blocks sized to the cache: a truncation window of k spec blocks is k·split engine blocks
     row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize * spec.batch
-    # the controller's period in steps: blocks are chosen to hold whole periods where they can
-    m_ctrl = spec.control_every
-    whole = m_ctrl if lay.block % m_ctrl == 0 else 1
-    split = lay.block // _cache_block(
-        lay.block, row_bytes, spec.block_bytes, spec.block_steps, spec.block_min_bytes, whole
-    )
-    lay = dl.with_block(lay, lay.block // split)
-    B, H, Ha = lay.block, lay.history, lay.aux_history
-    nb = math.ceil(spec.n_steps / B)
-    never = jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32)
     zero = jnp.zeros((), dtype)
-
-    def members(a):
-        return jnp.broadcast_to(a, mshape + jnp.shape(a))
-
-    def each(f, *args, out_axes=0):
-        """f over the members (vmap), or f itself for one member."""
-        return jax.vmap(f, out_axes=out_axes)(*args) if batched else f(*args)
-
-    x0 = pl.rest_state(dtype)
-    s0 = each(lambda w: signals(plant, x0, *wv.crane_tip(w, zero)), waves)  # 9 × [n]
-    hist0 = tuple(jnp.broadcast_to(v, (H,) + mshape) for v in s0)
     cstate0 = controller.init(ctrl_params, model, dt)
     fstate0 = controller.crane_init(ctrl_params, model, dt)
-    crane_idx = tuple(range(*dl.GROUP_COLUMNS["crane"]))
 
     def sampled(k):
         """Whether the controller updates at step k (True: every step)."""
@@ -245,13 +223,40 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         return out, _held(sampled(k), new, fs)
 
     filtering = bool(jax.tree.leaves(jax.eval_shape(crane_filter, fstate0, (zero,) * 3, 0)))
+    # a controller updating every m_ctrl > 1 steps is scanned period by period where that pays,
+    # and the blocks are then chosen to hold whole periods: measured (CPU time, 128 members ×
+    # 20 s, 10 ms period), the laws with a crane-tip filter ran 1.6–2.1× faster so (harmonic,
+    # Wiener, FIR), those without 0.85–0.99× (PD, feedforward, FL-PD, SMC, SMC+NGPC): their
+    # law costs less than the inner loop
+    m_ctrl = spec.control_every
+    periods = _BY_PERIOD and m_ctrl > 1 and filtering and lay.block % m_ctrl == 0
+    split = lay.block // _cache_block(
+        lay.block,
+        row_bytes,
+        spec.block_bytes,
+        spec.block_steps,
+        spec.block_min_bytes,
+        m_ctrl if periods else 1,
+    )
+    lay = dl.with_block(lay, lay.block // split)
+    B, H, Ha = lay.block, lay.history, lay.aux_history
+    by_period = periods and B % m_ctrl == 0
+    nb = math.ceil(spec.n_steps / B)
+    never = jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32)
+
+    def members(a):
+        return jnp.broadcast_to(a, mshape + jnp.shape(a))
+
+    def each(f, *args, out_axes=0):
+        """f over the members (vmap), or f itself for one member."""
+        return jax.vmap(f, out_axes=out_axes)(*args) if batched else f(*args)
+
+    x0 = pl.rest_state(dtype)
+    s0 = each(lambda w: signals(plant, x0, *wv.crane_tip(w, zero)), waves)  # 9 × [n]
+    hist0 = tuple(jnp.broadcast_to(v, (H,) + mshape) for v in s0)
+    crane_idx = tuple(range(*dl.GROUP_COLUMNS["crane"]))
     # the filter reads only the crane tip: delayed, its readings are known a block ahead
     prefilter = filtering and spec.prefilter and lay.delayed[dl.GROUPS.index("crane")]
-    # a block of whole periods is scanned period by period where that pays: measured (CPU
-    # time, 128 members × 20 s, 10 ms period), the laws with a crane-tip filter ran 1.6–2.1×
-    # faster so (harmonic, Wiener, FIR), those without 0.85–0.99× (PD, feedforward, FL-PD,
-    # SMC, SMC+NGPC): their law costs less than the inner loop
-    by_period = _BY_PERIOD and m_ctrl > 1 and B % m_ctrl == 0 and filtering
     aux0 = tuple(jnp.full((Ha,) + mshape, v, dtype) for v in controller.aux(cstate0))
     keep_prev = not all(lay.delayed) and spec.needs_prev
     # inner carry (member-leading): plant state, controller state, held input, previous reading
