@@ -64,6 +64,10 @@ SIM_KEYS = {
     "softmax_temp",
     "block",
 }
+#: the largest fraction of the crane tip's variance an irregular sea's synthesis may cut off
+#: above ``[wave] omega_max`` (2 %: Hs then 1 % low); the default 6 rad/s cuts 0.02 % at Tp 9 s,
+#: 0.06 % at Tp 6 s, 1 % at Tp 3 s (Hs 1 m) and refuses Tp 2 s (4.8 %), without a heave RAO
+MAX_VARIANCE_CUT = 0.02
 BUILTIN = ("thesis-w1", "thesis-w2", "jonswap-hs3-tp9")
 
 
@@ -235,6 +239,8 @@ def plant_values(sc: Scenario) -> dict[str, float]:
         if missing:
             raise ScenarioError(f"[plant] mass_model = 'composite' needs {sorted(missing)[0]}")
         vals = {k: _num("plant", k, v, nonneg=True) for k, v in composite.items()}
+        if vals["payload_mass"] <= 0:
+            raise ScenarioError(f"[plant] payload_mass = {vals['payload_mass']}: must be > 0")
         values["equivalent_mass"] = pl.composite_mass(
             vals["payload_mass"],
             vals["added_mass"],
@@ -243,6 +249,12 @@ def plant_values(sc: Scenario) -> dict[str, float]:
         )
     elif mass_model != "given":
         raise ScenarioError(f"[plant] mass_model = {mass_model!r}: use 'given' or 'composite'")
+    elif composite:
+        # without the composite model these keys would be silently unused
+        raise ScenarioError(
+            f"[plant] {sorted(composite)[0]}: only used with mass_model = 'composite' "
+            "(else set equivalent_mass)"
+        )
     try:
         pl.validate(values, sc.dt)
     except ValueError as e:
@@ -341,12 +353,21 @@ def synthesis(sc: Scenario) -> tuple[wv.SeaState, wv.SynthesisGrid, str]:
     amp = w.get("amplitudes", "random_phase")
     if amp not in ("random_phase", "rayleigh"):
         raise ScenarioError(f"[wave] amplitudes = {amp!r}: use 'random_phase' or 'rayleigh'")
-    grid = wv.synthesis_grid(
-        sc.t_final,
-        _num("wave", "omega_max", w.get("omega_max", 6.0), positive=True),
-        _num("wave", "node_dt", w.get("node_dt", 0.05), positive=True),
-    )
-    return sea, grid, amp
+    omega_max = _num("wave", "omega_max", w.get("omega_max", 6.0), positive=True)
+    node_dt = _num("wave", "node_dt", w.get("node_dt", 0.05), positive=True)
+    if omega_max >= math.pi / node_dt:
+        raise ScenarioError(
+            f"[wave] omega_max = {omega_max:g}: at or above the node grid's Nyquist frequency "
+            f"π / node_dt = {math.pi / node_dt:.4g} rad/s (lower it or node_dt)"
+        )
+    lost = wv.variance_above(sea, omega_max)
+    if lost > MAX_VARIANCE_CUT:
+        raise ScenarioError(
+            f"[wave] omega_max = {omega_max:g}: the synthesis would leave out "
+            f"{100 * lost:.3g} % of the crane tip's variance (Tp = {float(sea.tp):g} s peaks at "
+            f"{2 * math.pi / float(sea.tp):.3g} rad/s); raise omega_max"
+        )
+    return sea, wv.synthesis_grid(sc.t_final, omega_max, node_dt), amp
 
 
 def sea_state(sc: Scenario) -> wv.SeaState:

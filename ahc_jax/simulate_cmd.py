@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -11,9 +12,39 @@ from . import outputs as io
 from . import rollout as ro
 from . import scenario as scn
 
+#: bytes a recorded step holds at its peak, per float: the 11 floats of trajectory.npz (t, x[4],
+#: u, w[3], z, tension) about 3 times over (the engine's block record, its reordered copy and
+#: the host's); measured: peak RSS 351 MB at 100 s and 811 MB at 2000 s of W1, 242 B per step
+RECORD_FLOATS_PER_STEP = 3 * 11
+
+
+def physical_memory() -> int | None:
+    """This machine's memory in bytes (None where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_record_fits(sc: scn.Scenario, memory: int | None = None) -> None:
+    """Refuse, naming ``[sim] t_final``, a recorded run whose trajectory cannot fit in memory
+    (half of it, leaving room for the rest), instead of running until the allocation fails."""
+    memory = physical_memory() if memory is None else memory
+    if memory is None:
+        return
+    n_steps = int(round(sc.t_final / sc.dt))
+    need = n_steps * RECORD_FLOATS_PER_STEP * np.dtype(sc.dtype).itemsize
+    if need > memory // 2:
+        raise scn.ScenarioError(
+            f"[sim] t_final = {sc.t_final:g}: recording its {n_steps:.3g} steps needs about "
+            f"{need / 2**30:.3g} GiB, more than half this machine's {memory / 2**30:.3g} GiB "
+            "(shorten t_final or raise dt)"
+        )
+
 
 def run_scenario(sc: scn.Scenario, controller: str | None = None):
     """Simulate a scenario: (Built, Result) with the trajectory recorded."""
+    check_record_fits(sc)
     b = scn.build(sc, controller)
     return b, ro.simulate(*b.args())
 

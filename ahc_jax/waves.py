@@ -190,6 +190,20 @@ def crane_spectrum(omega, sea: SeaState):
     return s * gain
 
 
+def variance_above(sea: SeaState, omega_max: float) -> float:
+    """The fraction of the crane tip's variance (∫ |H|² S dω) at ω > ``omega_max``: what a
+    synthesis truncated there leaves out. Integrated on a fine log grid (float64), to 40 ω_p."""
+    wp = 2 * np.pi / float(sea.tp)
+    omega = np.geomspace(wp / 20, 40 * wp, 20_001)
+    f = np.asarray(crane_spectrum(jnp.asarray(omega, jnp.float64), sea), np.float64) * omega
+    # ∫ S dω = ∫ S ω d(ln ω), by the trapezoid rule in ln ω
+    cum = np.concatenate([[0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * np.diff(np.log(omega)))])
+    total = cum[-1]
+    if not total > 0:
+        return 0.0
+    return float(1.0 - np.interp(omega_max, omega, cum, left=0.0, right=total) / total)
+
+
 class SynthesisGrid(NamedTuple):
     """Static layout of an FFT synthesis: node spacing h [s], FFT length, components kept."""
 

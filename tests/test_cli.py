@@ -77,6 +77,7 @@ BAD = [
     ('[controller]\ntype = "fir"\nsample_s = 0.0105\n', "sample_s"),
     ('[controller]\ntuned = "nope"\n', "tuned"),
     ('[controller]\ntype = "pd"\ntuned = "fir-js9-delay"\n', "type"),
+    ("[sim]\nt_final = 1e9\n", "t_final"),  # a record that cannot fit in memory
 ]
 
 
@@ -106,6 +107,32 @@ def test_scenario_overrides_and_builtins():
         scn.load(name)
     with pytest.raises(scn.ScenarioError, match="no such file"):
         scn.load("nope.toml")
+
+
+def test_composite_mass_model():
+    """M10: m_eq = m_p + m_a + ρ_r l0 / 3 under mass_model = "composite"; its keys are refused
+    without it (they would be silently unused) and a payload needs a mass."""
+    comp = {"payload_mass": 2000.0, "added_mass": 500.0, "rope_mass_per_length": 1.5}
+    sc = scn.Scenario("s", {"plant": {"mass_model": "composite", **comp}})
+    l0 = scn.plant_values(scn.Scenario("s", {}))["rope_length0"]
+    assert scn.plant_values(sc)["equivalent_mass"] == pytest.approx(2500.0 + 1.5 * l0 / 3)
+    with pytest.raises(scn.ScenarioError, match=r"\[plant\] payload_mass: only used with"):
+        scn.plant_values(scn.Scenario("s", {"plant": {"payload_mass": 2000.0}}))
+    bad = {"plant": {"mass_model": "composite", **comp, "payload_mass": 0.0}}
+    with pytest.raises(scn.ScenarioError, match=r"payload_mass = 0.0: must be > 0"):
+        scn.plant_values(scn.Scenario("s", bad))
+    with pytest.raises(scn.ScenarioError, match="needs added_mass"):
+        scn.plant_values(scn.Scenario("s", {"plant": {"mass_model": "composite"}}))
+
+
+def test_record_memory_check():
+    """A recorded run is refused by its memory need, before anything runs."""
+    from ahc_jax import simulate_cmd
+
+    sc = scn.Scenario("s", {"sim": {"t_final": 100.0}})  # 1e5 steps × 33 × 8 B = 26 MB
+    simulate_cmd.check_record_fits(sc, memory=2**30)
+    with pytest.raises(scn.ScenarioError, match=r"\[sim\] t_final = 100: recording"):
+        simulate_cmd.check_record_fits(sc, memory=2**25)
 
 
 def test_bench_json_contract_and_devices_agree():

@@ -25,6 +25,25 @@ def test_pierson_moskowitz_is_exact():
     assert 4 * np.sqrt(m0) == pytest.approx(3.0, rel=1e-4)
 
 
+def test_variance_above_cutoff_against_pm_closed_form():
+    """PM: ∫_ωc^∞ S dω / m0 = 1 − exp(−1.25 (ωp/ωc)⁴) (substituting x = 1.25 (ωp/ω)⁴); the RAO
+    only lowers it; the scenario refuses a cut-off that leaves out more than 2 %."""
+    from ahc_jax import scenario as scn
+
+    for tp, wc in ((2.0, 6.0), (9.0, 6.0), (3.0, 4.0), (1.0, 10.0)):
+        sea = wv.sea_state(3.0, tp, 1.0)
+        exact = 1 - np.exp(-1.25 * (2 * np.pi / tp / wc) ** 4)
+        assert wv.variance_above(sea, wc) == pytest.approx(exact, rel=1e-4, abs=1e-6)
+    rao = wv.sea_state(3.0, 2.0, 1.0, (0.8, 0.2))
+    assert wv.variance_above(rao, 6.0) < 0.1 * wv.variance_above(wv.sea_state(3.0, 2.0, 1.0), 6.0)
+    pm = {"type": "pm", "hs": 3.0, "tp": 2.0}
+    with pytest.raises(scn.ScenarioError, match=r"\[wave\] omega_max = 6: .* 8.97 %"):
+        scn.synthesis(scn.Scenario("s", {"wave": pm}))
+    scn.synthesis(scn.Scenario("s", {"wave": {**pm, "omega_max": 12.0}}))  # 0.6 %: accepted
+    with pytest.raises(scn.ScenarioError, match=r"omega_max = 70: at or above .* Nyquist"):
+        scn.synthesis(scn.Scenario("s", {"wave": {**pm, "omega_max": 70.0}}))
+
+
 def test_dnv_gamma_rule_breakpoints():
     hs = 4.0  # √Hs = 2: Tp/√Hs = Tp/2
     assert float(wv.dnv_gamma(hs, 7.0)) == 5.0  # 3.5 ≤ 3.6
