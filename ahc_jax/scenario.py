@@ -201,6 +201,21 @@ def validate(sc: Scenario) -> None:
     t_final = _num("sim", "t_final", sim.get("t_final", 100.0), positive=True)
     if t_final < dt:
         raise ScenarioError(f"[sim] t_final = {t_final}: shorter than one step dt = {dt}")
+    t0 = _num("sim", "t_eval_start", sim.get("t_eval_start", 0.0), nonneg=True)
+    if t0 >= t_final:
+        raise ScenarioError(
+            f"[sim] t_eval_start = {t0:g}: not before t_final = {t_final:g} (empty window)"
+        )
+    if "t_eval_end" in sim:
+        t1 = _num("sim", "t_eval_end", sim["t_eval_end"], positive=True)
+        if t1 <= t0:
+            raise ScenarioError(
+                f"[sim] t_eval_end = {t1:g}: not after t_eval_start = {t0:g} (empty window)"
+            )
+    _num("sim", "softmax_temp", sim.get("softmax_temp", 1e-3), positive=True)
+    block = sim.get("block", 1000)
+    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
+        raise ScenarioError(f"[sim] block = {block!r}: must be an integer >= 1 (steps)")
     if sim.get("dtype", "float64") not in ("float64", "float32"):
         raise ScenarioError(f"[sim] dtype = {sim['dtype']!r}: use 'float64' or 'float32'")
     plant_values(sc)  # validates [plant], including dt against T_w

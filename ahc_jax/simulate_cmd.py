@@ -153,6 +153,13 @@ def main(args) -> int:
             f"  note: the rope goes slack (tension <= 0) {100 * m['slack_fraction']:.1f} % of the time"
             + (" — the linear rope model lets it push" if scn.rope_model(sc) == "linear" else "")
         )
+    late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
+    if late and b.controller.name != "none":
+        print(
+            f"  note: delay {', '.join(f'{g} {d:g} s' for g, d in late.items())} not shorter than "
+            f"the run ({sc.t_final:g} s): those readings never arrive (the sensors hold their "
+            "first reading)"
+        )
     if m["status"] != "ok":
         print(
             f"  note: run failed ({m['status']}) at t = {m['t_fail']:.3f} s; metrics cover the part before"

@@ -78,6 +78,8 @@ BAD = [
     ('[controller]\ntuned = "nope"\n', "tuned"),
     ('[controller]\ntype = "pd"\ntuned = "fir-js9-delay"\n', "type"),
     ("[sim]\nt_final = 1e9\n", "t_final"),  # a record that cannot fit in memory
+    ("[sim]\nt_final = 20.0\nt_eval_start = 5.0\nt_eval_end = 5.0\n", "t_eval_end"),
+    ("[sim]\nblock = 7.5\n", "block"),
 ]
 
 
@@ -123,6 +125,13 @@ def test_composite_mass_model():
         scn.plant_values(scn.Scenario("s", bad))
     with pytest.raises(scn.ScenarioError, match="needs added_mass"):
         scn.plant_values(scn.Scenario("s", {"plant": {"mass_model": "composite"}}))
+
+
+def test_delay_longer_than_the_run_is_reported(tmp_path, capsys):
+    text = '[sensors]\ndelay = 0.5\ndelay_crane = 0.1\n[sim]\nt_final = 0.5\n[controller]\ntype = "pd"\n'
+    assert cli.main(["simulate", _toml(tmp_path, text), "--out", str(tmp_path / "o")]) == 0
+    note = [ln for ln in capsys.readouterr().out.splitlines() if "never arrive" in ln]
+    assert len(note) == 1 and "payload 0.5 s" in note[0] and "crane" not in note[0]
 
 
 def test_record_memory_check():
