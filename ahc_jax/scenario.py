@@ -375,12 +375,14 @@ def synthesis(sc: Scenario) -> tuple[wv.SeaState, wv.SynthesisGrid, str]:
             f"[wave] omega_max = {omega_max:g}: at or above the node grid's Nyquist frequency "
             f"π / node_dt = {math.pi / node_dt:.4g} rad/s (lower it or node_dt)"
         )
-    lost = wv.variance_above(sea, omega_max)
+    with jax.ensure_compile_time_eval():  # also where a tuner builds its waves under jit
+        lost = wv.variance_above(sea_state(sc), omega_max)
     if lost > MAX_VARIANCE_CUT:
+        tp = float(w.get("tp", 9.0))
         raise ScenarioError(
             f"[wave] omega_max = {omega_max:g}: the synthesis would leave out "
-            f"{100 * lost:.3g} % of the crane tip's variance (Tp = {float(sea.tp):g} s peaks at "
-            f"{2 * math.pi / float(sea.tp):.3g} rad/s); raise omega_max"
+            f"{100 * lost:.3g} % of the crane tip's variance (Tp = {tp:g} s peaks at "
+            f"{2 * math.pi / tp:.3g} rad/s); raise omega_max"
         )
     return sea, wv.synthesis_grid(sc.t_final, omega_max, node_dt), amp
 
@@ -506,8 +508,23 @@ def make_controller(sc: Scenario, override: str | None = None):
                 f"[controller] {k}: must be an array of shape {list(ref.shape)} for this "
                 f"controller (got {list(arr.shape)})"
             )
+        _check_domain(k, arr, ctrl.transforms().get(k, "log"))
         updates[k] = jnp.asarray(arr, sc.dtype)
     return ctrl, params._replace(**updates)
+
+
+def _check_domain(name: str, arr: np.ndarray, transform) -> None:
+    """A params leaf given in a scenario within the domain its tuner keeps it in (see
+    ``Controller.transforms``): "log" leaves (gains, times, poles, frequencies) are >= 0 (zero
+    stays allowed: e.g. no position feedback), "bounded" ones within their bounds."""
+    if transform == "log" and np.any(arr < 0):
+        raise ScenarioError(f"[controller] {name} = {arr.tolist()!r}: must be >= 0")
+    if isinstance(transform, tuple) and transform[0] == "bounded":
+        lo, hi = transform[1:]
+        if np.any((arr < lo) | (arr > hi)):
+            raise ScenarioError(
+                f"[controller] {name} = {arr.tolist()!r}: must be within [{lo:g}, {hi:g}]"
+            )
 
 
 @dataclass

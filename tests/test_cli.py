@@ -134,6 +134,23 @@ def test_delay_longer_than_the_run_is_reported(tmp_path, capsys):
     assert len(note) == 1 and "payload 0.5 s" in note[0] and "crane" not in note[0]
 
 
+@pytest.mark.parametrize(
+    "table,needle",
+    [
+        ({"type": "smc", "k": -1.0}, r"\[controller\] k = -1.0: must be >= 0"),
+        ({"type": "fl_pd", "poles": [1.0, -2.0]}, r"poles = \[1.0, -2.0\]: must be >= 0"),
+        ({"type": "smc+ngpc", "horizon": 7.0}, r"horizon = 7.0: must be within \[0.01, 5\]"),
+    ],
+)
+def test_gains_outside_their_domain_are_refused(table, needle):
+    with pytest.raises(scn.ScenarioError, match=needle):
+        scn.make_controller(scn.Scenario("s", {"controller": table}))
+    # the domain's own edge and a sign-free leaf stay allowed
+    scn.make_controller(scn.Scenario("s", {"controller": {"type": "feedforward", "k_pos": 0.0}}))
+    ol = {"type": "open_loop", "amplitudes": [-0.1], "omegas": [1.0], "phases": [-1.0]}
+    scn.make_controller(scn.Scenario("s", {"controller": ol}))
+
+
 def test_record_memory_check():
     """A recorded run is refused by its memory need, before anything runs."""
     from ahc_jax import simulate_cmd
