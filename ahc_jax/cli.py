@@ -4,10 +4,35 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line, like every other bad input (SPEC §9)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _at_least(lo, kind=float, strict=False):
+    """An argparse type: a number of ``kind`` >= lo (> lo if ``strict``)."""
+
+    def check(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: not a{'n integer' if kind is int else ' number'}"
+            ) from None
+        if not (v > lo if strict else v >= lo) or v != v:
+            raise argparse.ArgumentTypeError(f"{text}: must be {'>' if strict else '>='} {lo:g}")
+        return v
+
+    return check
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ahc", description="Active heave compensation simulator (JAX)")
+    p = _Parser(prog="ahc", description="Active heave compensation simulator (JAX)")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("simulate", help="simulate one scenario (TOML file or built-in name)")
@@ -17,14 +42,17 @@ def _parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="throughput against a vectorised NumPy baseline")
     b.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
-    b.add_argument("--n-traj", type=int, default=1024)
-    b.add_argument("--t-final", type=float, default=10.0)
+    b.add_argument("--n-traj", type=_at_least(1, int), default=1024)
+    b.add_argument("--t-final", type=_at_least(0.0, strict=True), default=10.0)
     b.add_argument("--controller", default="pd", choices=["pd"])
-    b.add_argument("--delay", type=float, default=1.0)
+    b.add_argument("--delay", type=_at_least(0.0), default=1.0)
     b.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     b.add_argument("--no-gradient", action="store_true", help="skip the gradient timing")
     b.add_argument(
-        "--devices", type=int, default=2, help="host devices for the sharding speed-up (1: skip)"
+        "--devices",
+        type=_at_least(1, int),
+        default=2,
+        help="host devices for the sharding speed-up (1: skip)",
     )
 
     t = sub.add_parser("tune", help="tune controller parameters by gradient descent ([tune])")
@@ -48,7 +76,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("scenario")
     e.add_argument("--metric", default="rms_rope_extension")
     e.add_argument("--params", default=None, help="comma-separated (default: all, and 'delay')")
-    e.add_argument("--n-members", type=int, default=8)
+    e.add_argument("--n-members", type=_at_least(1, int), default=8)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument(
         "--model",
@@ -64,13 +92,23 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    if not (sys.argv[1:] if argv is None else argv):
+        parser.print_help(sys.stderr)  # a bare `ahc`: the commands, not just an error
+        return 2
+    args = parser.parse_args(argv)
     if args.cmd == "bench" or (args.cmd in ("sweep", "tune") and not args.one_device):
         from .host import use_all_cpu_cores
 
         use_all_cpu_cores()  # must precede JAX's backend start
     from .scenario import ScenarioError
 
+    out = getattr(args, "out", None)
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        print(
+            f"ahc {args.cmd}: error: --out {out!r}: exists and is not a directory", file=sys.stderr
+        )
+        return 2
     try:
         if args.cmd == "simulate":
             from . import simulate_cmd as simulate
@@ -98,6 +136,10 @@ def main(argv=None) -> int:
             return reproduce.main(args)
     except ScenarioError as e:
         print(f"ahc {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an --out that is a file, a path that cannot be written, ...
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"ahc {args.cmd}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"ahc {args.cmd}: interrupted", file=sys.stderr)

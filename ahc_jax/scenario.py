@@ -176,7 +176,12 @@ def load(source: str | Path) -> Scenario:
             raise ScenarioError(
                 f"scenario '{src}': no such file or built-in scenario (built-ins: {', '.join(BUILTIN)})"
             )
-        text = path.read_text()
+        if not path.is_file():
+            raise ScenarioError(f"scenario '{src}': not a file")
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError) as e:
+            raise ScenarioError(f"scenario '{src}': cannot be read ({e})") from None
         base = path.resolve().parent
         name = path.stem
     try:

@@ -144,8 +144,6 @@ def tornado(path, res) -> None:
 def main(args) -> int:
     sc = scn.load(args.scenario)
     params = [p.strip() for p in args.params.split(",")] if args.params else None
-    if args.n_members < 1:
-        raise scn.ScenarioError(f"--n-members {args.n_members}: must be >= 1")
     res = sensitivity(sc, args.metric, params, args.n_members, args.seed, args.model)
     out = Path(args.out)
     io.write_json(out / "sensitivity.json", {**res, "meta": io.meta(sc.raw, scenario=sc.name)})

@@ -151,6 +151,36 @@ def test_gains_outside_their_domain_are_refused(table, needle):
     scn.make_controller(scn.Scenario("s", {"controller": ol}))
 
 
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (
+            ["simulate", "thesis-w1", "--out", "{file}"],
+            "--out '{file}': exists and is not a directory",
+        ),
+        (["simulate", "thesis-w1", "--out", "{file}/sub"], "Not a directory"),
+        (["simulate", "{dir}", "--out", "{dir}/o"], "not a file"),
+        (["bench", "--n-traj", "0"], "argument --n-traj: 0: must be >= 1"),
+        (["bench", "--t-final", "-1"], "argument --t-final: -1: must be > 0"),
+        (["bench", "--n-traj", "x"], "'x': not an integer"),
+        (["sensitivity", "thesis-w1", "--n-members", "0"], "--n-members: 0: must be >= 1"),
+    ],
+)
+def test_bad_command_lines_one_line(tmp_path, capsys, argv, needle):
+    """Paths and options a user gets wrong: one error line, exit status 2, no traceback."""
+    f = tmp_path / "afile"
+    f.write_text("precious")
+    fill = {"file": str(f), "dir": str(tmp_path)}
+    try:
+        rc = cli.main([a.format(**fill) for a in argv])
+    except SystemExit as e:  # argparse's own errors
+        rc = e.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert needle.format(**fill) in err[0] and "error" in err[0]
+    assert f.read_text() == "precious"
+
+
 def test_record_memory_check():
     """A recorded run is refused by its memory need, before anything runs."""
     from ahc_jax import simulate_cmd
