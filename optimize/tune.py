@@ -234,6 +234,8 @@ def tune(
             )
         state = ck
         say(f"[tune] resuming from step {int(ck['step'])} ({ck_path})")
+    elif resume:
+        say(f"[tune] --resume: no checkpoint in {out}; starting from step 0")
 
     if state is None:
         timer = _Timer()
