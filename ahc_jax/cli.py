@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -24,8 +25,10 @@ def _at_least(lo, kind=float, strict=False):
             raise argparse.ArgumentTypeError(
                 f"{text!r}: not a{'n integer' if kind is int else ' number'}"
             ) from None
-        if not (v > lo if strict else v >= lo) or v != v:
-            raise argparse.ArgumentTypeError(f"{text}: must be {'>' if strict else '>='} {lo:g}")
+        if not math.isfinite(v) or not (v > lo if strict else v >= lo):
+            raise argparse.ArgumentTypeError(
+                f"{text}: must be finite and {'>' if strict else '>='} {lo:g}"
+            )
         return v
 
     return check

@@ -160,10 +160,11 @@ def test_gains_outside_their_domain_are_refused(table, needle):
         ),
         (["simulate", "thesis-w1", "--out", "{file}/sub"], "Not a directory"),
         (["simulate", "{dir}", "--out", "{dir}/o"], "not a file"),
-        (["bench", "--n-traj", "0"], "argument --n-traj: 0: must be >= 1"),
-        (["bench", "--t-final", "-1"], "argument --t-final: -1: must be > 0"),
+        (["bench", "--n-traj", "0"], "argument --n-traj: 0: must be finite and >= 1"),
+        (["bench", "--t-final", "-1"], "argument --t-final: -1: must be finite and > 0"),
+        (["bench", "--delay", "inf"], "argument --delay: inf: must be finite and >= 0"),
         (["bench", "--n-traj", "x"], "'x': not an integer"),
-        (["sensitivity", "thesis-w1", "--n-members", "0"], "--n-members: 0: must be >= 1"),
+        (["sensitivity", "thesis-w1", "--n-members", "0"], "--n-members: 0: must be finite"),
     ],
 )
 def test_bad_command_lines_one_line(tmp_path, capsys, argv, needle):
