@@ -153,6 +153,11 @@ def main(args) -> int:
             f"  note: the rope goes slack (tension <= 0) {100 * m['slack_fraction']:.1f} % of the time"
             + (" — the linear rope model lets it push" if scn.rope_model(sc) == "linear" else "")
         )
+    if m.get("saturation_fraction", 0) > 0:
+        print(
+            f"  note: the command exceeds the winch limit {100 * m['saturation_fraction']:.1f} % "
+            "of the time (the winch runs at its limit then)"
+        )
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
     if late and b.controller.name != "none":
         print(

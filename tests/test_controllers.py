@@ -442,3 +442,40 @@ def test_designed_by_hand_equals_the_scenario_and_names_what_is_missing():
     with pytest.raises(ValueError, match=r"controller.taps = 'wiener': needs a design sea"):
         by_hand.design_value("taps", "wiener", Design(0.001))
     assert FIRFeedforward().designed(Design(0.001)) == FIRFeedforward()  # nothing to design
+
+
+def test_saturation_metrics_see_a_model_based_command_beyond_the_winch_limit():
+    """SMC under a 1 rad/s winch limit: the controller's internal model takes the clipped input,
+    but the command it returns is the unclipped one (the engine applies the limit), so the
+    saturation fraction is the share of steps at the limit (it read 0 while the controller
+    clipped its own output), and the excess penalty has a gradient w.r.t. the gains (central
+    difference)."""
+    from ahc_jax import scenario as scn
+
+    raw = {
+        "plant": {"preset": "thesis", "max_winch_speed": 1.0},
+        "controller": {"type": "smc", "output": "payload"},
+        "sim": {"t_final": 5.0},
+    }
+    sc = scn.Scenario("sat", raw)
+    scn.validate(sc)
+    b = scn.build(sc, record=True)
+    assert b.controller.u_limit == 1.0
+    r = ro.simulate(*b.args())
+    u = np.asarray(r.traj.u)
+    at_limit = np.mean(np.abs(u) >= 1.0 - 1e-12)
+    assert np.max(np.abs(u)) <= 1.0 and at_limit > 0.3
+    assert float(r.metrics["saturation_fraction"]) == pytest.approx(at_limit, abs=1e-9)
+    assert float(r.metrics["rms_saturation_excess"]) > 0
+
+    b = scn.build(sc)
+
+    def excess(k):
+        cp = b.ctrl_params._replace(k=k)
+        res = ro._rollout(b.controller, b.spec, b.plant, cp, b.wave, b.sensors, b.window, None)
+        return res.metrics["rms_saturation_excess"]
+
+    k0, h = jnp.asarray(0.5), 1e-4
+    g = float(jax.jit(jax.grad(excess))(k0))
+    fd = (float(jax.jit(excess)(k0 + h)) - float(jax.jit(excess)(k0 - h))) / (2 * h)
+    assert g != 0 and g == pytest.approx(fd, rel=1e-3)

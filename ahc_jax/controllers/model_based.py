@@ -135,8 +135,10 @@ class ModelBased(Controller):
     sample_s: float = 0.2
     smith: str = "transition"  # "plain": x̂ = x_model + δ(t − τ); "transition": + Φ(τ) δ(t − τ)
     wiener: StaticTable | None = None  # [m, 4, p] (predict = "wiener": see :meth:`designed`)
-    u_limit: float = math.inf  # |u| the winch can deliver: commands are clipped to it, so the
-    # internal model is driven by what the plant really gets (set from [plant] max_winch_speed)
+    u_limit: float = math.inf  # |u| the winch can deliver (set from [plant] max_winch_speed): the
+    # internal model is driven by the command clipped to it, what the plant really gets (the
+    # engine applies the plant's limit; the command itself is returned unclipped, so that the
+    # saturation metrics see it)
     control_every: int = 1  # simulation steps per controller update ([sim] control_period / dt):
     # the internal model, the jerk difference and the forgetting advance by that period
     design_fields: ClassVar = ("wiener",)
@@ -324,12 +326,14 @@ class ModelBased(Controller):
         else:
             x = x_meas
         e, lfr, lg = self.errors(x, crane, plant, rho, om2)
-        u = (self.law(params, e, rho) - lfr) / lg
-        if math.isfinite(self.u_limit):
-            u = jnp.clip(u, -self.u_limit, self.u_limit)
+        u_cmd = (self.law(params, e, rho) - lfr) / lg
+        # what the winch delivers: the plant's own limit is applied by the engine, so the command
+        # itself goes out unclipped and the saturation metrics (and their penalties) see it
+        u = jnp.clip(u_cmd, -self.u_limit, self.u_limit) if math.isfinite(self.u_limit) else u_cmd
         if self.compensating:
             # until the first measurements arrive (t < τ) there is nothing to act on: hold
-            u = jnp.where(t >= max(self.delay_steps, self.crane_steps) * dt, u, 0.0)
+            started = t >= max(self.delay_steps, self.crane_steps) * dt
+            u, u_cmd = jnp.where(started, u, 0.0), jnp.where(started, u_cmd, 0.0)
             # advance the internal model to the next call (one control period) with the
             # predicted crane tip (its rate and acceleration carried over by the predicted jerk)
             _, wd, wdd, jerk = crane
@@ -340,7 +344,7 @@ class ModelBased(Controller):
             x_next = pl.rk4_step(plant, state.x_model, u, wave3, h)
         else:
             x_next = state.x_model
-        return u, state._replace(x_model=x_next)
+        return u_cmd, state._replace(x_model=x_next)
 
     @staticmethod
     def forget_default(dtype):
