@@ -480,7 +480,10 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         delayed = tuple(zeros if d is None else d for d in (delayed or (None,) * dl.N_SIGNALS))
         if spec.noise:
             z = each(
-                lambda q: jax.random.normal(jax.random.fold_in(q, b), (dl.N_SIGNALS, B), dtype),
+                # drawn in float64 (the same noise in float32 and float64 runs), then cast
+                lambda q: jax.random.normal(
+                    jax.random.fold_in(q, b), (dl.N_SIGNALS, B), jnp.float64
+                ).astype(dtype),
                 keys,
                 out_axes=2,
             )

@@ -237,10 +237,12 @@ def synthesize(
     omega = (k * grid.d_omega).astype(dtype)
     s = jonswap(omega, sea.hs, sea.tp, sea.gamma)
     if amplitudes == "random_phase":
-        phase = jax.random.uniform(key, omega.shape, dtype, 0.0, 2 * jnp.pi)
+        # drawn in float64 whatever the run's dtype, so that a seed gives the same sea in
+        # float32 and float64 (a float32 draw takes other bits: a different realisation)
+        phase = jax.random.uniform(key, omega.shape, jnp.float64, 0.0, 2 * jnp.pi).astype(dtype)
         coef = jnp.sqrt(2 * s * grid.d_omega) * jnp.exp(1j * phase)
     elif amplitudes == "rayleigh":
-        re, im = jax.random.normal(key, (2, grid.n_components), dtype)
+        re, im = jax.random.normal(key, (2, grid.n_components), jnp.float64).astype(dtype)
         coef = jnp.sqrt(s * grid.d_omega) * (re + 1j * im)
     else:
         raise ValueError(f"wave.amplitudes: unknown value {amplitudes!r}")

@@ -57,6 +57,21 @@ def test_dnv_gamma_rule_breakpoints():
 
 
 @pytest.mark.parametrize("amplitudes", ["random_phase", "rayleigh"])
+def test_a_seed_gives_the_same_sea_in_float32_and_float64(amplitudes):
+    """The random phases/amplitudes are drawn in float64 and cast: a float32 draw takes other
+    bits of the key, and the two dtypes then simulated different seas (w apart by metres)."""
+    grid = wv.synthesis_grid(100.0)
+    key = jax.random.key(0)
+    tabs = [
+        wv.synthesize(key, wv.sea_state(3.0, 9.0, dtype=d), grid, amplitudes)
+        for d in (jnp.float64, jnp.float32)
+    ]
+    w64, w32 = (np.asarray(t.coeffs[:, 0], np.float64) for t in tabs)
+    assert tabs[1].coeffs.dtype == jnp.float32
+    np.testing.assert_allclose(w32, w64, atol=1e-5 * np.max(np.abs(w64)))
+
+
+@pytest.mark.parametrize("amplitudes", ["random_phase", "rayleigh"])
 def test_synthesis_variance_matches_m0(amplitudes):
     sea = wv.sea_state(3.0, 9.0)
     grid = wv.synthesis_grid(200.0)
