@@ -78,7 +78,11 @@ def _list(sw, key, default, positive=True):
     if not isinstance(v, list) or not v:
         raise scn.ScenarioError(f"[sweep] {key} = {v!r}: must be a non-empty list")
     if key == "gamma":
-        return [g if g == "dnv" else scn._num("sweep", "gamma", g) for g in v]
+        out = [g if g == "dnv" else scn._num("sweep", "gamma", g) for g in v]
+        for g in out:
+            if g != "dnv" and g < 1:
+                raise scn.ScenarioError(f"[sweep] gamma = {g}: must be >= 1 (or 'dnv')")
+        return out
     return [scn._num("sweep", key, x, positive=positive, nonneg=not positive) for x in v]
 
 
@@ -137,6 +141,9 @@ def parse(sc: scn.Scenario) -> dict:
             raise scn.ScenarioError(f"[sweep] plant_sets[{i}] = {ps!r}: must be a table")
         ps = dict(ps)
         sets.append((str(ps.pop("name", f"set{i}")), ps))
+    names = [n for n, _ in sets]
+    if len(set(names)) != len(names):
+        raise scn.ScenarioError(f"[sweep] plant_sets: names {names} repeat; give each its own")
     cfg["plant_sets"] = sets
     crit = sw.get(
         "criterion", {"metric": "max_abs_payload_heave", "limit": 0.2, "probability": 0.95}

@@ -111,6 +111,12 @@ def test_summarise_counts_failures_as_failing():
         ),
         ({**SWEEP, "hs": [-1.0]}, JS, "[sweep] hs = -1.0: must be > 0"),
         ({**SWEEP, "controllers": ["smx"]}, JS, "[sweep] controllers: 'smx'"),
+        ({**SWEEP, "gamma": [0.5]}, JS, "[sweep] gamma = 0.5: must be >= 1"),
+        (
+            {**SWEEP, "plant_sets": [{"name": "a"}, {"name": "a", "equivalent_mass": 1e4}]},
+            JS,
+            "[sweep] plant_sets: names ['a', 'a'] repeat",
+        ),
     ],
 )
 def test_bad_sweep_input_one_line(tmp_path, capsys, sweep, wave, needle):
