@@ -16,6 +16,7 @@ checkpointing; reverse mode (checkpointed blocks) is used when θ is large.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import jax
@@ -68,6 +69,10 @@ class LossSpec:
                 )
             if isinstance(w, bool) or not isinstance(w, int | float):
                 raise ValueError(f"[tune] weights.{name} = {w!r}: must be a number")
+            if not (math.isfinite(w) and w >= 0):
+                # every metric allowed here is lower-is-better: a negative weight would reward it
+                # and leave the loss unbounded below
+                raise ValueError(f"[tune] weights.{name} = {w!r}: must be finite and >= 0")
             terms[key] = terms.get(key, 0.0) + float(w)
         return LossSpec(tuple(terms.items()))
 

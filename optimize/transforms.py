@@ -98,9 +98,23 @@ def make_param_map(controller, params, names=None, bounds=None) -> ParamMap:
     for n, b in (bounds or {}).items():
         if n not in names:
             raise ValueError(f"[tune] bounds: '{n}' is not among the tuned params {list(names)}")
-        if not (isinstance(b, list | tuple) and len(b) == 2 and float(b[0]) < float(b[1])):
+        if not (
+            isinstance(b, list | tuple)
+            and len(b) == 2
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in b)
+            and float(b[0]) < float(b[1])
+        ):
             raise ValueError(f"[tune] bounds.{n} = {b!r}: must be [lo, hi] with lo < hi")
-        kinds[n] = ("bounded", float(b[0]), float(b[1]))
+        lo, hi = float(b[0]), float(b[1])
+        # within the leaf's own domain (what a scenario accepts for it)
+        own = kinds.get(n, "log")
+        if own == "log" and lo < 0:
+            raise ValueError(f"[tune] bounds.{n} = {b!r}: '{n}' is >= 0, so lo must be >= 0")
+        if isinstance(own, tuple) and own[0] == "bounded" and (lo < own[1] or hi > own[2]):
+            raise ValueError(
+                f"[tune] bounds.{n} = {b!r}: must lie within '{n}''s own [{own[1]:g}, {own[2]:g}]"
+            )
+        kinds[n] = ("bounded", lo, hi)
     return ParamMap(
         names,
         tuple(kinds.get(n, "log") for n in names),

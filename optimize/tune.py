@@ -130,6 +130,10 @@ class TuneConfig:
                 isinstance(p, str) for p in t["params"]
             ):
                 raise scn.ScenarioError(f"[tune] params = {t['params']!r}: must be a list of names")
+            if not t["params"]:
+                raise scn.ScenarioError(
+                    "[tune] params = []: names nothing to tune (omit it to tune every tunable leaf)"
+                )
             c.params = list(t["params"])
         if "loss" in t:
             if not isinstance(t["loss"], str):

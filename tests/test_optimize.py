@@ -409,6 +409,9 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
         ({"params": ["kq"]}, "[tune] params: 'kq' is not a parameter"),
         ({"steps": 0}, "[tune] steps = 0: must be >= 1"),
         ({"baseline": "bobyqa"}, "[tune] baseline = 'bobyqa'"),
+        ({"weights": {"rms_u": -1.0}}, "[tune] weights.rms_u = -1.0: must be finite and >= 0"),
+        ({"bounds": {"kp": [-1.0, 2.0]}}, "[tune] bounds.kp = [-1.0, 2.0]: 'kp' is >= 0"),
+        ({"params": []}, "[tune] params = []: names nothing to tune"),
     ],
 )
 def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
