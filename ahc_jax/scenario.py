@@ -298,8 +298,11 @@ def delays(sc: Scenario) -> dict[str, float]:
     out = {}
     for g in dl.GROUPS:
         out[g] = _num("sensors", f"delay_{g}", s.get(f"delay_{g}", base), nonneg=True)
+    interpolate = s.get("interpolate", True)
+    if not isinstance(interpolate, bool):
+        raise ScenarioError(f"[sensors] interpolate = {interpolate!r}: must be true or false")
     try:
-        dl.plan(out, sc.dt, bool(s.get("interpolate", True)))
+        dl.plan(out, sc.dt, interpolate)
     except ValueError as e:
         raise ScenarioError("[sensors] " + str(e).removeprefix("sensors.")) from None
     return out

@@ -144,6 +144,8 @@ def tornado(path, res) -> None:
 def main(args) -> int:
     sc = scn.load(args.scenario)
     params = [p.strip() for p in args.params.split(",")] if args.params else None
+    if params and (len(set(params)) != len(params) or "" in params):
+        raise scn.ScenarioError(f"--params {args.params!r}: a name is empty or repeated")
     res = sensitivity(sc, args.metric, params, args.n_members, args.seed, args.model)
     out = Path(args.out)
     io.write_json(out / "sensitivity.json", {**res, "meta": io.meta(sc.raw, scenario=sc.name)})

@@ -140,6 +140,8 @@ def test_delay_longer_than_the_run_is_reported(tmp_path, capsys):
         ({"type": "smc", "k": -1.0}, r"\[controller\] k = -1.0: must be >= 0"),
         ({"type": "fl_pd", "poles": [1.0, -2.0]}, r"poles = \[1.0, -2.0\]: must be >= 0"),
         ({"type": "smc+ngpc", "horizon": 7.0}, r"horizon = 7.0: must be within \[0.01, 5\]"),
+        ({"type": "smc", "delay_steps": -5}, r"delay_steps = -5: must be an integer >= 0"),
+        ({"type": "smc", "u_limit": -1.0}, r"u_limit = -1.0: must be > 0"),
     ],
 )
 def test_gains_outside_their_domain_are_refused(table, needle):
@@ -165,6 +167,7 @@ def test_gains_outside_their_domain_are_refused(table, needle):
         (["bench", "--delay", "inf"], "argument --delay: inf: must be finite and >= 0"),
         (["bench", "--n-traj", "x"], "'x': not an integer"),
         (["sensitivity", "thesis-w1", "--n-members", "0"], "--n-members: 0: must be finite"),
+        (["sensitivity", "thesis-w1", "--params", "delay,delay"], "a name is empty or repeated"),
     ],
 )
 def test_bad_command_lines_one_line(tmp_path, capsys, argv, needle):
@@ -180,6 +183,12 @@ def test_bad_command_lines_one_line(tmp_path, capsys, argv, needle):
     assert rc == 2 and len(err) == 1, err
     assert needle.format(**fill) in err[0] and "error" in err[0]
     assert f.read_text() == "precious"
+
+
+def test_interpolate_must_be_a_boolean():
+    sc = scn.Scenario("s", {"sensors": {"delay": 0.5, "interpolate": "no"}})
+    with pytest.raises(scn.ScenarioError, match=r"interpolate = 'no': must be true or false"):
+        scn.delays(sc)
 
 
 def test_record_memory_check():

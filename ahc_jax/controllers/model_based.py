@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
@@ -155,6 +156,14 @@ class ModelBased(Controller):
         if self.smith not in ("plain", "transition"):
             raise ValueError(f"controller.smith = {self.smith!r}: use 'plain' or 'transition'")
         check_control_every(self.control_every)
+        for name, lo in (("delay_steps", 0), ("crane_delay_steps", -1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo:
+                raise ValueError(f"controller.{name} = {v!r}: must be an integer >= {lo}")
+        if isinstance(self.u_limit, bool) or not (
+            isinstance(self.u_limit, int | float) and self.u_limit > 0
+        ):
+            raise ValueError(f"controller.u_limit = {self.u_limit!r}: must be > 0")
         if self.compensating and self.delay_steps % self.control_every:
             raise ValueError(
                 f"controller.delay_steps = {self.delay_steps}: the compensated delay must be a "
