@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics as mt
+from . import outputs as io
 from . import plant as pl
 from . import rollout as ro
 from . import sharding as sh
@@ -288,6 +289,8 @@ def run(
         "platform": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "versions": io.versions(),  # like every result file's meta
+        "seed": 0,  # the workload's members (bench.workload)
     }
     if gradient:
         progress(f"[bench] gradient: {grad_members} members x {grad_t_final} s")

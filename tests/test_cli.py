@@ -218,8 +218,9 @@ def test_bench_json_contract_and_devices_agree():
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     keys = ["traj_steps_per_s", "compile_s", "run_s", "n_traj", "n_steps", "dtype", "device"]
-    for k in keys + ["baseline_numpy_traj_steps_per_s", "traj_steps_per_s_all_devices"]:
+    for k in keys + ["baseline_numpy_traj_steps_per_s", "traj_steps_per_s_all_devices", "versions"]:
         assert k in out, k
     assert out["n_traj"] == 8 and out["n_steps"] == 300 and out["dtype"] == "float64"
+    assert "jax" in out["versions"] and out["seed"] == 0
     assert out["n_devices"] == 2 and out["all_devices_same_result"] is True
     assert out["recompiled_on_new_params"] is False and out["status_ok_fraction"] == 1.0
