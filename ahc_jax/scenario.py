@@ -200,6 +200,11 @@ def validate(sc: Scenario) -> None:
             raise ScenarioError(
                 f"unknown section [{s}]" + (f" (did you mean [{hint[0]}]?)" if hint else "")
             )
+        if not isinstance(sc.raw[s], dict):
+            raise ScenarioError(f"{s} = {sc.raw[s]!r}: must be a [{s}] section (a table)")
+    seed = sc.raw.get("wave", {}).get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(f"[wave] seed = {seed!r}: must be an integer >= 0")
     sim = sc.section("sim")
     _check_keys("sim", sim, SIM_KEYS)
     dt = _num("sim", "dt", sim.get("dt", 1e-3), positive=True)

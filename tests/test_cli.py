@@ -185,6 +185,21 @@ def test_bad_command_lines_one_line(tmp_path, capsys, argv, needle):
     assert f.read_text() == "precious"
 
 
+@pytest.mark.parametrize(
+    "raw,needle",
+    [
+        ({"plant": 3}, r"plant = 3: must be a \[plant\] section"),
+        ({"sim": [1]}, r"sim = \[1\]: must be a \[sim\] section"),
+        ({"wave": {"type": "jonswap", "seed": 1.5}}, r"\[wave\] seed = 1.5: must be an integer"),
+        ({"wave": {"type": "jonswap", "seed": -1}}, r"\[wave\] seed = -1: must be an integer"),
+    ],
+)
+def test_malformed_sections_and_seeds(raw, needle):
+    """These gave tracebacks (a section that is not a table) or ran silently (seed 1.5 ran as 1)."""
+    with pytest.raises(scn.ScenarioError, match=needle):
+        scn.validate(scn.Scenario("s", raw))
+
+
 def test_interpolate_must_be_a_boolean():
     sc = scn.Scenario("s", {"sensors": {"delay": 0.5, "interpolate": "no"}})
     with pytest.raises(scn.ScenarioError, match=r"interpolate = 'no': must be true or false"):
