@@ -26,7 +26,7 @@ from . import plant as pl
 from . import rollout as ro
 from . import waves as wv
 from .controllers import REGISTRY
-from .controllers.base import Design
+from .controllers.base import Design, domain_text, transform_domain
 
 
 class ScenarioError(ValueError):
@@ -90,6 +90,22 @@ def _num(section: str, key: str, v, positive=False, nonneg=False) -> float:
     if nonneg and v < 0:
         raise ScenarioError(f"[{section}] {key} = {v}: must be >= 0")
     return v
+
+
+def _int(section: str, key: str, v, lo: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ScenarioError(f"[{section}] {key} = {v!r}: must be an integer >= {lo}")
+    return v
+
+
+def _gamma(section: str, v):
+    """The JONSWAP peak enhancement: "dnv" (DNV-RP-C205's rule) or a number >= 1."""
+    if v == "dnv":
+        return v
+    g = _num(section, "gamma", v)
+    if g < 1:
+        raise ScenarioError(f"[{section}] gamma = {g}: must be >= 1 (or 'dnv')")
+    return g
 
 
 def expand_tuned(table: dict, where: str) -> dict:
@@ -202,9 +218,7 @@ def validate(sc: Scenario) -> None:
             )
         if not isinstance(sc.raw[s], dict):
             raise ScenarioError(f"{s} = {sc.raw[s]!r}: must be a [{s}] section (a table)")
-    seed = sc.raw.get("wave", {}).get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ScenarioError(f"[wave] seed = {seed!r}: must be an integer >= 0")
+    _int("wave", "seed", sc.raw.get("wave", {}).get("seed", 0), 0)
     sim = sc.section("sim")
     _check_keys("sim", sim, SIM_KEYS)
     dt = _num("sim", "dt", sim.get("dt", 1e-3), positive=True)
@@ -223,9 +237,7 @@ def validate(sc: Scenario) -> None:
                 f"[sim] t_eval_end = {t1:g}: not after t_eval_start = {t0:g} (empty window)"
             )
     _num("sim", "softmax_temp", sim.get("softmax_temp", 1e-3), positive=True)
-    block = sim.get("block", 1000)
-    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
-        raise ScenarioError(f"[sim] block = {block!r}: must be an integer >= 1 (steps)")
+    _int("sim", "block", sim.get("block", 1000), 1)
     if sim.get("dtype", "float64") not in ("float64", "float32"):
         raise ScenarioError(f"[sim] dtype = {sim['dtype']!r}: use 'float64' or 'float32'")
     plant_values(sc)  # validates [plant], including dt against T_w
@@ -365,6 +377,7 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
         return table
     sea, grid, amp = synthesis(sc)
     if check_only:
+        _check_cutoff(sc)
         return None
     if key is None:
         key = jax.random.key(int(w.get("seed", 0)))
@@ -388,8 +401,15 @@ def synthesis(sc: Scenario) -> tuple[wv.SeaState, wv.SynthesisGrid, str]:
             f"[wave] omega_max = {omega_max:g}: at or above the node grid's Nyquist frequency "
             f"π / node_dt = {math.pi / node_dt:.4g} rad/s (lower it or node_dt)"
         )
-    with jax.ensure_compile_time_eval():  # also where a tuner builds its waves under jit
-        lost = wv.variance_above(sea_state(sc), omega_max)
+    return sea, wv.synthesis_grid(sc.t_final, omega_max, node_dt), amp
+
+
+def _check_cutoff(sc: Scenario) -> None:
+    """Refuse an irregular sea whose synthesis would cut off more than ``MAX_VARIANCE_CUT`` of
+    the crane tip's variance above ``omega_max`` (run once, when the scenario is validated)."""
+    w = sc.section("wave")
+    omega_max = float(w.get("omega_max", 6.0))
+    lost = wv.variance_above(sea_state(sc), omega_max)
     if lost > MAX_VARIANCE_CUT:
         tp = float(w.get("tp", 9.0))
         raise ScenarioError(
@@ -397,7 +417,6 @@ def synthesis(sc: Scenario) -> tuple[wv.SeaState, wv.SynthesisGrid, str]:
             f"{100 * lost:.3g} % of the crane tip's variance (Tp = {tp:g} s peaks at "
             f"{2 * math.pi / tp:.3g} rad/s); raise omega_max"
         )
-    return sea, wv.synthesis_grid(sc.t_final, omega_max, node_dt), amp
 
 
 def sea_state(sc: Scenario) -> wv.SeaState:
@@ -405,13 +424,9 @@ def sea_state(sc: Scenario) -> wv.SeaState:
     typ = w.get("type")
     hs = _num("wave", "hs", w.get("hs", 3.0), positive=True)
     tp = _num("wave", "tp", w.get("tp", 9.0), positive=True)
-    gamma = w.get("gamma", "dnv") if typ == "jonswap" else 1.0
+    gamma = _gamma("wave", w.get("gamma", "dnv")) if typ == "jonswap" else 1.0
     if gamma == "dnv":
         gamma = None
-    else:
-        gamma = _num("wave", "gamma", gamma)
-        if gamma < 1:
-            raise ScenarioError(f"[wave] gamma = {gamma}: must be >= 1 (or 'dnv')")
     rao = w.get("rao")
     if rao is not None:
         if not isinstance(rao, dict) or set(rao) - {"omega_n", "zeta"}:
@@ -521,23 +536,13 @@ def make_controller(sc: Scenario, override: str | None = None):
                 f"[controller] {k}: must be an array of shape {list(ref.shape)} for this "
                 f"controller (got {list(arr.shape)})"
             )
-        _check_domain(k, arr, ctrl.transforms().get(k, "log"))
-        updates[k] = jnp.asarray(arr, sc.dtype)
-    return ctrl, params._replace(**updates)
-
-
-def _check_domain(name: str, arr: np.ndarray, transform) -> None:
-    """A params leaf given in a scenario within the domain its tuner keeps it in (see
-    ``Controller.transforms``): "log" leaves (gains, times, poles, frequencies) are >= 0 (zero
-    stays allowed: e.g. no position feedback), "bounded" ones within their bounds."""
-    if transform == "log" and np.any(arr < 0):
-        raise ScenarioError(f"[controller] {name} = {arr.tolist()!r}: must be >= 0")
-    if isinstance(transform, tuple) and transform[0] == "bounded":
-        lo, hi = transform[1:]
+        lo, hi = transform_domain(ctrl.transforms().get(k, "log"))
         if np.any((arr < lo) | (arr > hi)):
             raise ScenarioError(
-                f"[controller] {name} = {arr.tolist()!r}: must be within [{lo:g}, {hi:g}]"
+                f"[controller] {k} = {arr.tolist()!r}: must be {domain_text(lo, hi)}"
             )
+        updates[k] = jnp.asarray(arr, sc.dtype)
+    return ctrl, params._replace(**updates)
 
 
 @dataclass

@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ahc_jax.controllers.base import domain_text, transform_domain
+
 
 def _forward(kind, theta):
     if kind == "log":
@@ -106,13 +108,11 @@ def make_param_map(controller, params, names=None, bounds=None) -> ParamMap:
         ):
             raise ValueError(f"[tune] bounds.{n} = {b!r}: must be [lo, hi] with lo < hi")
         lo, hi = float(b[0]), float(b[1])
-        # within the leaf's own domain (what a scenario accepts for it)
-        own = kinds.get(n, "log")
-        if own == "log" and lo < 0:
-            raise ValueError(f"[tune] bounds.{n} = {b!r}: '{n}' is >= 0, so lo must be >= 0")
-        if isinstance(own, tuple) and own[0] == "bounded" and (lo < own[1] or hi > own[2]):
+        own_lo, own_hi = transform_domain(kinds.get(n, "log"))  # what a scenario accepts
+        if lo < own_lo or hi > own_hi:
             raise ValueError(
-                f"[tune] bounds.{n} = {b!r}: must lie within '{n}''s own [{own[1]:g}, {own[2]:g}]"
+                f"[tune] bounds.{n} = {b!r}: '{n}' is {domain_text(own_lo, own_hi)}, so the "
+                "bounds must be too"
             )
         kinds[n] = ("bounded", lo, hi)
     return ParamMap(

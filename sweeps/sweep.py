@@ -78,11 +78,7 @@ def _list(sw, key, default, positive=True):
     if not isinstance(v, list) or not v:
         raise scn.ScenarioError(f"[sweep] {key} = {v!r}: must be a non-empty list")
     if key == "gamma":
-        out = [g if g == "dnv" else scn._num("sweep", "gamma", g) for g in v]
-        for g in out:
-            if g != "dnv" and g < 1:
-                raise scn.ScenarioError(f"[sweep] gamma = {g}: must be >= 1 (or 'dnv')")
-        return out
+        return [scn._gamma("sweep", g) for g in v]
     return [scn._num("sweep", key, x, positive=positive, nonneg=not positive) for x in v]
 
 
@@ -105,11 +101,7 @@ def parse(sc: scn.Scenario) -> dict:
     }
     for k in ("n_members", "seed", "chunk"):
         v = sw.get(k, {"n_members": 64, "seed": 0, "chunk": 256}[k])
-        if isinstance(v, bool) or not isinstance(v, int) or v < (0 if k == "seed" else 1):
-            raise scn.ScenarioError(
-                f"[sweep] {k} = {v!r}: must be an integer >= {0 if k == 'seed' else 1}"
-            )
-        cfg[k] = v
+        cfg[k] = scn._int("sweep", k, v, 0 if k == "seed" else 1)
     ctrl_section = sc.section("controller")
     ctrls = []
     for c in sw.get("controllers", [ctrl_section.get("type", "none")]):

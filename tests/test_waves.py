@@ -38,10 +38,10 @@ def test_variance_above_cutoff_against_pm_closed_form():
     assert wv.variance_above(rao, 6.0) < 0.1 * wv.variance_above(wv.sea_state(3.0, 2.0, 1.0), 6.0)
     pm = {"type": "pm", "hs": 3.0, "tp": 2.0}
     with pytest.raises(scn.ScenarioError, match=r"\[wave\] omega_max = 6: .* 8.97 %"):
-        scn.synthesis(scn.Scenario("s", {"wave": pm}))
-    scn.synthesis(scn.Scenario("s", {"wave": {**pm, "omega_max": 12.0}}))  # 0.6 %: accepted
+        scn.validate(scn.Scenario("s", {"wave": pm}))
+    scn.validate(scn.Scenario("s", {"wave": {**pm, "omega_max": 12.0}}))  # 0.6 %: accepted
     with pytest.raises(scn.ScenarioError, match=r"omega_max = 70: at or above .* Nyquist"):
-        scn.synthesis(scn.Scenario("s", {"wave": {**pm, "omega_max": 70.0}}))
+        scn.validate(scn.Scenario("s", {"wave": {**pm, "omega_max": 70.0}}))
 
 
 def test_dnv_gamma_rule_breakpoints():

@@ -35,6 +35,7 @@ describes that as a :class:`Design` and asks the controller for them::
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, NamedTuple
@@ -147,6 +148,23 @@ class Controller:
     def tunable(self) -> tuple[str, ...]:
         """Names of the params leaves a tuner may change (default: all)."""
         return tuple(self.Params._fields)
+
+
+def transform_domain(kind) -> tuple[float, float]:
+    """[lo, hi]: the values a params leaf tuned under ``kind`` (:meth:`Controller.transforms`)
+    may take, what a scenario accepts for it and what ``[tune] bounds`` may narrow: "log"
+    leaves (gains, times, poles, frequencies) [0, ∞), zero allowed (e.g. no position feedback);
+    ("bounded", lo, hi) its bounds; "identity" and "linear" leaves any value."""
+    if kind == "log":
+        return 0.0, math.inf
+    if isinstance(kind, tuple) and kind[0] == "bounded":
+        return float(kind[1]), float(kind[2])
+    return -math.inf, math.inf
+
+
+def domain_text(lo: float, hi: float) -> str:
+    """How an error line states a domain of :func:`transform_domain`."""
+    return f">= {lo:g}" if hi == math.inf else f"within [{lo:g}, {hi:g}]"
 
 
 def check_positive(name: str, v) -> None:

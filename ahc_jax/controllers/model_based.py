@@ -160,10 +160,7 @@ class ModelBased(Controller):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo:
                 raise ValueError(f"controller.{name} = {v!r}: must be an integer >= {lo}")
-        if isinstance(self.u_limit, bool) or not (
-            isinstance(self.u_limit, int | float) and self.u_limit > 0
-        ):
-            raise ValueError(f"controller.u_limit = {self.u_limit!r}: must be > 0")
+        check_positive("u_limit", self.u_limit)
         if self.compensating and self.delay_steps % self.control_every:
             raise ValueError(
                 f"controller.delay_steps = {self.delay_steps}: the compensated delay must be a "
@@ -336,13 +333,13 @@ class ModelBased(Controller):
             x = x_meas
         e, lfr, lg = self.errors(x, crane, plant, rho, om2)
         u_cmd = (self.law(params, e, rho) - lfr) / lg
+        if self.compensating:
+            # until the first measurements arrive (t < τ) there is nothing to act on: hold
+            u_cmd = jnp.where(t >= max(self.delay_steps, self.crane_steps) * dt, u_cmd, 0.0)
         # what the winch delivers: the plant's own limit is applied by the engine, so the command
         # itself goes out unclipped and the saturation metrics (and their penalties) see it
         u = jnp.clip(u_cmd, -self.u_limit, self.u_limit) if math.isfinite(self.u_limit) else u_cmd
         if self.compensating:
-            # until the first measurements arrive (t < τ) there is nothing to act on: hold
-            started = t >= max(self.delay_steps, self.crane_steps) * dt
-            u, u_cmd = jnp.where(started, u, 0.0), jnp.where(started, u_cmd, 0.0)
             # advance the internal model to the next call (one control period) with the
             # predicted crane tip (its rate and acceleration carried over by the predicted jerk)
             _, wd, wdd, jerk = crane
