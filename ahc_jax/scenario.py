@@ -26,7 +26,13 @@ from . import plant as pl
 from . import rollout as ro
 from . import waves as wv
 from .controllers import REGISTRY
-from .controllers.base import Design, domain_text, transform_domain
+from .controllers.base import (
+    LEAF_ALIASES,
+    Design,
+    domain_text,
+    leaf_names,
+    transform_domain,
+)
 
 
 class ScenarioError(ValueError):
@@ -129,7 +135,8 @@ def expand_tuned(table: dict, where: str) -> dict:
             f"{where} type = {rest['type']!r}: the gain set tuned = {name!r} is for "
             f"type {base['type']!r}"
         )
-    return base | rest
+    overridden = {LEAF_ALIASES.get(k, k) for k in rest}  # `lambda = 2` overrides the set's lam
+    return {k: v for k, v in base.items() if k not in overridden} | rest
 
 
 def digest(sc: Scenario) -> str:
@@ -489,6 +496,10 @@ def make_controller(sc: Scenario, override: str | None = None):
     cls = REGISTRY[typ]
     static_names = {f.name for f in dataclasses.fields(cls)}
     param_names = set(cls.Params._fields)
+    try:
+        c = leaf_names(c, param_names, "[controller]")
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
     _check_keys(
         "controller",
         c,

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ahc_jax.controllers.base import domain_text, transform_domain
+from ahc_jax.controllers.base import domain_text, leaf_name, leaf_names, transform_domain
 
 
 def _forward(kind, theta):
@@ -87,7 +87,10 @@ def make_param_map(controller, params, names=None, bounds=None) -> ParamMap:
     Raises ValueError naming ``[tune] params`` / ``[tune] bounds`` for unknown leaves.
     """
     tunable = controller.tunable()
-    names = tuple(names) if names else tunable
+    names = tuple(leaf_name(n, params._fields) for n in names) if names else tunable
+    if len(set(names)) != len(names):
+        raise ValueError(f"[tune] params: {list(names)} names a parameter twice")
+    bounds = leaf_names(bounds or {}, params._fields, "[tune] bounds")
     for n in names:
         if n not in params._fields:
             raise ValueError(
@@ -97,7 +100,7 @@ def make_param_map(controller, params, names=None, bounds=None) -> ParamMap:
     if not names:
         raise ValueError(f"[tune] params: controller '{controller.name}' has nothing to tune")
     kinds = dict(controller.transforms())
-    for n, b in (bounds or {}).items():
+    for n, b in bounds.items():
         if n not in names:
             raise ValueError(f"[tune] bounds: '{n}' is not among the tuned params {list(names)}")
         if not (

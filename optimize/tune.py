@@ -584,6 +584,34 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
     plt.close(fig)
 
 
+def baseline_summary(bl: dict) -> str:
+    """The CMA-ES comparison of ``result.json``'s ``baseline`` in words, both ways."""
+    ratio = bl["rollout_ratio_baseline_over_gradient"]
+    if bl["gradient_rollouts_to_reach_its_final"] == 0:
+        first = "no ratio: the gradient ended no better than its start"
+    else:
+        first = f"CMA-ES / gradient rollouts to the gradient's final {bl['rollout_ratio_is']} {ratio:.3g}"
+        if bl["rollout_ratio_is"] == ">=":
+            first += " (CMA-ES never reached it)"
+    if bl["rollouts_to_reach_best"] == 0:
+        second = "CMA-ES found nothing better than the start"
+    elif bl["gradient_rollouts_to_reach_baseline_best"] is None:
+        second = (
+            f"the gradient never reached CMA-ES's best {bl['heldout_best_loss']:.5g} (found "
+            f"after {bl['rollouts_to_reach_best']:.0f} rollouts)"
+        )
+    else:
+        second = (
+            f"CMA-ES's best {bl['heldout_best_loss']:.5g} after {bl['rollouts_to_reach_best']:.0f}"
+            f" rollouts, the gradient after {bl['gradient_rollouts_to_reach_baseline_best']:.0f}"
+            f" (ratio {bl['rollout_ratio_at_baseline_best']:.3g})"
+        )
+    return (
+        f"CMA-ES: held-out {bl['heldout_final_loss']:.5g} after {bl['rollouts']} rollouts "
+        f"({bl['wall_s']:.0f} s); {first}; {second}"
+    )
+
+
 def main(args) -> int:
     sc = scn.load(args.config)
     res = tune(sc, Path(args.out), resume=args.resume)
@@ -594,17 +622,7 @@ def main(args) -> int:
     print(msg)
     if "baseline" in res:
         bl = res["baseline"]
-        print(
-            f"[tune] CMA-ES: held-out {bl['heldout_final_loss']:.5g} after {bl['rollouts']} rollouts "
-            f"({bl['wall_s']:.0f} s); rollouts ratio CMA/gradient {bl['rollout_ratio_is']} "
-            f"{bl['rollout_ratio_baseline_over_gradient']}"
-        )
-        print(
-            f"[tune] CMA-ES best held-out {bl['heldout_best_loss']:.5g} after "
-            f"{bl['rollouts_to_reach_best']} rollouts; the gradient reached it after "
-            f"{bl['gradient_rollouts_to_reach_baseline_best']} (ratio "
-            f"{bl['rollout_ratio_at_baseline_best']})"
-        )
+        print(f"[tune] {baseline_summary(bl)}")
     print(
         f"[tune] wrote {args.out}/result.json, tuned.toml, history.csv, loss.png, before_after.png"
     )

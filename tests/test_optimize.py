@@ -276,6 +276,44 @@ def test_transforms_roundtrip_and_bounds():
         make_param_map(b.controller, b.ctrl_params, ["gain"])
 
 
+def test_lambda_names_the_sliding_gain_as_spec_spells_it():
+    """SPEC §9's own example tunes ``params = ["k", "lambda"]``; "lambda" is a Python keyword, so
+    the leaf is ``lam``, and "lambda" is accepted for it in [controller], [tune] params and
+    [tune] bounds (and overrides a shipped set's lam); both names at once are refused."""
+    b = scn.build(_sc({"type": "smc", "output": "payload", "lambda": 3.0}), record=False)
+    assert float(b.ctrl_params.lam) == 3.0
+    pm = make_param_map(b.controller, b.ctrl_params, ["k", "lambda"], {"lambda": [0.5, 9.0]})
+    assert pm.names == ("k", "lam") and pm.kinds[1] == ("bounded", 0.5, 9.0)
+    with pytest.raises(ValueError, match=r"\[tune\] params: \['lam', 'lam'\] names a param"):
+        make_param_map(b.controller, b.ctrl_params, ["lam", "lambda"])
+    with pytest.raises(scn.ScenarioError, match="'lam' is given twice, as 'lam' and 'lambda'"):
+        scn.build(_sc({"type": "smc", "lam": 2.0, "lambda": 3.0}), record=False)
+    with pytest.raises(scn.ScenarioError, match="unknown key 'lambda'"):  # PD has no λ
+        _sc({"type": "pd", "lambda": 3.0})
+    named = _sc({"tuned": "smc-payload-wiener-js9-delay", "lambda": 3.0})
+    assert float(scn.build(named, record=False).ctrl_params.lam) == 3.0
+
+
+def test_baseline_summary_says_why_a_ratio_is_missing():
+    """The CMA-ES line of `ahc tune` states each comparison, or why there is none (it printed
+    "ratio >= None" when the gradient ended no better than its start)."""
+    bl = {
+        "heldout_final_loss": 0.3, "rollouts": 960, "wall_s": 2.0,
+        "rollout_ratio_baseline_over_gradient": 0.5, "rollout_ratio_is": "=",
+        "gradient_rollouts_to_reach_its_final": 640.0, "heldout_best_loss": 0.25,
+        "rollouts_to_reach_best": 320.0, "gradient_rollouts_to_reach_baseline_best": 160.0,
+        "rollout_ratio_at_baseline_best": 2.0,
+    }  # fmt: skip
+    assert "to the gradient's final = 0.5;" in tn.baseline_summary(bl)
+    assert "the gradient after 160 (ratio 2)" in tn.baseline_summary(bl)
+    never = bl | {"gradient_rollouts_to_reach_baseline_best": None}
+    assert "the gradient never reached CMA-ES's best 0.25" in tn.baseline_summary(never)
+    flat = bl | {"gradient_rollouts_to_reach_its_final": 0.0, "rollouts_to_reach_best": 0.0}
+    text = tn.baseline_summary(flat)
+    assert "the gradient ended no better than its start" in text and "None" not in text
+    assert "CMA-ES found nothing better than the start" in text
+
+
 def test_whitened_fir_basis_roundtrips_and_conditions_the_taps():
     """tune_basis = "whitened": θ ↔ taps round-trips through the ("linear", W) transform, and
     W conditions the taps: the normalised autocovariance T of the sampled crane-tip rate (the

@@ -150,6 +150,32 @@ class Controller:
         return tuple(self.Params._fields)
 
 
+#: Names a user may write for a params leaf, as SPEC §5/§9 spell them ("lambda" is a Python
+#: keyword, so the SMC leaf is ``lam``): accepted in ``[controller]``, ``[tune] params`` and
+#: ``[tune] bounds``; results and ``tuned.toml`` use the leaf's own name.
+LEAF_ALIASES: Mapping[str, str] = {"lambda": "lam"}
+
+
+def leaf_name(name: str, fields) -> str:
+    """The params leaf among ``fields`` that ``name`` means (an alias of
+    :data:`LEAF_ALIASES` or the leaf's own name); ``name`` unchanged if it means none."""
+    leaf = LEAF_ALIASES.get(name, name)
+    return leaf if leaf in fields else name
+
+
+def leaf_names(given: Mapping[str, Any], fields, where: str) -> dict[str, Any]:
+    """``given`` (name -> value) keyed by :func:`leaf_name`; ValueError naming ``where`` when
+    one leaf is given twice (under its alias and its own name)."""
+    out: dict[str, Any] = {}
+    for n, v in given.items():
+        leaf = leaf_name(n, fields)
+        if leaf in out:
+            both = " and ".join(f"'{k}'" for k in given if leaf_name(k, fields) == leaf)
+            raise ValueError(f"{where}: '{leaf}' is given twice, as {both}")
+        out[leaf] = v
+    return out
+
+
 def transform_domain(kind) -> tuple[float, float]:
     """[lo, hi]: the values a params leaf tuned under ``kind`` (:meth:`Controller.transforms`)
     may take, what a scenario accepts for it and what ``[tune] bounds`` may narrow: "log"
