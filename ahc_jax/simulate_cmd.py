@@ -158,6 +158,19 @@ def main(args) -> int:
             f"  note: the command exceeds the winch limit {100 * m['saturation_fraction']:.1f} % "
             "of the time (the winch runs at its limit then)"
         )
+    eta = m["compensation_efficiency"]
+    if m["status"] == "ok" and b.controller.name != "none" and eta < 0:
+        print(
+            f"  note: compensation efficiency {eta:.3g} < 0: the payload heaves more than the "
+            f"crane tip (rms z {m['rms_payload_heave']:.3g} m against rms w "
+            f"{m['rms_crane_heave']:.3g} m)"
+            + (
+                "; output = 'rope' holds the rope extension (constant tension), not the "
+                "payload's heave, which is then free to drift (output = 'payload' regulates z)"
+                if getattr(b.controller, "output", None) == "rope"
+                else ""
+            )
+        )
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
     if late and b.controller.name != "none":
         print(

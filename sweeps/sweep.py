@@ -379,6 +379,15 @@ def main(args) -> int:
     print(
         f"[sweep] {len(rows)} cells, {n_pass} pass; wrote {args.out}/cells.csv, operability_*.png"
     )
+    worse = sorted(
+        {r["controller"] for r in rows if r["controller"] != "none" and r["eff_mean"] < 0}
+    )
+    if worse:
+        print(
+            f"  note: mean compensation efficiency < 0 (the payload heaves more than the crane "
+            f"tip) in some cells of {', '.join(worse)}; a law on output = 'rope' (the model-based "
+            "laws' default) holds the rope extension, not the payload, which is free to drift"
+        )
     return 0
 
 

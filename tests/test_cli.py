@@ -134,6 +134,27 @@ def test_delay_longer_than_the_run_is_reported(tmp_path, capsys):
     assert len(note) == 1 and "payload 0.5 s" in note[0] and "crane" not in note[0]
 
 
+def test_a_law_that_amplifies_the_heave_is_reported(tmp_path, capsys):
+    """Physics first: SMC+NGPC on its default output, the rope extension, holds Δl (constant
+    tension) and lets the payload drift, so on a JONSWAP sea it heaves more than the crane tip
+    (η < 0); `ahc simulate` says so and why. On output = "payload" it does not (η > 0.9)."""
+    base = (
+        '[wave]\ntype = "jonswap"\nhs = 3.0\ntp = 8.0\n[sensors]\ndelay = 0.0\n'
+        '[sim]\nt_final = 20.0\n[controller]\ntype = "smc+ngpc"\n'
+    )
+    for output, negative in (("rope", True), ("payload", False)):
+        out = tmp_path / output
+        text = base + f'output = "{output}"\n'
+        assert cli.main(["simulate", _toml(tmp_path, text), "--out", str(out)]) == 0
+        eta = json.loads((out / "metrics.json").read_text())["compensation_efficiency"]
+        note = [
+            ln for ln in capsys.readouterr().out.splitlines() if "efficiency" in ln and "< 0" in ln
+        ]
+        assert (eta < 0) == negative and (eta > 0.9) != negative
+        assert len(note) == int(negative)
+        assert all("output = 'rope' holds the rope extension" in ln for ln in note)
+
+
 @pytest.mark.parametrize(
     "table,needle",
     [

@@ -80,6 +80,24 @@ def test_sweep_cells_csv_and_resume(tmp_path, capsys):
     np.testing.assert_array_equal(
         np.load(out / "cells" / "cell_0000.npz")["max_abs_payload_heave"], first
     )
+    # a controller whose mean η is below 0 in some cell is named in a note, the others not
+    worse = sorted({r["controller"] for r in again if float(r["eff_mean"]) < 0})
+    note = [ln for ln in log.splitlines() if "efficiency < 0" in ln]
+    assert len(note) == int(bool(worse)) and all(c in note[0] for c in worse)
+
+
+def test_a_controller_that_amplifies_the_heave_is_noted(tmp_path, capsys):
+    """SMC+NGPC on its default rope output lets the payload drift (η < 0 here, as in
+    `ahc simulate`); the sweep's closing lines name it."""
+    sweep = {**SWEEP, "hs": [3.0], "delay": [0.0], "controllers": ["smc+ngpc"], "n_members": 2}
+    assert (
+        cli.main(["sweep", str(_write(tmp_path, sweep, t_final=5.0)), "--out", str(tmp_path / "o")])
+        == 0
+    )
+    rows = list(csv.DictReader((tmp_path / "o" / "cells.csv").open()))
+    assert float(rows[0]["eff_mean"]) < 0
+    note = [ln for ln in capsys.readouterr().out.splitlines() if "efficiency < 0" in ln]
+    assert len(note) == 1 and "smc+ngpc" in note[0] and "output = 'rope'" in note[0]
 
 
 def test_summarise_counts_failures_as_failing():
