@@ -34,21 +34,34 @@ def _at_least(lo, kind=float, strict=False):
     return check
 
 
+OUT = "output directory (default %(default)s)"
+
+
+def _builtin() -> str:
+    from .scenario import BUILTIN
+
+    return f"({', '.join(BUILTIN)})"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="ahc", description="Active heave compensation simulator (JAX)")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("simulate", help="simulate one scenario (TOML file or built-in name)")
-    s.add_argument("scenario")
+    s.add_argument("scenario", help=f"a scenario TOML file or a built-in name {_builtin()}")
     s.add_argument("--controller", default=None, help="override [controller] type")
-    s.add_argument("--out", default="out/simulate")
+    s.add_argument("--out", default="out/simulate", help=OUT)
 
     b = sub.add_parser("bench", help="throughput against a vectorised NumPy baseline")
     b.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
-    b.add_argument("--n-traj", type=_at_least(1, int), default=1024)
-    b.add_argument("--t-final", type=_at_least(0.0, strict=True), default=10.0)
-    b.add_argument("--controller", default="pd", choices=["pd"])
-    b.add_argument("--delay", type=_at_least(0.0), default=1.0)
+    b.add_argument("--n-traj", type=_at_least(1, int), default=1024, help="members (default 1024)")
+    b.add_argument(
+        "--t-final", type=_at_least(0.0, strict=True), default=10.0, help="s (default 10)"
+    )
+    b.add_argument("--controller", default="pd", choices=["pd"], help="the workload's law")
+    b.add_argument(
+        "--delay", type=_at_least(0.0), default=1.0, help="s on the PD's channels (default 1)"
+    )
     b.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     b.add_argument("--no-gradient", action="store_true", help="skip the gradient timing")
     b.add_argument(
@@ -60,7 +73,7 @@ def _parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("tune", help="tune controller parameters by gradient descent ([tune])")
     t.add_argument("config", help="scenario TOML with a [tune] section")
-    t.add_argument("--out", default="out/tune")
+    t.add_argument("--out", default="out/tune", help=OUT)
     t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     t.add_argument(
         "--one-device",
@@ -70,27 +83,31 @@ def _parser() -> argparse.ArgumentParser:
 
     w = sub.add_parser("sweep", help="Monte Carlo sea-state sweep and operability charts ([sweep])")
     w.add_argument("config", help="scenario TOML with a [sweep] section")
-    w.add_argument("--out", default="out/sweep")
+    w.add_argument("--out", default="out/sweep", help=OUT + "; finished cells are kept")
     w.add_argument(
         "--one-device", action="store_true", help="do not split the CPU into one device per core"
     )
 
     e = sub.add_parser("sensitivity", help="d metric / d plant parameter by autodiff")
-    e.add_argument("scenario")
-    e.add_argument("--metric", default="rms_rope_extension")
+    e.add_argument("scenario", help=f"a scenario TOML file or a built-in name {_builtin()}")
+    e.add_argument(
+        "--metric", default="rms_rope_extension", help="a SPEC §7 metric (default %(default)s)"
+    )
     e.add_argument("--params", default=None, help="comma-separated (default: all, and 'delay')")
-    e.add_argument("--n-members", type=_at_least(1, int), default=8)
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument(
+        "--n-members", type=_at_least(1, int), default=8, help="sea realisations (default 8)"
+    )
+    e.add_argument("--seed", type=_at_least(0, int), default=0, help="of the ensemble (default 0)")
     e.add_argument(
         "--model",
         default="fixed",
         choices=["fixed", "follows"],
         help="the controller's model stays nominal (fixed) or moves with the plant",
     )
-    e.add_argument("--out", default="out/sensitivity")
+    e.add_argument("--out", default="out/sensitivity", help=OUT)
 
     r = sub.add_parser("reproduce", help="the thesis's cases, figures and table")
-    r.add_argument("--out", default="out/reproduce")
+    r.add_argument("--out", default="out/reproduce", help=OUT)
     return p
 
 

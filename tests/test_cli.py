@@ -187,6 +187,10 @@ def test_gains_outside_their_domain_are_refused(table, needle):
         (["bench", "--t-final", "-1"], "argument --t-final: -1: must be finite and > 0"),
         (["bench", "--delay", "inf"], "argument --delay: inf: must be finite and >= 0"),
         (["bench", "--n-traj", "x"], "'x': not an integer"),
+        (
+            ["sensitivity", "thesis-w1", "--seed", "-1"],
+            "argument --seed: -1: must be finite and >= 0",
+        ),
         (["sensitivity", "thesis-w1", "--n-members", "0"], "--n-members: 0: must be finite"),
         (["sensitivity", "thesis-w1", "--params", "delay,delay"], "a name is empty or repeated"),
     ],
