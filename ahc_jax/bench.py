@@ -35,11 +35,18 @@ def workload(n_traj: int, dtype, seed: int = 0):
     return a, om, ph
 
 
-def numpy_baseline(a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=np.float64):
-    """Vectorised NumPy RK4 of the same closed loop (ring buffer of payload heave and rate)."""
+def numpy_baseline(
+    a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=np.float64, metrics=False
+):
+    """Vectorised NumPy RK4 of the same closed loop (ring buffer of payload heave and rate).
+
+    Returns the final state [4, n]. ``metrics=False`` accumulates Σ Δl² alone, less than the
+    JAX run does (the headline ratio is conservative); ``metrics=True`` accumulates the same
+    15 per-step terms as :func:`ahc_jax.metrics.accumulate` (the JAX run's work) and returns
+    ``(x, metrics)``, the metrics as :func:`ahc_jax.metrics.finalize` names them."""
     v = pl.thesis_values()
     c = v["youngs_modulus"] * v["rope_area"]
-    l0, m, tw, rw, kw, dr = (
+    l0, m, tw, rw, kw, dr, t0 = (
         v[k]
         for k in (
             "rope_length0",
@@ -48,6 +55,7 @@ def numpy_baseline(a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=n
             "winch_radius",
             "winch_gain",
             "rope_damping",
+            "static_tension",
         )
     )
     cd = 0.5 * v["water_density"] * v["drag_coefficient"] * v["payload_area"]
@@ -57,6 +65,13 @@ def numpy_baseline(a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=n
     ring = np.zeros((max(delay_steps, 1), 2, n), dtype)
     ring[:] = np.stack([a * np.sin(ph), a * om * np.cos(ph)])  # the reading at t = 0
     sum_dl2 = np.zeros(n, dtype)
+    if metrics:
+        big = np.finfo(dtype).max
+        acc = {k: np.zeros(n, dtype) for k in ("sum_z2", "sum_w2", "n_slack", "sum_u2")}
+        acc |= {k: np.zeros(n, dtype) for k in ("n_sat", "tv_u", "sum_slack2", "sum_excess2")}
+        acc |= {k: np.zeros(n, dtype) for k in ("max_dl", "max_z", "max_u", "max_speed")}
+        acc |= {"min_t": np.full(n, big, dtype), "max_t": np.full(n, -big, dtype)}
+        u_prev, u_max = np.zeros(n, dtype), np.inf  # the bench's PD has no actuator limit
 
     def f(x, u, wd, wdd):
         zd = rw * x[3] + x[1] + wd
@@ -79,6 +94,25 @@ def numpy_baseline(a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=n
         zm, zdm = (ring[i, 0].copy(), ring[i, 1].copy()) if delay_steps else (z, zd)
         ring[i, 0], ring[i, 1] = z, zd
         u = -(0.5 * zm + 0.1 * zdm)
+        if metrics:  # the step's record at t_k (the state before the step), as the JAX run's
+            tension = t0 + c / (l0 + rw * x[2]) * x[0] + dr * x[1]
+            au = np.abs(u)
+            acc["sum_z2"] += z * z
+            np.maximum(acc["max_z"], np.abs(z), out=acc["max_z"])
+            acc["sum_w2"] += w0 * w0
+            np.minimum(acc["min_t"], tension, out=acc["min_t"])
+            np.maximum(acc["max_t"], tension, out=acc["max_t"])
+            acc["n_slack"] += tension <= 0
+            acc["sum_slack2"] += np.maximum(-tension, 0.0) ** 2
+            acc["sum_u2"] += u * u
+            np.maximum(acc["max_u"], au, out=acc["max_u"])
+            np.maximum(acc["max_speed"], rw * np.abs(x[3]), out=acc["max_speed"])
+            acc["n_sat"] += au > u_max
+            acc["tv_u"] += np.abs(u - u_prev)
+            acc["sum_excess2"] += np.maximum(au - u_max, 0.0) ** 2
+            np.maximum(acc["max_dl"], np.abs(x[0]), out=acc["max_dl"])
+            sum_dl2 += x[0] ** 2
+            u_prev = u
         _, wd1, wdd1 = wave(t)
         _, wd2, wdd2 = wave(t + 0.5 * dt)
         _, wd3, wdd3 = wave(t + dt)
@@ -87,8 +121,28 @@ def numpy_baseline(a, om, ph, n_steps: int, dt: float, delay_steps: int, dtype=n
         k3 = f(x + 0.5 * dt * k2, u, wd2, wdd2)
         k4 = f(x + dt * k3, u, wd3, wdd3)
         x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        sum_dl2 += x[0] ** 2
-    return x
+        if not metrics:
+            sum_dl2 += x[0] ** 2
+    if not metrics:
+        return x
+    rms = lambda s: np.sqrt(s / n_steps)  # noqa: E731
+    return x, {
+        "rms_rope_extension": rms(sum_dl2),
+        "max_abs_rope_extension": acc["max_dl"],
+        "rms_payload_heave": rms(acc["sum_z2"]),
+        "max_abs_payload_heave": acc["max_z"],
+        "rms_crane_heave": rms(acc["sum_w2"]),
+        "min_tension": acc["min_t"],
+        "max_tension": acc["max_t"],
+        "slack_fraction": acc["n_slack"] / n_steps,
+        "rms_slack_tension": rms(acc["sum_slack2"]),
+        "rms_u": rms(acc["sum_u2"]),
+        "max_abs_u": acc["max_u"],
+        "max_winch_speed": acc["max_speed"],
+        "saturation_fraction": acc["n_sat"] / n_steps,
+        "chattering_index": acc["tv_u"] / (n_steps * dt),
+        "rms_saturation_excess": rms(acc["sum_excess2"]),
+    }
 
 
 def _jax_setup(n_traj, t_final, delay, dtype, controller_name="pd"):
@@ -253,13 +307,17 @@ def run(
 
     progress(f"[bench] NumPy baseline: {n_traj} members x {baseline_steps} steps")
     a, om, ph = workload(n_traj, dt_np)
-    numpy_baseline(a, om, ph, 50, 1e-3, int(round(delay / 1e-3)), dt_np)  # warm-up
-    t0 = time.perf_counter()
-    numpy_baseline(a, om, ph, baseline_steps, 1e-3, int(round(delay / 1e-3)), dt_np)
-    np_s = time.perf_counter() - t0
+    np_s = {}
+    for every in (False, True):  # Σ Δl² alone, then the JAX run's 15 metric terms
+        args = (a, om, ph, baseline_steps, 1e-3, int(round(delay / 1e-3)), dt_np, every)
+        numpy_baseline(*args[:3], 50, *args[4:])  # warm-up
+        t0 = time.perf_counter()
+        numpy_baseline(*args)
+        np_s[every] = time.perf_counter() - t0
     rate = n_traj * n_steps / run_s
     rate_all = n_traj * n_steps / run_all_s
-    np_rate = n_traj * baseline_steps / np_s
+    np_rate = n_traj * baseline_steps / np_s[False]
+    np_rate_same = n_traj * baseline_steps / np_s[True]
     # RK4 step cost: ≈ 4 stages × ~40 flops of plant + ~30 for the wave/PD/metrics per step.
     flops_per_step = 190
     peak = peak_flops(dtype)
@@ -273,6 +331,10 @@ def run(
         "device": str(jax.devices()[0].device_kind),
         "baseline_numpy_traj_steps_per_s": np_rate,
         "speedup_vs_numpy": rate / np_rate,
+        # NumPy accumulating the same 15 metric terms per step as the JAX run (equal work;
+        # the baseline above accumulates Σ Δl² alone)
+        "baseline_numpy_all_metrics_traj_steps_per_s": np_rate_same,
+        "speedup_vs_numpy_all_metrics": rate / np_rate_same,
         # the same workload with the members split over every host device (one per CPU core:
         # how `ahc sweep` and `ahc tune` run); NumPy's ufuncs use one core
         "n_devices": n_dev,

@@ -80,6 +80,33 @@ def test_rollout_matches_numpy_baseline():
     assert x_np.shape == (4, 8)
 
 
+def test_metrics_match_the_numpy_baseline_accumulating_the_same_terms():
+    """The bench's equal-work NumPy baseline accumulates the same 15 per-step terms as the
+    engine's in-step metrics (metrics.accumulate / merge over blocks, a 0.3 s delay): an
+    independent check of the accumulation, and of the bench's claim that the work is equal."""
+    a, om, ph = bench.workload(8, np.float64, seed=5)
+    x_np, m_np = bench.numpy_baseline(a, om, ph, 3000, 1e-3, 300, metrics=True)
+    np.testing.assert_array_equal(x_np, bench.numpy_baseline(a, om, ph, 3000, 1e-3, 300))
+    plant = pl.make_params()
+    spec, frac = A.make_spec(1e-3, 3.0, {g: 0.3 for g in dl.GROUPS}, record=False)
+    waves = wv.SineWave(jnp.asarray(a)[:, None], jnp.asarray(om)[:, None], jnp.asarray(ph)[:, None])
+    ctrl = PD(output="payload")
+    res = A.simulate_ensemble(
+        ctrl,
+        spec,
+        plant,
+        ctrl.default_params(plant, 1e-3),
+        waves,
+        A.sensor_params(frac),
+        A.metrics.window(),
+        jax.random.split(jax.random.key(0), 8),
+    )
+    assert set(m_np) <= set(res.metrics) and len(m_np) == 15
+    assert np.all(m_np["slack_fraction"] > 0) or np.all(m_np["min_tension"] > 0)
+    for k, v in m_np.items():
+        np.testing.assert_allclose(np.asarray(res.metrics[k]), v, rtol=1e-9, atol=1e-12, err_msg=k)
+
+
 def test_vmap_equals_loop():
     plant = pl.make_params()
     spec, frac = A.make_spec(1e-3, 2.0, {g: 0.2 for g in dl.GROUPS}, record=True)
