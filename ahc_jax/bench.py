@@ -46,7 +46,7 @@ def numpy_baseline(
     ``(x, metrics)``, the metrics as :func:`ahc_jax.metrics.finalize` names them."""
     v = pl.thesis_values()
     c = v["youngs_modulus"] * v["rope_area"]
-    l0, m, tw, rw, kw, dr, t0 = (
+    l0, m, tw, rw, kw, dr, t_static = (
         v[k]
         for k in (
             "rope_length0",
@@ -95,7 +95,7 @@ def numpy_baseline(
         ring[i, 0], ring[i, 1] = z, zd
         u = -(0.5 * zm + 0.1 * zdm)
         if metrics:  # the step's record at t_k (the state before the step), as the JAX run's
-            tension = t0 + c / (l0 + rw * x[2]) * x[0] + dr * x[1]
+            tension = t_static + c / (l0 + rw * x[2]) * x[0] + dr * x[1]
             au = np.abs(u)
             acc["sum_z2"] += z * z
             np.maximum(acc["max_z"], np.abs(z), out=acc["max_z"])
