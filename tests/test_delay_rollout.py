@@ -54,24 +54,27 @@ def test_delay_refused_when_not_whole_steps():
     assert lay.steps[0] == 10 and frac[0] == pytest.approx(0.5)
 
 
+def _bench_pd(a, om, ph, record):
+    """The bench's workload in the engine: PD on payload heave, 0.3 s delay, 3 s, the members'
+    regular waves (a, ω, φ)."""
+    plant = pl.make_params()
+    spec, frac = A.make_spec(1e-3, 3.0, {g: 0.3 for g in dl.GROUPS}, record=record)
+    waves = wv.SineWave(*(jnp.asarray(v)[:, None] for v in (a, om, ph)))
+    ctrl = PD(output="payload")
+    cp = ctrl.default_params(plant, 1e-3)
+    sens, win, keys = (
+        A.sensor_params(frac),
+        A.metrics.window(),
+        jax.random.split(jax.random.key(0), len(a)),
+    )
+    return A.simulate_ensemble(ctrl, spec, plant, cp, waves, sens, win, keys)
+
+
 def test_rollout_matches_numpy_baseline():
     """Same PD + 0.3 s delay workload: JAX rollout against the bench's NumPy RK4."""
     a, om, ph = bench.workload(8, np.float64, seed=3)
     x_np = bench.numpy_baseline(a, om, ph, 3000, 1e-3, 300)
-    plant = pl.make_params()
-    spec, frac = A.make_spec(1e-3, 3.0, {g: 0.3 for g in dl.GROUPS}, record=True)
-    waves = wv.SineWave(jnp.asarray(a)[:, None], jnp.asarray(om)[:, None], jnp.asarray(ph)[:, None])
-    ctrl = PD()
-    res = A.simulate_ensemble(
-        ctrl,
-        spec,
-        plant,
-        ctrl.default_params(plant, 1e-3),
-        waves,
-        A.sensor_params(frac),
-        A.metrics.window(),
-        jax.random.split(jax.random.key(0), 8),
-    )
+    res = _bench_pd(a, om, ph, record=True)
     # the trajectory's last row is the state at t = 2.999; step it once more with the NumPy
     # state instead: compare the state one step earlier in both
     x_jax_last = np.asarray(res.traj.x[:, -1, :])
@@ -87,20 +90,7 @@ def test_metrics_match_the_numpy_baseline_accumulating_the_same_terms():
     a, om, ph = bench.workload(8, np.float64, seed=5)
     x_np, m_np = bench.numpy_baseline(a, om, ph, 3000, 1e-3, 300, metrics=True)
     np.testing.assert_array_equal(x_np, bench.numpy_baseline(a, om, ph, 3000, 1e-3, 300))
-    plant = pl.make_params()
-    spec, frac = A.make_spec(1e-3, 3.0, {g: 0.3 for g in dl.GROUPS}, record=False)
-    waves = wv.SineWave(jnp.asarray(a)[:, None], jnp.asarray(om)[:, None], jnp.asarray(ph)[:, None])
-    ctrl = PD(output="payload")
-    res = A.simulate_ensemble(
-        ctrl,
-        spec,
-        plant,
-        ctrl.default_params(plant, 1e-3),
-        waves,
-        A.sensor_params(frac),
-        A.metrics.window(),
-        jax.random.split(jax.random.key(0), 8),
-    )
+    res = _bench_pd(a, om, ph, record=False)
     assert set(m_np) <= set(res.metrics) and len(m_np) == 15
     assert np.all(m_np["slack_fraction"] > 0) or np.all(m_np["min_tension"] > 0)
     for k, v in m_np.items():
