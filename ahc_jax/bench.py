@@ -67,9 +67,9 @@ def numpy_baseline(
     sum_dl2 = np.zeros(n, dtype)
     if metrics:
         big = np.finfo(dtype).max
-        acc = {k: np.zeros(n, dtype) for k in ("sum_z2", "sum_w2", "n_slack", "sum_u2")}
-        acc |= {k: np.zeros(n, dtype) for k in ("n_sat", "tv_u", "sum_slack2", "sum_excess2")}
-        acc |= {k: np.zeros(n, dtype) for k in ("max_dl", "max_z", "max_u", "max_speed")}
+        zeros: tuple[str, ...] = ("sum_z2", "sum_w2", "n_slack", "sum_u2", "n_sat", "tv_u")
+        zeros += ("sum_slack2", "sum_excess2", "max_dl", "max_z", "max_u", "max_speed")
+        acc = {k: np.zeros(n, dtype) for k in zeros}
         acc |= {"min_t": np.full(n, big, dtype), "max_t": np.full(n, -big, dtype)}
         u_prev, u_max = np.zeros(n, dtype), np.inf  # the bench's PD has no actuator limit
 
@@ -94,7 +94,9 @@ def numpy_baseline(
         zm, zdm = (ring[i, 0].copy(), ring[i, 1].copy()) if delay_steps else (z, zd)
         ring[i, 0], ring[i, 1] = z, zd
         u = -(0.5 * zm + 0.1 * zdm)
-        if metrics:  # the step's record at t_k (the state before the step), as the JAX run's
+        # the step's record at t_k (the state before the step), as in the JAX run
+        sum_dl2 += x[0] ** 2
+        if metrics:
             tension = t_static + c / (l0 + rw * x[2]) * x[0] + dr * x[1]
             au = np.abs(u)
             acc["sum_z2"] += z * z
@@ -111,7 +113,6 @@ def numpy_baseline(
             acc["tv_u"] += np.abs(u - u_prev)
             acc["sum_excess2"] += np.maximum(au - u_max, 0.0) ** 2
             np.maximum(acc["max_dl"], np.abs(x[0]), out=acc["max_dl"])
-            sum_dl2 += x[0] ** 2
             u_prev = u
         _, wd1, wdd1 = wave(t)
         _, wd2, wdd2 = wave(t + 0.5 * dt)
@@ -121,8 +122,6 @@ def numpy_baseline(
         k3 = f(x + 0.5 * dt * k2, u, wd2, wdd2)
         k4 = f(x + dt * k3, u, wd3, wdd3)
         x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        if not metrics:
-            sum_dl2 += x[0] ** 2
     if not metrics:
         return x
     rms = lambda s: np.sqrt(s / n_steps)  # noqa: E731

@@ -11,6 +11,7 @@ import numpy as np
 from . import outputs as io
 from . import rollout as ro
 from . import scenario as scn
+from .controllers.base import ROPE_OUTPUT_DRIFT
 
 #: bytes a recorded step holds at its peak, per float: the 11 floats of trajectory.npz (t, x[4],
 #: u, w[3], z, tension) about 3 times over (the engine's block record, its reordered copy and
@@ -164,12 +165,7 @@ def main(args) -> int:
             f"  note: compensation efficiency {eta:.3g} < 0: the payload heaves more than the "
             f"crane tip (rms z {m['rms_payload_heave']:.3g} m against rms w "
             f"{m['rms_crane_heave']:.3g} m)"
-            + (
-                "; output = 'rope' holds the rope extension (constant tension), not the "
-                "payload's heave, which is then free to drift (output = 'payload' regulates z)"
-                if getattr(b.controller, "output", None) == "rope"
-                else ""
-            )
+            + (f"; {ROPE_OUTPUT_DRIFT}" if getattr(b.controller, "output", None) == "rope" else "")
         )
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
     if late and b.controller.name != "none":

@@ -36,6 +36,7 @@ import numpy as np
 from ahc_jax import outputs as io
 from ahc_jax import scenario as scn
 from ahc_jax.controllers import REGISTRY
+from ahc_jax.controllers.base import ROPE_OUTPUT_DRIFT
 from ahc_jax.progress import Progress
 
 from .engine import KEEP, Runner, make_runner, member_keys, run_members
@@ -385,8 +386,8 @@ def main(args) -> int:
     if worse:
         print(
             f"  note: mean compensation efficiency < 0 (the payload heaves more than the crane "
-            f"tip) in some cells of {', '.join(worse)}; a law on output = 'rope' (the model-based "
-            "laws' default) holds the rope extension, not the payload, which is free to drift"
+            f"tip) in some cells of {', '.join(worse)}; on a law's output = 'rope' (the "
+            f"model-based laws' default): {ROPE_OUTPUT_DRIFT}"
         )
     return 0
 

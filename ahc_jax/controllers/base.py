@@ -150,6 +150,14 @@ class Controller:
         return tuple(self.Params._fields)
 
 
+#: What a law on ``output = "rope"`` regulates, for the notes of ``ahc simulate`` and
+#: ``ahc sweep`` when the payload heaves more than the crane tip
+ROPE_OUTPUT_DRIFT = (
+    "output = 'rope' holds the rope extension (constant tension), not the payload's heave, "
+    "which is then free to drift (output = 'payload' regulates z)"
+)
+
+
 #: Names a user may write for a params leaf, as SPEC §5/§9 spell them ("lambda" is a Python
 #: keyword, so the SMC leaf is ``lam``): accepted in ``[controller]``, ``[tune] params`` and
 #: ``[tune] bounds``; results and ``tuned.toml`` use the leaf's own name.

@@ -336,10 +336,11 @@ class ModelBased(Controller):
         if self.compensating:
             # until the first measurements arrive (t < τ) there is nothing to act on: hold
             u_cmd = jnp.where(t >= max(self.delay_steps, self.crane_steps) * dt, u_cmd, 0.0)
-        # what the winch delivers: the plant's own limit is applied by the engine, so the command
-        # itself goes out unclipped and the saturation metrics (and their penalties) see it
-        u = jnp.clip(u_cmd, -self.u_limit, self.u_limit) if math.isfinite(self.u_limit) else u_cmd
-        if self.compensating:
+            # the model is driven by what the winch delivers; the plant's own limit is applied by
+            # the engine, so the command itself goes out unclipped and the saturation metrics (and
+            # their penalties) see it
+            lim = self.u_limit
+            u = jnp.clip(u_cmd, -lim, lim) if math.isfinite(lim) else u_cmd
             # advance the internal model to the next call (one control period) with the
             # predicted crane tip (its rate and acceleration carried over by the predicted jerk)
             _, wd, wdd, jerk = crane
