@@ -18,27 +18,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ahc_jax import metrics as mt
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax import sharding as sh
 from ahc_jax import waves as wv
 
 #: per-member outputs kept by sweeps (metrics of SPEC §7 and the status code)
-KEEP = (
-    "max_abs_rope_extension",
-    "rms_rope_extension",
-    "max_abs_payload_heave",
-    "rms_payload_heave",
-    "compensation_efficiency",
-    "min_tension",
-    "slack_fraction",
-    "max_abs_u",
-    "rms_u",
-    "chattering_index",
-    "max_winch_speed",
-    "saturation_fraction",
-    "rms_crane_heave",
-)
+KEEP = mt.METRIC_KEYS + ("max_winch_speed", "saturation_fraction", "rms_crane_heave")
 
 
 def member_keys(seed: int, n: int) -> np.ndarray:
