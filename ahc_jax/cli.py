@@ -121,6 +121,10 @@ def main(argv=None) -> int:
         from .host import use_all_cpu_cores
 
         use_all_cpu_cores()  # must precede JAX's backend start
+    if args.cmd != "bench":  # the bench times compilation itself
+        from .host import use_compilation_cache
+
+        use_compilation_cache()
     from .scenario import ScenarioError
 
     out = getattr(args, "out", None)

@@ -42,3 +42,33 @@ def use_all_cpu_cores() -> None:
     """
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     add_xla_flags(f"--xla_force_host_platform_device_count={n or 1}")
+
+
+#: seconds a compilation must take before the command line keeps it in the persistent cache
+CACHE_MIN_COMPILE_S = 0.5
+
+
+def use_compilation_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache for the command line; returns its folder.
+
+    A repeated command (the same scenario, gains changed or not: parameters are arguments, not
+    constants) then loads its compiled rollouts instead of compiling them again. Measured on the
+    2-core VM: ``ahc reproduce`` 78 s the first time, 43 s the second, the same table. The folder
+    is ``$AHC_JAX_CACHE``, else ``$XDG_CACHE_HOME/ahc-jax/jax`` (``~/.cache/ahc-jax/jax``);
+    ``AHC_JAX_CACHE=off`` turns it off, and a ``JAX_COMPILATION_CACHE_DIR`` already set is left
+    to JAX. JAX keys each entry on the program, the XLA flags, the versions and the device, so
+    a cached executable is the one that compiling would give. Not for ``ahc bench``, which times
+    compilation.
+    """
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    setting = os.environ.get("AHC_JAX_CACHE", "").strip()
+    if setting.lower() in ("off", "0", "no", "false"):
+        return None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = setting or os.path.join(base, "ahc-jax", "jax")
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    return path

@@ -1,5 +1,11 @@
+import os
+
 import jax.numpy as jnp
 import pytest
+
+# the command line's persistent compilation cache stays off in tests (nothing is written to the
+# user's cache folder); tests/test_cli.py turns it on for its own check, in a folder of its own
+os.environ["AHC_JAX_CACHE"] = "off"
 
 import ahc_jax  # noqa: F401  (enables float64, sets host.FAST_FLAGS before JAX starts)
 

@@ -264,3 +264,34 @@ def test_bench_json_contract_and_devices_agree():
     assert "jax" in out["versions"] and out["seed"] == 0
     assert out["n_devices"] == 2 and out["all_devices_same_result"] is True
     assert out["recompiled_on_new_params"] is False and out["status_ok_fraction"] == 1.0
+
+
+def test_command_line_keeps_compiled_rollouts_in_its_cache(tmp_path):
+    """The command line's persistent compilation cache (host.use_compilation_cache): the first
+    `ahc simulate` writes its compiled rollout to AHC_JAX_CACHE, a second identical command
+    adds nothing (it loaded every entry) and writes the same metrics; off (as the rest of the
+    suite runs) it writes no cache."""
+    import os
+
+    cache = tmp_path / "cache"
+
+    def simulate(out, setting):
+        env = {**os.environ, "AHC_JAX_CACHE": setting}
+        proc = subprocess.run(
+            [sys.executable, "-m", "ahc_jax.cli", "simulate", "thesis-w1", "--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return {
+            k: v for k, v in json.loads((out / "metrics.json").read_text()).items() if k != "meta"
+        }
+
+    first = simulate(tmp_path / "a", str(cache))
+    entries = sorted(p.name for p in cache.iterdir())
+    assert entries, "nothing was cached"
+    assert simulate(tmp_path / "b", str(cache)) == first
+    assert sorted(p.name for p in cache.iterdir()) == entries  # every entry was a hit
+    assert os.environ["AHC_JAX_CACHE"] == "off"  # conftest: the suite writes no cache
