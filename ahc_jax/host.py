@@ -53,7 +53,8 @@ def use_compilation_cache() -> str | None:
 
     A repeated command (the same scenario, gains changed or not: parameters are arguments, not
     constants) then loads its compiled rollouts instead of compiling them again. Measured on the
-    2-core VM: ``ahc reproduce`` 78 s the first time, 43 s the second, the same table. The folder
+    2-core VM: ``ahc reproduce`` 78 s the first time, 43 s the second, the same table; the W1
+    ``ahc tune`` 77 s and 50 s, the same gains. The folder
     is ``$AHC_JAX_CACHE``, else ``$XDG_CACHE_HOME/ahc-jax/jax`` (``~/.cache/ahc-jax/jax``);
     ``AHC_JAX_CACHE=off`` turns it off, and a ``JAX_COMPILATION_CACHE_DIR`` already set is left
     to JAX. JAX keys each entry on the program, the XLA flags, the versions and the device, so
