@@ -267,16 +267,21 @@ def test_bench_json_contract_and_devices_agree():
 
 
 def test_command_line_keeps_compiled_rollouts_in_its_cache(tmp_path):
-    """The command line's persistent compilation cache (host.use_compilation_cache): the first
-    `ahc simulate` writes its compiled rollout to AHC_JAX_CACHE, a second identical command
-    adds nothing (it loaded every entry) and writes the same metrics; off (as the rest of the
-    suite runs) it writes no cache."""
+    """The command line's persistent compilation cache (host.use_compilation_cache): by default
+    the first `ahc simulate` writes its compiled rollout to $XDG_CACHE_HOME/ahc-jax/jax, a
+    second identical command adds nothing (it loaded every entry) and writes the same metrics,
+    and with AHC_JAX_CACHE=off (as the rest of the suite runs) nothing is written."""
     import os
 
-    cache = tmp_path / "cache"
-
-    def simulate(out, setting):
-        env = {**os.environ, "AHC_JAX_CACHE": setting}
+    def simulate(out, xdg, setting=None):
+        env = {
+            k: v
+            for k, v in os.environ.items()
+            if k not in ("AHC_JAX_CACHE", "JAX_COMPILATION_CACHE_DIR")
+        }
+        env["XDG_CACHE_HOME"] = str(xdg)
+        if setting is not None:
+            env["AHC_JAX_CACHE"] = setting
         proc = subprocess.run(
             [sys.executable, "-m", "ahc_jax.cli", "simulate", "thesis-w1", "--out", str(out)],
             capture_output=True,
@@ -289,9 +294,12 @@ def test_command_line_keeps_compiled_rollouts_in_its_cache(tmp_path):
             k: v for k, v in json.loads((out / "metrics.json").read_text()).items() if k != "meta"
         }
 
-    first = simulate(tmp_path / "a", str(cache))
+    cache = tmp_path / "xdg" / "ahc-jax" / "jax"
+    first = simulate(tmp_path / "a", tmp_path / "xdg")
     entries = sorted(p.name for p in cache.iterdir())
     assert entries, "nothing was cached"
-    assert simulate(tmp_path / "b", str(cache)) == first
+    assert simulate(tmp_path / "b", tmp_path / "xdg") == first
     assert sorted(p.name for p in cache.iterdir()) == entries  # every entry was a hit
+    assert simulate(tmp_path / "c", tmp_path / "xdg-off", "off") == first
+    assert not (tmp_path / "xdg-off" / "ahc-jax").exists()  # (matplotlib keeps its own there)
     assert os.environ["AHC_JAX_CACHE"] == "off"  # conftest: the suite writes no cache
