@@ -53,11 +53,12 @@ def use_compilation_cache() -> str | None:
 
     A repeated command (the same scenario, gains changed or not: parameters are arguments, not
     constants) then loads its compiled rollouts instead of compiling them again. Measured on the
-    2-core VM: ``ahc reproduce`` 78 s the first time, 43 s the second, the same table; the W1
-    ``ahc tune`` 77 s and 50 s, the same gains. The folder
+    2-core VM: ``ahc reproduce`` 85–103 s the first time, 46–59 s the second (three pairs), the
+    same table; the W1 ``ahc tune`` 77 s and 50 s, the same gains. (Caching every compilation
+    instead of those over 0.5 s: 96–100 s and 46–52 s, no clear difference.) The folder
     is ``$AHC_JAX_CACHE``, else ``$XDG_CACHE_HOME/ahc-jax/jax`` (``~/.cache/ahc-jax/jax``);
-    ``AHC_JAX_CACHE=off`` turns it off, and a ``JAX_COMPILATION_CACHE_DIR`` already set is left
-    to JAX. JAX keys each entry on the program, the XLA flags, the versions and the device, so
+    ``AHC_JAX_CACHE=off`` turns it off, and a ``JAX_COMPILATION_CACHE_DIR`` (or a
+    ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``) already set is left to JAX. JAX keys each entry on the program, the XLA flags, the versions and the device, so
     a cached executable is the one that compiling would give. Not for ``ahc bench``, which times
     compilation.
     """
@@ -71,5 +72,6 @@ def use_compilation_cache() -> str | None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:  # else the user's
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
     return path
