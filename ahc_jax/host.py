@@ -55,12 +55,14 @@ def use_compilation_cache() -> str | None:
     constants) then loads its compiled rollouts instead of compiling them again. Measured on the
     2-core VM: ``ahc reproduce`` 85–103 s the first time, 46–59 s the second (three pairs), the
     same table; the W1 ``ahc tune`` 77 s and 50 s, the same gains. (Caching every compilation
-    instead of those over 0.5 s: 96–100 s and 46–52 s, no clear difference.) The folder
-    is ``$AHC_JAX_CACHE``, else ``$XDG_CACHE_HOME/ahc-jax/jax`` (``~/.cache/ahc-jax/jax``);
-    ``AHC_JAX_CACHE=off`` turns it off, and a ``JAX_COMPILATION_CACHE_DIR`` (or a
-    ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``) already set is left to JAX. JAX keys each entry on the program, the XLA flags, the versions and the device, so
-    a cached executable is the one that compiling would give. Not for ``ahc bench``, which times
-    compilation.
+    instead of those over 0.5 s: 96–100 s and 46–52 s, no clear difference.)
+
+    The folder is ``$AHC_JAX_CACHE``, else ``$XDG_CACHE_HOME/ahc-jax/jax``
+    (``~/.cache/ahc-jax/jax``); ``AHC_JAX_CACHE=off`` turns it off, and a
+    ``JAX_COMPILATION_CACHE_DIR`` (or a ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``) already
+    set is left to JAX. JAX keys each entry on the program, the XLA flags, the versions and the
+    device, so a cached executable is the one that compiling would give. Not for ``ahc bench``,
+    which times compilation.
     """
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return os.environ["JAX_COMPILATION_CACHE_DIR"]

@@ -1,6 +1,7 @@
 """`ahc simulate` contract (SPEC §9), the thesis's uncontrolled figure, bad input."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -244,8 +245,6 @@ def test_record_memory_check():
 def test_bench_json_contract_and_devices_agree():
     """`ahc bench --json`: the issue's keys on the last line; with the members split over every
     host device (one per core, as the command line sets up) the results are those of one."""
-    import os
-
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     proc = subprocess.run(
         [sys.executable, "-m", "ahc_jax.cli", "bench", "--json", "--n-traj", "8"]
@@ -271,7 +270,6 @@ def test_command_line_keeps_compiled_rollouts_in_its_cache(tmp_path):
     the first `ahc simulate` writes its compiled rollout to $XDG_CACHE_HOME/ahc-jax/jax, a
     second identical command adds nothing (it loaded every entry) and writes the same metrics,
     and with AHC_JAX_CACHE=off (as the rest of the suite runs) nothing is written."""
-    import os
 
     def simulate(out, xdg, setting=None):
         env = {
