@@ -108,12 +108,21 @@ class SimSpec:
     # parameter sets, the CMA-ES population): the block sizes and the checkpoint budget are
     # chosen for arrays that many times wider. Results do not depend on it
     batch: int = 1
+    # an ensemble runs its members in chunks (a lax.map over them, each chunk vmapped inside
+    # the scans as before) whose [members] row of one signal stays within `member_bytes`
+    # (counting the outer vmap's `batch` copies), so that a step's working set stays in the
+    # core's cache; not below `member_min` members a chunk; 0: the members in one piece.
+    # Results do not depend on it (see _member_chunks)
+    member_bytes: int = 1 << 11
+    member_min: int = 32
 
     def __post_init__(self):
         if self.checkpoint not in ("auto", "blocks", "nested"):
             raise ValueError(f"checkpoint = {self.checkpoint!r}: use 'auto', 'blocks' or 'nested'")
         if self.batch < 1:
             raise ValueError(f"batch = {self.batch!r}: must be >= 1")
+        if self.member_bytes < 0:
+            raise ValueError(f"member_bytes = {self.member_bytes!r}: must be >= 0")
 
 
 def make_spec(
@@ -193,15 +202,60 @@ def _ensemble(
     as [time, member] arrays. A ``vmap`` of a per-member rollout would keep the
     scan carries member-leading ([n, H]) and the scan inputs/outputs time-leading ([B, n]), and
     transpose between them every block: at 1024 members those strided copies took about two
-    thirds of the run (profiled).
+    thirds of the run (profiled). Large ensembles run in chunks of members, one after the
+    other (:func:`_member_chunks`).
     """
-    return _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model, True)
+    n = keys.shape[0]
+    itemsize = jnp.dtype(plant.equivalent_mass.dtype).itemsize
+    n_chunks, size = _member_chunks(n, itemsize * spec.batch, spec.member_bytes, spec.member_min)
+    if n_chunks == 1:
+        return _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model, True)
+    pad = n_chunks * size - n  # fewer than n_chunks: the last member repeated, then dropped
+
+    def chunked(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+        return a.reshape((n_chunks, size) + a.shape[1:])
+
+    def chunk(args):
+        w, k = args
+        # under reverse mode every chunk's stored rows are kept at once: the checkpoint plan
+        # counts them all
+        return _run(controller, spec, plant, ctrl_params, w, sensors, win, k, model, True, n_chunks)
+
+    res = jax.lax.map(chunk, jax.tree.map(chunked, (waves, keys)))
+    return jax.tree.map(lambda a: a.reshape((n_chunks * size,) + a.shape[2:])[:n], res)
 
 
-def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model, batched):
+def _member_chunks(n: int, row_bytes: int, budget: int, floor: int) -> tuple[int, int]:
+    """(chunks, members per chunk) of an ensemble of n members whose [members] row of one
+    signal takes ``row_bytes`` per member: the fewest chunks whose rows stay within
+    ``budget`` bytes, of nearly equal size (the last member repeated to fill them), not below
+    ``floor`` members; (1, n) when the whole ensemble fits or ``budget`` is 0.
+
+    Measured (PD, 1 s delay, 20 s, one device, wall time, min of 3-4 alternated calls), on
+    the 2-core AMD EPYC VM with 512 KiB of L2 cache per core; the results bit-identical:
+
+    - forward pass, 1024 members: float64 4.1e7 traj-steps/s in one piece, 6.2e7 in chunks
+      of 256, 7.2e7 in chunks of 128 or 64; float32 8.3e7 in one piece, 1.3e8 in chunks of
+      512, 1.5e8 in chunks of 256 to 64;
+    - reverse-mode gradient w.r.t. the PD gains, 1024 members: chunks of 256 1.69x and
+      chunks of 128 1.84x faster than one piece (the same memory); 512 members in chunks of
+      256 1.20x; but 256 members in chunks of 128 1.08-1.17x *slower* (1.4x the memory), for
+      a forward pass only 1.07-1.14x faster: hence the 2 KiB default (256 members at
+      float64)."""
+    target = budget // max(row_bytes, 1) if budget else n
+    if n <= max(target, floor):
+        return 1, n
+    n_chunks = -(-n // max(target, floor))
+    return n_chunks, -(-n // n_chunks)
+
+
+def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model, batched, copies=1):
     """The rollout engine; ``batched``: members on the leading axis of ``waves``/``keys``
     (block arrays [time, member]); otherwise one member with no member axis at all (a batch of
-    one costs about 30 % more per step for the single runs of ``ahc reproduce``, measured)."""
+    one costs about 30 % more per step for the single runs of ``ahc reproduce``, measured).
+    ``copies``: how many such runs keep their reverse-mode residuals at once (the chunks of an
+    ensemble), for the checkpoint budget."""
     model = plant if model is None else model
     dtype = plant.equivalent_mass.dtype
     dt = spec.dt
@@ -541,7 +595,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     read = _reads(controller_reads, (zero,) * dl.N_SIGNALS)
     n_read = sum(lay.delayed[g] and r for g, r in zip(dl.SIGNAL_GROUP, read, strict=True))
     n_read += len(aux0)
-    plan = _checkpoint_plan(spec, nb, B, row_bytes, n_read, max(H, Ha))
+    plan = _checkpoint_plan(spec, nb, B, row_bytes * copies, n_read, max(H, Ha))
     carry, out = _scan_checkpointed(block, carry0, nb, *plan)
     _, _, _, acc, status, k_fail = carry
     t_fail = jnp.where(status > 0, k_fail.astype(dtype) * dt, jnp.inf)

@@ -1,6 +1,8 @@
 """Delay line, vmap == loop, dtypes, gradients against finite differences, recompilation,
 failure status, and the JAX rollout against the independent NumPy baseline of `ahc bench`."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -120,6 +122,61 @@ def test_vmap_equals_loop():
             np.testing.assert_allclose(
                 float(ens.metrics[k][i]), float(one.metrics[k]), rtol=1e-12, equal_nan=True
             )
+
+
+def test_member_chunks_change_nothing(monkeypatch):
+    """SimSpec.member_bytes: an ensemble run in chunks of members (the last one filled by
+    repeating the last member) gives the same results, time history and reverse- and
+    forward-mode gradients as in one piece; the checkpoint budget counts every chunk's rows."""
+    assert ro._member_chunks(1024, 8, 1 << 11, 32) == (4, 256)
+    assert ro._member_chunks(256, 8, 1 << 11, 32) == (1, 256)  # fits: one piece
+    assert ro._member_chunks(1021, 8, 1 << 10, 32) == (8, 128)  # 3 members repeated
+    assert ro._member_chunks(1024, 8, 0, 32) == (1, 1024)  # 0: off
+    assert ro._member_chunks(1024, 8 * 64, 1 << 11, 32) == (32, 32)  # an outer vmap of 64
+    with pytest.raises(ValueError, match="member_bytes = -1"):
+        A.SimSpec(dt=1e-3, n_steps=10, member_bytes=-1)
+    plant = pl.make_params()
+    spec, frac = A.make_spec(1e-3, 1.5, {g: 0.2 for g in dl.GROUPS}, record=True, noise=True)
+    ctrl = PD(output="payload")
+    cp = ctrl.default_params(plant, 1e-3)
+    n = 10
+    waves = wv.SineWave(
+        jnp.linspace(0.4, 0.6, n)[:, None],
+        jnp.linspace(4.5, 5.5, n)[:, None],
+        jnp.linspace(0.0, 6.0, n)[:, None],
+    )
+    keys = jax.random.split(jax.random.key(1), n)
+    sens = A.sensor_params(frac, noise_std=jnp.full(dl.N_SIGNALS, 1e-3))
+    win = A.metrics.window()
+    one = dataclasses.replace(spec, member_bytes=0)
+    chunks = dataclasses.replace(spec, member_bytes=4 * 8, member_min=1)  # 3 chunks of 4
+    assert ro._member_chunks(n, 8, chunks.member_bytes, 1) == (3, 4)
+    res = [A.simulate_ensemble(ctrl, s, plant, cp, waves, sens, win, keys) for s in (one, chunks)]
+    assert res[1].traj.x.shape == (n, 1500, 4)
+    for a, b in zip(jax.tree.leaves(res[0]), jax.tree.leaves(res[1]), strict=True):
+        np.testing.assert_allclose(
+            np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-14, equal_nan=True
+        )
+    rows = []
+    plan = ro._checkpoint_plan
+    monkeypatch.setattr(
+        ro, "_checkpoint_plan", lambda s, nb, b, r, *a: rows.append(r) or plan(s, nb, b, r, *a)
+    )
+    grads = []
+    for s in (one, chunks):
+        s = dataclasses.replace(s, record=False)
+
+        def loss(c, s=s):
+            r = ro._ensemble(ctrl, s, plant, c, waves, sens, win, keys)
+            return jnp.mean(r.metrics["rms_payload_heave"])
+
+        grads.append(jax.jit(jax.grad(loss))(cp))
+    grads.append(jax.jit(jax.jacfwd(loss))(cp))  # forward mode, in chunks
+    assert rows == [n * 8, 3 * 4 * 8, 3 * 4 * 8]  # every chunk's rows, the repeated too
+    for g in grads[1:]:
+        for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(g), strict=True):
+            np.testing.assert_allclose(float(b), float(a), rtol=1e-12)
+    assert all(float(a) != 0 for a in jax.tree.leaves(grads[0]))
 
 
 def test_grid_over_parameter_sets():
