@@ -109,10 +109,10 @@ class SimSpec:
     # chosen for arrays that many times wider. Results do not depend on it
     batch: int = 1
     # an ensemble runs its members in chunks (a lax.map over them, each chunk vmapped inside
-    # the scans as before) whose [members] row of one signal stays within `member_bytes`
-    # (counting the outer vmap's `batch` copies), so that a step's working set stays in the
-    # core's cache; not below `member_min` members a chunk; 0: the members in one piece.
-    # Results do not depend on it (see _member_chunks)
+    # the scans as before) whose [members] row of one signal stays within `member_bytes`, so
+    # that a step's working set stays in the core's cache; not below `member_min` members a
+    # chunk; 0, or an outer vmap (batch > 1): the members in one piece. Results do not depend
+    # on it (see _member_chunks)
     member_bytes: int = 1 << 11
     member_min: int = 32
 
@@ -207,7 +207,10 @@ def _ensemble(
     """
     n = keys.shape[0]
     itemsize = jnp.dtype(plant.equivalent_mass.dtype).itemsize
-    n_chunks, size = _member_chunks(n, itemsize * spec.batch, spec.member_bytes, spec.member_min)
+    # not under an outer vmap (spec.batch > 1): there chunks of 32 and 64 members ran 1.13x
+    # faster at 8 sets x 512 members and 1.10x slower at 4 x 256 (PD, 10 s, wall time)
+    budget = spec.member_bytes if spec.batch == 1 else 0
+    n_chunks, size = _member_chunks(n, itemsize, budget, spec.member_min)
     if n_chunks == 1:
         return _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model, True)
     pad = n_chunks * size - n  # fewer than n_chunks: the last member repeated, then dropped

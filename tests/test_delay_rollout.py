@@ -132,7 +132,7 @@ def test_member_chunks_change_nothing(monkeypatch):
     assert ro._member_chunks(256, 8, 1 << 11, 32) == (1, 256)  # fits: one piece
     assert ro._member_chunks(1021, 8, 1 << 10, 32) == (8, 128)  # 3 members repeated
     assert ro._member_chunks(1024, 8, 0, 32) == (1, 1024)  # 0: off
-    assert ro._member_chunks(1024, 8 * 64, 1 << 11, 32) == (32, 32)  # an outer vmap of 64
+    assert ro._member_chunks(1024, 8, 1 << 7, 32) == (32, 32)  # not below 32 members
     with pytest.raises(ValueError, match="member_bytes = -1"):
         A.SimSpec(dt=1e-3, n_steps=10, member_bytes=-1)
     plant = pl.make_params()
