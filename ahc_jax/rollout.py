@@ -123,6 +123,8 @@ class SimSpec:
             raise ValueError(f"batch = {self.batch!r}: must be >= 1")
         if self.member_bytes < 0:
             raise ValueError(f"member_bytes = {self.member_bytes!r}: must be >= 0")
+        if self.member_min < 1:
+            raise ValueError(f"member_min = {self.member_min!r}: must be >= 1")
 
 
 def make_spec(
@@ -246,10 +248,10 @@ def _member_chunks(n: int, row_bytes: int, budget: int, floor: int) -> tuple[int
       256 1.20x; but 256 members in chunks of 128 1.08-1.17x *slower* (1.4x the memory), for
       a forward pass only 1.07-1.14x faster: hence the 2 KiB default (256 members at
       float64)."""
-    target = budget // max(row_bytes, 1) if budget else n
-    if n <= max(target, floor):
+    size = max(budget // max(row_bytes, 1), floor, 1) if budget else n
+    if n <= size:
         return 1, n
-    n_chunks = -(-n // max(target, floor))
+    n_chunks = -(-n // size)
     return n_chunks, -(-n // n_chunks)
 
 

@@ -135,6 +135,8 @@ def test_member_chunks_change_nothing(monkeypatch):
     assert ro._member_chunks(1024, 8, 1 << 7, 32) == (32, 32)  # not below 32 members
     with pytest.raises(ValueError, match="member_bytes = -1"):
         A.SimSpec(dt=1e-3, n_steps=10, member_bytes=-1)
+    with pytest.raises(ValueError, match="member_min = 0"):
+        A.SimSpec(dt=1e-3, n_steps=10, member_min=0)
     plant = pl.make_params()
     spec, frac = A.make_spec(1e-3, 1.5, {g: 0.2 for g in dl.GROUPS}, record=True, noise=True)
     ctrl = PD(output="payload")
