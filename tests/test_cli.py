@@ -267,7 +267,8 @@ def test_bench_json_contract_and_devices_agree():
 
 def test_command_line_keeps_compiled_rollouts_in_its_cache(tmp_path):
     """The command line's persistent compilation cache (host.use_compilation_cache): by default
-    the first `ahc simulate` writes its compiled rollout to $XDG_CACHE_HOME/ahc-jax/jax, a
+    (with the user's own minimum compile time, 0 s, respected) the first `ahc simulate`
+    writes its compiled rollout to $XDG_CACHE_HOME/ahc-jax/jax, a
     second identical command adds nothing (it loaded every entry) and writes the same metrics,
     and with AHC_JAX_CACHE=off (as the rest of the suite runs) nothing is written."""
 
@@ -278,6 +279,9 @@ def test_command_line_keeps_compiled_rollouts_in_its_cache(tmp_path):
             if k not in ("AHC_JAX_CACHE", "JAX_COMPILATION_CACHE_DIR")
         }
         env["XDG_CACHE_HOME"] = str(xdg)
+        # every compilation cached: the shipped 0.5 s floor would make the check depend on the
+        # machine's speed (W1's rollout compiles in about that; under it nothing is written)
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
         if setting is not None:
             env["AHC_JAX_CACHE"] = setting
         proc = subprocess.run(
