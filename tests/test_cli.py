@@ -267,10 +267,10 @@ def test_bench_json_contract_and_devices_agree():
 
 def test_command_line_keeps_compiled_rollouts_in_its_cache(tmp_path):
     """The command line's persistent compilation cache (host.use_compilation_cache): by default
-    (with the user's own minimum compile time, 0 s, respected) the first `ahc simulate`
-    writes its compiled rollout to $XDG_CACHE_HOME/ahc-jax/jax, a
-    second identical command adds nothing (it loaded every entry) and writes the same metrics,
-    and with AHC_JAX_CACHE=off (as the rest of the suite runs) nothing is written."""
+    (with the user's own minimum compile time, 0 s, respected) the first `ahc simulate` writes
+    its compiled rollout to $XDG_CACHE_HOME/ahc-jax/jax, a second identical command adds
+    nothing (it loaded every entry) and writes the same metrics, and with AHC_JAX_CACHE=off
+    (as the rest of the suite runs) nothing is written."""
 
     def simulate(out, xdg, setting=None):
         env = {
