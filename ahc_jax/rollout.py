@@ -231,10 +231,10 @@ def _ensemble(
     return jax.tree.map(lambda a: a.reshape((n_chunks * size,) + a.shape[2:])[:n], res)
 
 
-def _member_chunks(n: int, row_bytes: int, budget: int, floor: int) -> tuple[int, int]:
-    """(chunks, members per chunk) of an ensemble of n members whose [members] row of one
-    signal takes ``row_bytes`` per member: the fewest chunks whose rows stay within
-    ``budget`` bytes, of nearly equal size (the last member repeated to fill them), not below
+def _member_chunks(n: int, itemsize: int, budget: int, floor: int) -> tuple[int, int]:
+    """(chunks, members per chunk) of an ensemble of n members, ``itemsize`` bytes per member
+    in a [members] row of one signal: the fewest chunks whose rows stay within ``budget``
+    bytes, of nearly equal size (the last member repeated to fill them), not below
     ``floor`` members; (1, n) when the whole ensemble fits or ``budget`` is 0.
 
     Measured (PD, 1 s delay, 20 s, one device, wall time, min of 3-4 alternated calls), on
@@ -248,7 +248,7 @@ def _member_chunks(n: int, row_bytes: int, budget: int, floor: int) -> tuple[int
       256 1.20x; but 256 members in chunks of 128 1.08-1.17x *slower* (1.4x the memory), for
       a forward pass only 1.07-1.14x faster: hence the 2 KiB default (256 members at
       float64)."""
-    size = max(budget // max(row_bytes, 1), floor, 1) if budget else n
+    size = max(budget // itemsize, floor, 1) if budget else n
     if n <= size:
         return 1, n
     n_chunks = -(-n // size)
