@@ -196,14 +196,15 @@ def time_forward(n_traj, t_final, delay, dtype, n_devices=1, repeats=3):
     return spec.n_steps, compile_s, min(times), res
 
 
-def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
+def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, rounds=4):
     """Reverse-mode gradient of mean RMS Δl against the forward pass: w.r.t. the two PD gains
     (``gradient_gains``: what tuning asks for) and w.r.t. the gains and all 12 plant
     parameters (``gradient``: each parameter used inside the step adds its own cotangent
     accumulation to every backward step). The default checkpointing (SimSpec.checkpoint
     "auto": at this size the first blocks in super-blocks, the rest alone, within 256 MiB)
     and, for the gains, blocks alone (``gradient_gains_blocks``: memory growing with the
-    steps)."""
+    steps). Each time is the fastest of ``rounds`` calls, the forward pass and the gains'
+    gradients interleaved (the 14-parameter ones once)."""
     ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, dtype)
 
     def loss(cp, plant, spec=spec):
@@ -227,7 +228,7 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
     grad_gains_fwd = jax.jit(
         lambda cp, p: value_and_grad(lambda c: (loss(c, p), ()), "forward", 64)(cp)
     )
-    out = {}
+    out: dict = {"gradient_rounds": rounds}
     runs = (
         ("forward", fwd),
         ("gradient_gains", grad_gains),
@@ -236,21 +237,28 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64):
         ("gradient_forward_mode", grad_fwd),
         ("gradient_gains_forward_mode", grad_gains_fwd),
     )
+    compiled = {}
     for name, fn in runs:
         t0 = time.perf_counter()
-        compiled = fn.lower(cp, plant).compile()
-        c_s = time.perf_counter() - t0
-        jax.block_until_ready(compiled(cp, plant))  # warm-up
-        times = []
-        for _ in range(2 if name == "forward" or name.startswith("gradient_gains") else 1):
-            t0 = time.perf_counter()
-            jax.block_until_ready(compiled(cp, plant))
-            times.append(time.perf_counter() - t0)
-        out[f"{name}_s"] = min(times)
-        out[f"{name}_compile_s"] = c_s
-        mem = compiled.memory_analysis()
+        compiled[name] = fn.lower(cp, plant).compile()
+        out[f"{name}_compile_s"] = time.perf_counter() - t0
+        jax.block_until_ready(compiled[name](cp, plant))  # warm-up
+        mem = compiled[name].memory_analysis()
         if mem is not None:
             out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0))
+    # The ratios are what counts, and the shared VM's speed drifts within seconds (the same
+    # forward pass took 0.08-0.14 s in consecutive calls): the forward pass and the gains'
+    # gradients are called in turn, ``rounds`` times, and each keeps its fastest call, so
+    # that a ratio compares calls made under the same conditions. The 14-parameter
+    # gradients (5-20 s each) are called once.
+    for r in range(rounds):
+        for name, _ in runs:
+            if r > 0 and not (name == "forward" or name.startswith("gradient_gains")):
+                continue
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled[name](cp, plant))
+            t = time.perf_counter() - t0
+            out[f"{name}_s"] = min(out.get(f"{name}_s", np.inf), t)
     out["gradient_gains_over_forward"] = out["gradient_gains_s"] / out["forward_s"]
     out["gradient_gains_blocks_over_forward"] = out["gradient_gains_blocks_s"] / out["forward_s"]
     out["gradient_over_forward"] = out["gradient_s"] / out["forward_s"]
