@@ -47,7 +47,7 @@ from ahc_jax import scenario as scn
 from ahc_jax import simulate_cmd as simc
 from ahc_jax.progress import Progress
 
-from . import cmaes
+from . import bfgs, cmaes
 from .objective import LossSpec, make_objective
 
 COST_REPEATS = 3  # timed calls of the forward pass and of the gradient at the start
@@ -74,6 +74,8 @@ TUNE_KEYS = {
     "checkpoint_every",
     "fail_loss",
     "explode",
+    "optimizer",
+    "max_step",
 }
 
 
@@ -100,6 +102,8 @@ class TuneConfig:
     checkpoint_every: int = 10
     fail_loss: float | None = None  # None: 10 × the worst held-out member at the start
     explode: float = 100.0  # a gradient norm this many times the recent median: step back
+    optimizer: str = "adam"  # "bfgs": quasi-Newton on one fixed training ensemble
+    max_step: float = 1.0  # bfgs: the longest step in θ (a log gain: a factor e)
 
     @staticmethod
     def from_scenario(sc: scn.Scenario) -> TuneConfig:
@@ -118,7 +122,7 @@ class TuneConfig:
                 setattr(c, k, v)
         if "explode" in t:
             c.explode = scn._num("tune", "explode", t["explode"], nonneg=True)
-        for k in ("learning_rate", "baseline_budget", "baseline_sigma", "clip"):
+        for k in ("learning_rate", "baseline_budget", "baseline_sigma", "clip", "max_step"):
             if k in t:
                 setattr(c, k, scn._num("tune", k, t[k], positive=True))
         if "truncate_s" in t:
@@ -151,11 +155,18 @@ class TuneConfig:
         for k, allowed in (
             ("schedule", ("cosine", "constant")),
             ("gradient", ("auto", "forward", "reverse")),
+            ("optimizer", ("adam", "bfgs")),
         ):
             if k in t:
                 if t[k] not in allowed:
                     raise scn.ScenarioError(f"[tune] {k} = {t[k]!r}: use one of {list(allowed)}")
                 setattr(c, k, t[k])
+        if c.optimizer == "bfgs" and c.truncate_s > 0:
+            # the line search compares losses: it needs their own gradient, not a truncated one
+            raise scn.ScenarioError(
+                f"[tune] optimizer = 'bfgs' needs the loss's own gradient, and truncate_s = "
+                f"{c.truncate_s:g} cuts it: set truncate_s = 0 or use optimizer = 'adam'"
+            )
         if not c.eval_every:
             c.eval_every = max(1, c.steps // 10)
         return c
@@ -281,6 +292,14 @@ def tune(
             "anchor": np.asarray(theta0),
             "scale": np.asarray(1.0),
         }
+        if c.optimizer == "bfgs":
+            (loss0, _), g0 = first
+            state.update(
+                {f"bfgs_{k}": v for k, v in bfgs.init(n_theta).items()},
+                bfgs_f=np.asarray(float(loss0)),
+                bfgs_g=np.asarray(g0),
+                converged=np.asarray(0),
+            )
     fail_loss = float(state["fail_loss"])
     ratio = float(state["cost_ratio"])
     used = str(state["mode"])
@@ -316,34 +335,60 @@ def tune(
     bar = Progress(c.steps, "tune", start) if progress else None
     rollouts = hist[-1][4] if hist else 0.0
     done_here = 0
+    if c.optimizer == "bfgs":
+        k_fixed = jax.random.fold_in(train_key, 0)
+        bf = {k[5:]: state[k] for k in ("bfgs_H", "bfgs_ready")}
+        bf_f, bf_g = float(state["bfgs_f"]), np.asarray(state["bfgs_g"])
+
+        def evaluate(th):
+            (v, _), gr = vg(jnp.asarray(th, sc.dtype), k_fixed, fail_loss)
+            return float(v), np.asarray(gr)
+
     for step in range(start, c.steps):
-        key = jax.random.fold_in(train_key, step)
-        (loss, aux), g = first if step == 0 and first is not None else vg(theta, key, fail_loss)
-        gnorm = float(optax.tree.norm(g))
-        recent = [r[2] for r in hist[-20:] if not r[5]]
-        bad = not (np.isfinite(gnorm) and np.isfinite(float(loss))) or (
-            c.explode > 0 and len(recent) >= 5 and gnorm > c.explode * float(np.median(recent))
-        )
-        if bad:
-            # The sensitivities blew up: θ crossed a stability edge of the closed loop (the
-            # gradient there is dominated by e^{σt} growth and says little). Step back halfway
-            # to the last θ whose gradient was sane, and shrink the steps.
-            theta = anchor + 0.5 * (theta - anchor)
-            scale *= 0.5
+        if c.optimizer == "bfgs":
+            # one fixed training ensemble; the first point's evaluation is step 0's `first`
+            if int(state["converged"]):
+                break
+            loss, gnorm, th = bf_f, float(np.linalg.norm(bf_g)), np.asarray(theta)
+            d = bfgs.direction(bf, bf_g, c.max_step)
+            th_new, f_new, g_new, a, evals = bfgs.search(evaluate, th, bf_f, bf_g, d)
+            if th_new is None:  # no decrease along d: converged to rounding (or a kink)
+                state["converged"] = np.asarray(step + 1)
+            else:
+                bf = bfgs.update(bf, th_new - th, g_new - bf_g)
+                theta, bf_f, bf_g = jnp.asarray(th_new, sc.dtype), f_new, g_new
+            rollouts += c.n_members * ratio * (evals + (step == 0))
+            rejected = evals - (th_new is not None)
+            hist.append([step, loss, gnorm, a, rollouts, float(rejected)])
         else:
-            anchor = theta
-            theta, opt_state = update(theta, opt_state, g, scale)
-            scale = min(1.0, scale * 1.1)
-        rollouts += c.n_members * ratio
-        hist.append([step, float(loss), gnorm, float(lr_fn(step)), rollouts, float(bad)])
+            key = jax.random.fold_in(train_key, step)
+            (loss, aux), g = first if step == 0 and first is not None else vg(theta, key, fail_loss)
+            gnorm = float(optax.tree.norm(g))
+            recent = [r[2] for r in hist[-20:] if not r[5]]
+            bad = not (np.isfinite(gnorm) and np.isfinite(float(loss))) or (
+                c.explode > 0 and len(recent) >= 5 and gnorm > c.explode * float(np.median(recent))
+            )
+            if bad:
+                # The sensitivities blew up: θ crossed a stability edge of the closed loop (the
+                # gradient there is dominated by e^{σt} growth and says little). Step back
+                # halfway to the last θ whose gradient was sane, and shrink the steps.
+                theta = anchor + 0.5 * (theta - anchor)
+                scale *= 0.5
+            else:
+                anchor = theta
+                theta, opt_state = update(theta, opt_state, g, scale)
+                scale = min(1.0, scale * 1.1)
+            rollouts += c.n_members * ratio
+            hist.append([step, float(loss), gnorm, float(lr_fn(step)), rollouts, float(bad)])
         thetas.append(np.asarray(theta))
-        if (step + 1) % c.eval_every == 0 or step + 1 == c.steps:
+        # a converged BFGS run ends here: its last step is evaluated and checkpointed
+        last = step + 1 == c.steps or bool(c.optimizer == "bfgs" and int(state["converged"]))
+        if (step + 1) % c.eval_every == 0 or last:
             h = float(jnp.mean(heldout_losses(theta, fail_loss)))
             heldout.append([step + 1, rollouts, h])
         if bar:
             bar.update(step + 1, f"loss {float(loss):.5g} held-out {heldout[-1][2]:.5g}")
         done_here += 1
-        last = step + 1 == c.steps
         if (
             (step + 1) % c.checkpoint_every == 0
             or last
@@ -360,11 +405,16 @@ def tune(
                 anchor=np.asarray(anchor),
                 scale=np.asarray(scale),
             )
+            if c.optimizer == "bfgs":
+                state.update(
+                    bfgs_H=bf["H"], bfgs_ready=bf["ready"], bfgs_f=np.asarray(bf_f), bfgs_g=bf_g
+                )
             _save(ck_path, **state)
         if _stop_after and done_here >= _stop_after and not last:
             raise KeyboardInterrupt
     wall_grad = wall0 + time.perf_counter() - t_run
-    final_key = jax.random.fold_in(train_key, max(c.steps - 1, 0))
+    # the last step's training ensemble (BFGS: its one fixed ensemble)
+    final_key = jax.random.fold_in(train_key, 0 if c.optimizer == "bfgs" else max(c.steps - 1, 0))
     final_loss = float(fwd(theta, final_key, fail_loss)[0])
     initial_loss = hist[0][1] if hist else float("nan")
     params_final = obj.param_map.to_params(theta, obj.built.ctrl_params)
@@ -379,6 +429,7 @@ def tune(
         "params": obj.param_map.describe(params_final),
         "initial_params": obj.param_map.describe(params_init),
         "steps": c.steps,
+        "steps_done": len(hist),
         "rollouts": rollouts,
         "wall_s": wall_grad,
         "controller": obj.built.controller.name,
@@ -396,7 +447,11 @@ def tune(
         "fail_loss": fail_loss,
         "initial_heldout_failed_fraction": float(state["initial_failed"]),
         "heldout_package_default_loss": package,
+        "optimizer": c.optimizer,
+        "training_ensemble": "fixed" if c.optimizer == "bfgs" else "fresh each step",
+        # adam: steps stepped back (exploding gradients); bfgs: rejected line-search trials
         "stepped_back": int(sum(r[5] for r in hist)),
+        "converged_at_step": (int(state["converged"]) or None if c.optimizer == "bfgs" else None),
         "heldout_curve": heldout,
         "seeds": {"train": c.seed, "heldout": c.heldout_seed},
     }
@@ -552,7 +607,7 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
     h = np.asarray(hist) if hist else np.zeros((0, 6))
     ho = np.asarray(heldout)
     fig, axs = plt.subplots(1, 2, figsize=(11, 4))
-    axs[0].plot(h[:, 0] + 1, h[:, 1], lw=0.8, label="training (fresh ensemble each step)")
+    axs[0].plot(h[:, 0] + 1, h[:, 1], lw=0.8, label=f"training ({result['training_ensemble']})")
     axs[0].plot(ho[:, 0], ho[:, 2], "o-", label="held-out")
     axs[0].set(xlabel="step", ylabel=f"loss ({c.loss})", yscale="log", title="gradient tuner")
     axs[0].legend()

@@ -13,7 +13,7 @@ from ahc_jax import cli
 from ahc_jax import delay as dl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
-from optimize import LossSpec, cmaes, make_objective, value_and_grad
+from optimize import LossSpec, bfgs, cmaes, make_objective, value_and_grad
 from optimize import tune as tn
 from optimize.transforms import make_param_map
 
@@ -356,6 +356,38 @@ def test_cmaes_minimises_a_rotated_quadratic():
     assert float(es["mean"] @ a @ es["mean"]) < 1e-8
 
 
+def test_bfgs_minimises_rosenbrock_and_refuses_an_ascent():
+    """The host BFGS (line search, inverse-Hessian update) on the 4-D Rosenbrock function,
+    whose minimum (1, 1, 1, 1) lies at the end of a curved valley: far past gradient descent's
+    reach in 200 iterations."""
+
+    def f_g(x):
+        f = np.sum(100 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2)
+        g = np.zeros_like(x)
+        g[:-1] = -400 * x[:-1] * (x[1:] - x[:-1] ** 2) - 2 * (1 - x[:-1])
+        g[1:] += 200 * (x[1:] - x[:-1] ** 2)
+        return f, g
+
+    x = np.array([-1.2, 1.0, -1.2, 1.0])
+    f, g = f_g(x)
+    st, evals = bfgs.init(4), 1
+    for _ in range(200):
+        x_new, f, g_new, _, n = bfgs.search(f_g, x, f, g, bfgs.direction(st, g, 1.0))
+        evals += n
+        if x_new is None:
+            break
+        st, x, g = bfgs.update(st, x_new - x, g_new - g), x_new, g_new
+    np.testing.assert_allclose(x, 1.0, atol=1e-6)
+    assert evals < 300
+    h = st["H"]  # positive definite, symmetric
+    assert np.allclose(h, h.T) and np.all(np.linalg.eigvalsh(h) > 0)
+    # an ascent direction is not searched: nothing is evaluated
+    x0 = np.array([-1.2, 1.0, -1.2, 1.0])
+    f0, g0 = f_g(x0)
+    x_new, _, _, a, n = bfgs.search(f_g, x0, f0, g0, g0)
+    assert x_new is None and n == 0 and a == 0.0
+
+
 TUNE = {
     "params": ["kp", "kd"],
     "loss": "rms_payload_heave",
@@ -394,6 +426,28 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     tuned = scn.load(tmp_path / "full" / "tuned.toml")
     assert tuned.section("controller")["kp"] == pytest.approx(r["params"]["kp"])
     assert r["gradient_mode_used"] == "reverse" and r["gradient_mode_costs"]["forward"] is None
+
+
+def test_bfgs_tune_descends_on_its_fixed_ensemble_and_resumes_exactly(tmp_path):
+    """optimizer = "bfgs": every step's training loss (one fixed ensemble, the line search's
+    sufficient decrease) is below the one before, the held-out loss falls, and a run killed
+    after 2 steps and resumed ends exactly where the uninterrupted run ended."""
+    tune = {**TUNE, "gradient": "reverse", "optimizer": "bfgs", "max_step": 1.0}
+    sc = _sc(PD_POOR, t_final=4.0, delay=0.0, tune=tune)
+    full = tn.tune(sc, tmp_path / "full", progress=False)
+    hist = np.loadtxt(tmp_path / "full" / "history.csv", delimiter=",", skiprows=1)
+    assert hist.shape[0] == full["steps_done"] >= 2
+    assert np.all(np.diff(hist[:, 1]) < 0)
+    assert full["heldout_final_loss"] < 0.9 * full["heldout_initial_loss"]
+    assert full["optimizer"] == "bfgs" and full["training_ensemble"] == "fixed"
+    # the final training loss is the last accepted point's, on the same fixed ensemble
+    assert full["final_loss"] < hist[-1, 1] or full["converged_at_step"]
+    with pytest.raises(KeyboardInterrupt):
+        tn.tune(sc, tmp_path / "killed", progress=False, _stop_after=2)
+    resumed = tn.tune(sc, tmp_path / "killed", resume=True, progress=False)
+    assert resumed["params"] == full["params"]
+    # (the rollout counts differ: each run times the gradient's cost at its start)
+    assert [r[2] for r in resumed["heldout_curve"]] == [r[2] for r in full["heldout_curve"]]
 
 
 def test_auto_gradient_mode_is_timed_and_kept_on_resume(tmp_path):
@@ -450,6 +504,9 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
         ({"weights": {"rms_u": -1.0}}, "[tune] weights.rms_u = -1.0: must be finite and >= 0"),
         ({"bounds": {"kp": [-1.0, 2.0]}}, "[tune] bounds.kp = [-1.0, 2.0]: 'kp' is >= 0"),
         ({"params": []}, "[tune] params = []: names nothing to tune"),
+        ({"optimizer": "sgd"}, "[tune] optimizer = 'sgd': use one of ['adam', 'bfgs']"),
+        ({"optimizer": "bfgs", "truncate_s": 5.0}, "[tune] optimizer = 'bfgs' needs the loss's"),
+        ({"max_step": 0.0}, "[tune] max_step = 0.0"),
     ],
 )
 def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
