@@ -26,6 +26,12 @@ ensemble at a time: untruncated, the gradient norm went from a median 0.05 to 9e
 Adam walk on (λ 12 → 14) and the held-out loss went from 0.200 (step 120) to 0.531 (step 200).
 With ``truncate_s = 10`` the same gradient at step 126 has norm 1.2 instead of 7.4e3, and the
 configuration ships with it.
+
+``optimizer = "bfgs"`` replaces Adam by quasi-Newton steps (:mod:`optimize.bfgs`) on one
+fixed training ensemble (that of step 0), for objectives without randomness such as a regular
+wave: the line search compares loss values, so they must come from the same function, and
+the gradient must be that function's own (no ``truncate_s``). Each step costs its trials'
+gradients; a line search that finds no decrease ends the run (``converged_at_step``).
 """
 
 from __future__ import annotations
