@@ -450,6 +450,25 @@ def test_bfgs_tune_descends_on_its_fixed_ensemble_and_resumes_exactly(tmp_path):
     assert [r[2] for r in resumed["heldout_curve"]] == [r[2] for r in full["heldout_curve"]]
 
 
+def test_bfgs_run_ends_where_its_line_search_fails(tmp_path, monkeypatch):
+    """A line search that finds no decrease ends a BFGS run: that step is recorded, the
+    held-out loss is evaluated there and the result says where it stopped."""
+    real, calls = bfgs.search, []
+
+    def search(*args, **kw):
+        calls.append(1)
+        return (None, args[2], args[3], 0.0, 3) if len(calls) == 3 else real(*args, **kw)
+
+    monkeypatch.setattr(bfgs, "search", search)
+    tune = {**TUNE, "gradient": "reverse", "optimizer": "bfgs", "eval_every": 5}
+    res = tn.tune(_sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune), tmp_path, progress=False)
+    assert res["converged_at_step"] == 3 and res["steps_done"] == 3 and len(calls) == 3
+    assert [r[0] for r in res["heldout_curve"]] == [0, 3]
+    hist = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
+    assert hist.shape[0] == 3 and hist[-1, 5] == 3 and hist[-1, 3] == 0.0
+    assert int(np.load(tmp_path / "checkpoint.npz")["step"]) == 3
+
+
 def test_auto_gradient_mode_is_timed_and_kept_on_resume(tmp_path):
     """gradient = "auto": both modes are timed at the start and the cheaper is used; a killed
     run resumes with the mode it picked (stored in its checkpoint), whatever the timing now."""
