@@ -433,7 +433,7 @@ def test_bfgs_tune_descends_on_its_fixed_ensemble_and_resumes_exactly(tmp_path):
     sufficient decrease) is below the one before, the held-out loss falls, and a run killed
     after 2 steps and resumed ends exactly where the uninterrupted run ended."""
     tune = {**TUNE, "gradient": "reverse", "optimizer": "bfgs", "max_step": 1.0}
-    sc = _sc(PD_POOR, t_final=4.0, delay=0.0, tune=tune)
+    sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune)
     full = tn.tune(sc, tmp_path / "full", progress=False)
     hist = np.loadtxt(tmp_path / "full" / "history.csv", delimiter=",", skiprows=1)
     assert hist.shape[0] == full["steps_done"] >= 2
