@@ -343,7 +343,7 @@ def tune(
     done_here = 0
     if c.optimizer == "bfgs":
         k_fixed = jax.random.fold_in(train_key, 0)
-        bf = {k[5:]: state[k] for k in ("bfgs_H", "bfgs_ready")}
+        bf = {k: state[f"bfgs_{k}"] for k in bfgs.init(0)}  # the optimiser's state, as saved
         bf_f, bf_g = float(state["bfgs_f"]), np.asarray(state["bfgs_g"])
 
         def evaluate(th):
@@ -413,7 +413,9 @@ def tune(
             )
             if c.optimizer == "bfgs":
                 state.update(
-                    bfgs_H=bf["H"], bfgs_ready=bf["ready"], bfgs_f=np.asarray(bf_f), bfgs_g=bf_g
+                    {f"bfgs_{k}": v for k, v in bf.items()},
+                    bfgs_f=np.asarray(bf_f),
+                    bfgs_g=bf_g,
                 )
             _save(ck_path, **state)
         if _stop_after and done_here >= _stop_after and not last:
