@@ -203,12 +203,29 @@ def make_objective(
     return Objective(sc, b, pm, loss, int(n_members), mesh)
 
 
-def value_and_grad(f, mode: str = "auto", max_forward: int = 16):
+#: ``gradient = "auto"``: forward mode for at most this many parameters, reverse beyond. A rule
+#: of the parameter count, not a timing, so that a run is repeatable: the tuner used to time both
+#: modes at its start and take the faster, and runs of one config then took different modes
+#: (and, in flat valleys, different paths) from the machine's noise. Measured (in forward
+#: passes): 2 gains, PD 256 members × 100 s, forward 3.3–4.9 against reverse 4.1–5.3, forward
+#: the cheaper in each of six bench runs; 4 SMC gains, forward / reverse 5.93 / 4.25 (JONSWAP,
+#: harmonic prediction), 1.79 / 1.75 and 1.69 / 2.08 (Wiener), 3.08 / 3.05 and 2.91 / 3.15
+#: (W1): close, and a JVP per parameter grows with their number
+AUTO_MAX_FORWARD = 2
+
+
+def auto_mode(n: int) -> str:
+    """The mode ``"auto"`` stands for with n parameters (see :data:`AUTO_MAX_FORWARD`)."""
+    return "forward" if n <= AUTO_MAX_FORWARD else "reverse"
+
+
+def value_and_grad(f, mode: str = "auto", max_forward: int = AUTO_MAX_FORWARD):
     """(value, aux), grad of f(θ, *args) -> (scalar, aux) with respect to the flat vector θ.
 
     ``forward``: a JVP per basis vector, vmapped (cost ≈ one forward pass of a wider state,
     no stored history); ``reverse``: ``jax.value_and_grad`` through the checkpointed rollout;
-    ``auto``: forward when θ has at most ``max_forward`` entries.
+    ``auto``: forward when θ has at most ``max_forward`` entries (default
+    :data:`AUTO_MAX_FORWARD`), else reverse.
     """
 
     def reverse(theta, *args):

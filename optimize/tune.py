@@ -54,7 +54,7 @@ from ahc_jax import simulate_cmd as simc
 from ahc_jax.progress import Progress
 
 from . import bfgs, cmaes
-from .objective import LossSpec, make_objective
+from .objective import LossSpec, auto_mode, make_objective
 
 COST_REPEATS = 3  # timed calls of the forward pass and of the gradient at the start
 
@@ -233,14 +233,11 @@ def tune(
         )
 
     fwd = _placed(obj, obj)
-    # "auto": both modes are timed at the start and the cheaper one is used (forward mode only
-    # for up to 16 parameters: beyond, a JVP per parameter costs more than reverse mode)
+    # "auto": a rule of the parameter count (objective.auto_mode), so that a run is repeatable;
+    # the mode used is timed at the start for the rollout count
     n_theta = int(theta0.size)
-    if c.gradient != "auto":
-        modes: tuple[str, ...] = (c.gradient,)
-    else:
-        modes = ("forward", "reverse") if n_theta <= 16 else ("reverse",)
-    vgs = {m: _placed(obj, obj.value_and_grad(m)) for m in modes}
+    mode = c.gradient if c.gradient != "auto" else auto_mode(n_theta)
+    vg = _placed(obj, obj.value_and_grad(mode))
     heldout_losses = _heldout_losses(obj, c)
     train_key = jax.random.key(c.seed)
     opt, lr_fn = _optimizer(c)
@@ -268,17 +265,14 @@ def tune(
         # machine's noise (single calls gave 4.0-5.7 forward passes for the same gradient)
         k0 = jax.random.fold_in(train_key, 0)
         jax.block_until_ready(fwd(theta0, k0, fail_loss))
-        firsts = {m: jax.block_until_ready(vg(theta0, k0, fail_loss)) for m, vg in vgs.items()}
-        t_f, t_g = np.inf, dict.fromkeys(vgs, np.inf)
+        first = jax.block_until_ready(vg(theta0, k0, fail_loss))  # also step 0's gradient
+        t_f = t_g = np.inf
         for _ in range(COST_REPEATS):
             timer.lap()
             jax.block_until_ready(fwd(theta0, k0, fail_loss))
             t_f = min(t_f, timer.lap())
-            for m, vg in vgs.items():
-                jax.block_until_ready(vg(theta0, k0, fail_loss))
-                t_g[m] = min(t_g[m], timer.lap())
-        used = min(t_g, key=lambda m: t_g[m])
-        first = firsts[used]  # also step 0's gradient
+            jax.block_until_ready(vg(theta0, k0, fail_loss))
+            t_g = min(t_g, timer.lap())
         opt_state = opt.init(theta0)
         state = {
             "step": np.asarray(0),
@@ -289,9 +283,8 @@ def tune(
             "thetas": np.asarray(theta0)[None],
             "wall": np.asarray(0.0),
             "fail_loss": np.asarray(fail_loss),
-            "cost_ratio": np.asarray(t_g[used] / t_f),
-            "mode_costs": np.asarray([t_g.get(m, np.nan) / t_f for m in ("forward", "reverse")]),
-            "mode": np.asarray(used),
+            "cost_ratio": np.asarray(t_g / t_f),
+            "mode": np.asarray(mode),
             "forward_s": np.asarray(t_f),
             "initial_failed": np.asarray(np.mean(~np.isfinite(m0))),
             "digest": np.asarray(digest),
@@ -309,12 +302,11 @@ def tune(
     fail_loss = float(state["fail_loss"])
     ratio = float(state["cost_ratio"])
     used = str(state["mode"])
-    if used not in vgs:
+    if used != mode:
         raise scn.ScenarioError(
-            f"--resume: the checkpoint used gradient = {used!r}, [tune] asks for {c.gradient!r}"
+            f"--resume: the checkpoint used gradient = {used!r}, [tune] gradient = "
+            f"{c.gradient!r} means {mode!r} here"
         )
-    vg = vgs[used]
-    mode_costs = dict(zip(("forward", "reverse"), np.asarray(state["mode_costs"]), strict=True))
     theta = jnp.asarray(state["theta"], sc.dtype)
     _, unravel_opt = jax.flatten_util.ravel_pytree(opt.init(theta0))
     opt_state = unravel_opt(jnp.asarray(state["opt"]))
@@ -446,10 +438,8 @@ def tune(
         "loss_terms": dict(loss_spec.terms),
         "gradient_mode": c.gradient,
         "gradient_mode_used": used,
-        # each mode timed at the start, in forward passes (None: not timed)
-        "gradient_mode_costs": {
-            m: (None if not np.isfinite(v) else float(v)) for m, v in mode_costs.items()
-        },
+        # the mode used, timed at the start, in forward passes (the other: None, not timed)
+        "gradient_mode_costs": {m: (ratio if m == used else None) for m in ("forward", "reverse")},
         "gradient_cost_in_forward_passes": ratio,
         "forward_s": float(state["forward_s"]),
         "fail_loss": fail_loss,

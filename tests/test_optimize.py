@@ -14,6 +14,7 @@ from ahc_jax import delay as dl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from optimize import LossSpec, bfgs, cmaes, make_objective, value_and_grad
+from optimize import objective as obj_mod
 from optimize import tune as tn
 from optimize.transforms import make_param_map
 
@@ -469,21 +470,24 @@ def test_bfgs_run_ends_where_its_line_search_fails(tmp_path, monkeypatch):
     assert int(np.load(tmp_path / "checkpoint.npz")["step"]) == 3
 
 
-def test_auto_gradient_mode_is_timed_and_kept_on_resume(tmp_path):
-    """gradient = "auto": both modes are timed at the start and the cheaper is used; a killed
-    run resumes with the mode it picked (stored in its checkpoint), whatever the timing now."""
-    sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune=TUNE)
+def test_auto_gradient_mode_is_a_rule_of_the_parameter_count(tmp_path):
+    """gradient = "auto" is forward mode for up to AUTO_MAX_FORWARD parameters and reverse mode
+    beyond (not a timing: runs of one config take the same path); only the mode used is timed.
+    A checkpoint written with the other mode is refused on resume, naming the key."""
+    assert [obj_mod.auto_mode(n) for n in (1, 2, 3, 4, 32)] == ["forward"] * 2 + ["reverse"] * 3
+    sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune=TUNE)  # two PD gains
     with pytest.raises(KeyboardInterrupt):
         tn.tune(sc, tmp_path, progress=False, _stop_after=2)
     ck = dict(np.load(tmp_path / "checkpoint.npz"))
-    costs = dict(zip(("forward", "reverse"), ck["mode_costs"], strict=True))
-    assert all(c > 0 for c in costs.values()) and str(ck["mode"]) == min(costs, key=costs.get)
-    other = "forward" if str(ck["mode"]) == "reverse" else "reverse"
-    ck["mode"] = np.asarray(other)  # as if the other had been the cheaper at the start
+    assert str(ck["mode"]) == "forward" and float(ck["cost_ratio"]) > 0
+    np.savez(tmp_path / "checkpoint.npz", **{**ck, "mode": np.asarray("reverse")})
+    with pytest.raises(scn.ScenarioError, match="checkpoint used gradient = 'reverse'.*'auto'"):
+        tn.tune(sc, tmp_path, resume=True, progress=False)
     np.savez(tmp_path / "checkpoint.npz", **ck)
     res = tn.tune(sc, tmp_path, resume=True, progress=False)
-    assert res["gradient_mode_used"] == other
-    assert res["gradient_mode_costs"] == pytest.approx(costs)
+    assert res["gradient_mode_used"] == "forward"
+    cost = pytest.approx(float(ck["cost_ratio"]))
+    assert res["gradient_mode_costs"] == {"forward": cost, "reverse": None}
 
 
 def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
