@@ -404,8 +404,7 @@ PD_POOR = {"type": "pd", "output": "payload", "kp": 0.05, "kd": 0.01}
 
 
 def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
-    # one gradient mode: under "auto" each run picks the cheaper by timing at its start (and a
-    # resumed run keeps its own pick, from the checkpoint: tested below)
+    # reverse mode here: "auto" would take forward mode for two gains, tested below
     sc = _sc(PD_POOR, t_final=4.0, delay=0.0, tune={**TUNE, "gradient": "reverse"})
     full = tn.tune(sc, tmp_path / "full", progress=False)
     assert full["heldout_final_loss"] < 0.9 * full["heldout_initial_loss"]
