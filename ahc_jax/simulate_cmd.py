@@ -149,37 +149,47 @@ def main(args) -> int:
         print(f"  {k:>26}: {m[k]:.6g}")
     if "efficiency_bound" in m:
         print(f"  {'efficiency_bound':>26}: {m['efficiency_bound']:.6g}")
+    for note in notes(sc, b.controller, m):
+        print(f"  note: {note}")
+    print(f"  wrote {out}/trajectory.npz, metrics.json, plot.png")
+    return 0
+
+
+def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
+    """What a run's metrics ``m`` (:func:`metrics_dict`) show that a user must be told: slack
+    rope, saturation, a payload that heaves more than the crane tip, readings that never
+    arrive, a failed run. `ahc simulate` prints them; `ahc tune` for its tuned parameters."""
+    out = []
     if m["slack_fraction"] > 0:
-        print(
-            f"  note: the rope goes slack (tension <= 0) {100 * m['slack_fraction']:.1f} % of the time"
+        out.append(
+            f"the rope goes slack (tension <= 0) {100 * m['slack_fraction']:.1f} % of the time"
             + (" — the linear rope model lets it push" if scn.rope_model(sc) == "linear" else "")
         )
     if m.get("saturation_fraction", 0) > 0:
-        print(
-            f"  note: the command exceeds the winch limit {100 * m['saturation_fraction']:.1f} % "
+        out.append(
+            f"the command exceeds the winch limit {100 * m['saturation_fraction']:.1f} % "
             "of the time (the winch runs at its limit then)"
         )
     eta = m["compensation_efficiency"]
-    if m["status"] == "ok" and b.controller.name != "none" and eta < 0:
-        print(
-            f"  note: compensation efficiency {eta:.3g} < 0: the payload heaves more than the "
+    if m["status"] == "ok" and controller.name != "none" and eta < 0:
+        out.append(
+            f"compensation efficiency {eta:.3g} < 0: the payload heaves more than the "
             f"crane tip (rms z {m['rms_payload_heave']:.3g} m against rms w "
             f"{m['rms_crane_heave']:.3g} m)"
-            + (f"; {ROPE_OUTPUT_DRIFT}" if getattr(b.controller, "output", None) == "rope" else "")
+            + (f"; {ROPE_OUTPUT_DRIFT}" if getattr(controller, "output", None) == "rope" else "")
         )
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
-    if late and b.controller.name != "none":
-        print(
-            f"  note: delay {', '.join(f'{g} {d:g} s' for g, d in late.items())} not shorter than "
+    if late and controller.name != "none":
+        out.append(
+            f"delay {', '.join(f'{g} {d:g} s' for g, d in late.items())} not shorter than "
             f"the run ({sc.t_final:g} s): those readings never arrive (the sensors hold their "
             "first reading)"
         )
     if m["status"] != "ok":
-        print(
-            f"  note: run failed ({m['status']}) at t = {m['t_fail']:.3f} s; metrics cover the part before"
+        out.append(
+            f"run failed ({m['status']}) at t = {m['t_fail']:.3f} s; metrics cover the part before"
         )
-    print(f"  wrote {out}/trajectory.npz, metrics.json, plot.png")
-    return 0
+    return out
 
 
 def efficiency_bound_for(sc: scn.Scenario):

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import csv
 import io as _io
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -421,6 +422,7 @@ def tune(
     params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
 
     package = package_default_heldout(obj, heldout_losses, fail_loss)
+    best, warnings = _heldout_report(obj, heldout, thetas, heldout_losses(theta, jnp.nan))
     result = {
         "initial_loss": initial_loss,
         "final_loss": final_loss,
@@ -452,7 +454,11 @@ def tune(
         "converged_at_step": (int(state["converged"]) or None if c.optimizer == "bfgs" else None),
         "heldout_curve": heldout,
         "seeds": {"train": c.seed, "heldout": c.heldout_seed},
+        **best,
+        "warnings": warnings,
     }
+    for w in warnings:
+        print(f"[tune] warning: {w}", file=sys.stderr)
     if c.baseline:
         result["baseline"] = _baseline(
             sc, c, obj, theta0, fail_loss, rollouts, heldout, heldout_losses, out, say, progress
@@ -460,6 +466,57 @@ def tune(
     result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
     _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
     return result
+
+
+#: result.json's metrics of the tuned parameters on the first held-out member
+TUNED_RUN_KEYS = (
+    "status",
+    "rms_rope_extension",
+    "max_abs_rope_extension",
+    "rms_payload_heave",
+    "compensation_efficiency",
+    "slack_fraction",
+    "saturation_fraction",
+    "max_abs_u",
+)
+
+#: the held-out loss ending this much above its best evaluation is reported (between
+#: evaluations on a plateau it moves by about ±2 %)
+WORSE_THAN_BEST = 1.1
+
+
+def _heldout_report(obj, heldout, thetas, final_members) -> tuple[dict, list]:
+    """What result.json says of the held-out ensemble beyond its curve: the fraction of its
+    members that diverge with the tuned parameters (``final_members``: per-member losses, NaN
+    for a diverged one), the curve's best evaluation and its parameters, and a warning for each
+    of: held-out members that diverge, and a final held-out loss above the curve's best (the
+    tuner does not select on the held-out set: tuned.toml has the last parameters)."""
+    ho = np.asarray(heldout)
+    i = int(np.argmin(ho[:, 2]))
+    step = int(ho[i, 0])
+    th = jnp.asarray(thetas[step], obj.sc.dtype)
+    best = {
+        "loss": float(ho[i, 2]),
+        "step": step,
+        "rollouts": float(ho[i, 1]),
+        "params": obj.param_map.describe(obj.param_map.to_params(th, obj.built.ctrl_params)),
+    }
+    failed = int(np.sum(~np.isfinite(np.asarray(final_members))))
+    n = int(np.size(final_members))
+    warnings = []
+    if failed:
+        warnings.append(
+            f"{failed} of {n} held-out members diverge with the tuned parameters (each counted "
+            "at fail_loss): the closed loop is unstable on part of the sea"
+        )
+    if ho[-1, 2] > WORSE_THAN_BEST * best["loss"]:
+        warnings.append(
+            f"the held-out loss ended at {ho[-1, 2]:.5g}, above its best {best['loss']:.5g} "
+            f"(step {step}); tuned.toml has the last parameters, result.json's heldout_best "
+            "those of that step"
+        )
+    report = {"heldout_final_failed_fraction": failed / n, "heldout_best": best}
+    return report, warnings
 
 
 def _placed(obj, fn):
@@ -585,11 +642,27 @@ def tuned_scenario(sc: scn.Scenario, params: dict) -> dict:
 
 
 def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final):
+    # before/after on the first held-out member, recorded; the tuned run's notes (slack rope,
+    # saturation, amplified heave, as `ahc simulate` prints them) go into result.json
+    b = scn.build(sc, record=True, n_members=None, key=jax.random.key(c.heldout_seed))
+    wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
+    wave = jax.tree.map(lambda a: a[0], wave)
+    runs = {
+        label: simc.ro.simulate(
+            b.controller, b.spec, b.plant, p, wave, b.sensors, b.window, keys[0]
+        )
+        for label, p in (("before", params_init), ("after", params_final))
+    }
+    m = simc.metrics_dict(runs["after"])
+    result["tuned_heldout_member0"] = {
+        "metrics": {k: m[k] for k in TUNED_RUN_KEYS if k in m},
+        "notes": simc.notes(sc, b.controller, m),
+    }
     io.write_json(out / "result.json", result)
     header = (
         f"# Tuned by `ahc tune` ({result['steps']} steps, loss '{c.loss}'):\n"
         f"# held-out loss {result['heldout_initial_loss']:.6g} -> {result['heldout_final_loss']:.6g}\n"
-    )
+    ) + "".join(f"# warning: {w}\n" for w in result["warnings"])
     io.write_text(out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"])))
     buf = _io.StringIO()
     w = csv.writer(buf)
@@ -619,13 +692,8 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
     io.save_figure(fig, out / "loss.png")
     plt.close(fig)
 
-    # before/after on the first held-out member, recorded
-    b = scn.build(sc, record=True, n_members=None, key=jax.random.key(c.heldout_seed))
-    wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
-    wave = jax.tree.map(lambda a: a[0], wave)
     fig, axs = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
-    for label, p in (("before", params_init), ("after", params_final)):
-        res = simc.ro.simulate(b.controller, b.spec, b.plant, p, wave, b.sensors, b.window, keys[0])
+    for label, res in runs.items():
         tr = simc.trajectory_arrays(res)
         axs[0].plot(tr["t"], tr["x"][:, 0], lw=0.7, label=label)
         axs[1].plot(tr["t"], tr["z"], lw=0.7, label=label)
@@ -676,6 +744,8 @@ def main(args) -> int:
     if "baseline" in res:
         bl = res["baseline"]
         print(f"[tune] {baseline_summary(bl)}")
+    for note in res["tuned_heldout_member0"]["notes"]:
+        print(f"[tune] note (tuned parameters, held-out member 0): {note}")
     print(
         f"[tune] wrote {args.out}/result.json, tuned.toml, history.csv, loss.png, before_after.png"
     )

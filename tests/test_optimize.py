@@ -418,6 +418,10 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     assert resumed["heldout_final_loss"] == full["heldout_final_loss"]
     for f in ("result.json", "tuned.toml", "history.csv", "loss.png", "before_after.png"):
         assert (tmp_path / "full" / f).exists()
+    # the tuned parameters' run on held-out member 0, with `ahc simulate`'s notes
+    tuned = full["tuned_heldout_member0"]
+    assert tuned["metrics"]["status"] == "ok" and isinstance(tuned["notes"], list)
+    assert full["heldout_best"]["loss"] == min(r[2] for r in full["heldout_curve"])
     r = json.loads((tmp_path / "full" / "result.json").read_text())
     for k in ("initial_loss", "final_loss", "heldout_initial_loss", "heldout_final_loss", "params"):
         assert k in r
@@ -426,6 +430,25 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     tuned = scn.load(tmp_path / "full" / "tuned.toml")
     assert tuned.section("controller")["kp"] == pytest.approx(r["params"]["kp"])
     assert r["gradient_mode_used"] == "reverse" and r["gradient_mode_costs"]["forward"] is None
+
+
+def test_heldout_report_warns_of_diverged_members_and_a_worse_end():
+    """result.json's heldout_best (the curve's best evaluation and that step's parameters) and
+    the two warnings: held-out members that diverge with the tuned parameters, and a held-out
+    loss that ends more than 10 % above its best."""
+    obj = make_objective(_sc(PD_POOR, tune=TUNE), ["kp", "kd"], n_members=2)
+    thetas = [np.log([0.05, 0.01]) + 0.1 * i for i in range(5)]
+    heldout = [[0, 0.0, 1.0], [2, 10.0, 0.5], [4, 20.0, 0.8]]
+    report, warnings = tn._heldout_report(obj, heldout, thetas, np.array([0.1, np.nan, 0.2, 0.3]))
+    best = report["heldout_best"]
+    assert (best["loss"], best["step"], best["rollouts"]) == (0.5, 2, 10.0)
+    assert best["params"]["kp"] == pytest.approx(0.05 * np.exp(0.2))
+    assert report["heldout_final_failed_fraction"] == 0.25
+    assert len(warnings) == 2
+    assert warnings[0].startswith("1 of 4 held-out members diverge")
+    assert "ended at 0.8, above its best 0.5 (step 2)" in warnings[1]
+    heldout[-1][2] = 0.54  # within 10 % of the best, no member diverged: nothing to say
+    assert tn._heldout_report(obj, heldout, thetas, np.array([0.1, 0.2]))[1] == []
 
 
 def test_bfgs_tune_descends_on_its_fixed_ensemble_and_resumes_exactly(tmp_path):
