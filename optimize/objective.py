@@ -208,7 +208,7 @@ def make_objective(
 #: modes at its start and take the faster, and runs of one config then took different modes
 #: (and, in flat valleys, different paths) from the machine's noise. Measured (in forward
 #: passes): 2 gains, PD 256 members × 100 s, forward 3.3–4.9 against reverse 4.1–5.3, forward
-#: the cheaper in each of six bench runs; 4 SMC gains, forward / reverse 5.93 / 4.25 (JONSWAP,
+#: the cheaper in each of seven bench runs; 4 SMC gains, forward / reverse 5.93 / 4.25 (JONSWAP,
 #: harmonic prediction), 1.79 / 1.75 and 1.69 / 2.08 (Wiener), 3.08 / 3.05 and 2.91 / 3.15
 #: (W1): close, and a JVP per parameter grows with their number
 AUTO_MAX_FORWARD = 2
