@@ -302,10 +302,9 @@ def tune(
             )
     fail_loss = float(state["fail_loss"])
     ratio = float(state["cost_ratio"])
-    used = str(state["mode"])
-    if used != mode:
+    if str(state["mode"]) != mode:
         raise scn.ScenarioError(
-            f"--resume: the checkpoint used gradient = {used!r}, [tune] gradient = "
+            f"--resume: the checkpoint used gradient = {str(state['mode'])!r}, [tune] gradient = "
             f"{c.gradient!r} means {mode!r} here"
         )
     theta = jnp.asarray(state["theta"], sc.dtype)
@@ -318,7 +317,7 @@ def tune(
     start = int(state["step"])
     say(
         f"[tune] {obj.built.controller.name}: tuning {', '.join(obj.param_map.names)} "
-        f"on '{c.loss}'; gradient ({used} mode) = {ratio:.2f} forward passes; "
+        f"on '{c.loss}'; gradient ({mode} mode) = {ratio:.2f} forward passes; "
         f"held-out loss at start {heldout[0][2]:.5g}"
     )
 
@@ -439,9 +438,9 @@ def tune(
         "weights": c.weights,
         "loss_terms": dict(loss_spec.terms),
         "gradient_mode": c.gradient,
-        "gradient_mode_used": used,
+        "gradient_mode_used": mode,
         # the mode used, timed at the start, in forward passes (the other: None, not timed)
-        "gradient_mode_costs": {m: (ratio if m == used else None) for m in ("forward", "reverse")},
+        "gradient_mode_costs": {m: (ratio if m == mode else None) for m in ("forward", "reverse")},
         "gradient_cost_in_forward_passes": ratio,
         "forward_s": float(state["forward_s"]),
         "fail_loss": fail_loss,
@@ -457,8 +456,6 @@ def tune(
         **best,
         "warnings": warnings,
     }
-    for w in warnings:
-        print(f"[tune] warning: {w}", file=sys.stderr)
     if c.baseline:
         result["baseline"] = _baseline(
             sc, c, obj, theta0, fail_loss, rollouts, heldout, heldout_losses, out, say, progress
@@ -744,6 +741,8 @@ def main(args) -> int:
     if "baseline" in res:
         bl = res["baseline"]
         print(f"[tune] {baseline_summary(bl)}")
+    for w in res["warnings"]:
+        print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:
         print(f"[tune] note (tuned parameters, held-out member 0): {note}")
     print(
