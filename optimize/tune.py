@@ -32,6 +32,12 @@ fixed training ensemble (that of step 0), for objectives without randomness such
 wave: the line search compares loss values, so they must come from the same function, and
 the gradient must be that function's own (no ``truncate_s``). Each step costs its trials'
 gradients; a line search that finds no decrease ends the run (``converged_at_step``).
+
+``select = "validation"`` hands over (tuned.toml, ``params``, ``heldout_final_loss``) the
+evaluated step whose θ is best on a validation ensemble of its own seed, not the last step's:
+early stopping for a run that walks over a stability edge late. The held-out set stays out of
+the choice, so its figure is not an optimistic one; the validation evaluations are charged to
+the rollouts.
 """
 
 from __future__ import annotations
@@ -83,6 +89,9 @@ TUNE_KEYS = {
     "explode",
     "optimizer",
     "max_step",
+    "select",
+    "validation_members",
+    "validation_seed",
 }
 
 
@@ -111,6 +120,11 @@ class TuneConfig:
     explode: float = 100.0  # a gradient norm this many times the recent median: step back
     optimizer: str = "adam"  # "bfgs": quasi-Newton on one fixed training ensemble
     max_step: float = 1.0  # bfgs: the longest step in θ (a log gain: a factor e)
+    # "validation": tuned.toml gets the evaluated step best on a validation ensemble of its own
+    # seed (charged to the rollouts), judged on the held-out set; "last": the last step's θ
+    select: str = "last"
+    validation_members: int = 0  # 0: heldout_members
+    validation_seed: int | None = None  # None: heldout_seed + 1
 
     @staticmethod
     def from_scenario(sc: scn.Scenario) -> TuneConfig:
@@ -118,12 +132,12 @@ class TuneConfig:
         scn._check_keys("tune", t, TUNE_KEYS)
         c = TuneConfig()
         ints = ("n_members", "steps", "seed", "heldout_members", "heldout_seed", "eval_every")
-        for k in ints + ("checkpoint_every",):
+        for k in ints + ("checkpoint_every", "validation_members", "validation_seed"):
             if k in t:
                 v = t[k]
                 if isinstance(v, bool) or not isinstance(v, int):
                     raise scn.ScenarioError(f"[tune] {k} = {v!r}: must be an integer")
-                lo = 0 if k in ("seed", "heldout_seed", "eval_every") else 1
+                lo = 0 if k in ("seed", "heldout_seed", "validation_seed", "eval_every") else 1
                 if v < lo:
                     raise scn.ScenarioError(f"[tune] {k} = {v}: must be >= {lo}")
                 setattr(c, k, v)
@@ -163,6 +177,7 @@ class TuneConfig:
             ("schedule", ("cosine", "constant")),
             ("gradient", ("auto", "forward", "reverse")),
             ("optimizer", ("adam", "bfgs")),
+            ("select", ("last", "validation")),
         ):
             if k in t:
                 if t[k] not in allowed:
@@ -176,6 +191,22 @@ class TuneConfig:
             )
         if not c.eval_every:
             c.eval_every = max(1, c.steps // 10)
+        if c.select == "validation":
+            c.validation_members = c.validation_members or c.heldout_members
+            if c.validation_seed is None:
+                c.validation_seed = c.heldout_seed + 1
+            if c.validation_seed == c.heldout_seed:
+                # selecting on the held-out set would make its figure an optimistic one
+                raise scn.ScenarioError(
+                    f"[tune] validation_seed = {c.validation_seed}: must differ from "
+                    "heldout_seed (the held-out set judges the selected parameters)"
+                )
+        else:
+            for k in ("validation_members", "validation_seed"):
+                if k in t:
+                    raise scn.ScenarioError(
+                        f"[tune] {k}: read only with select = 'validation' (select = 'last')"
+                    )
         return c
 
 
@@ -239,7 +270,11 @@ def tune(
     n_theta = int(theta0.size)
     mode = c.gradient if c.gradient != "auto" else auto_mode(n_theta)
     vg = _placed(obj, obj.value_and_grad(mode))
-    heldout_losses = _heldout_losses(obj, c)
+    heldout_losses = _ensemble_losses(obj, c.heldout_seed, c.heldout_members)
+    validating = c.select == "validation"
+    if validating:
+        assert c.validation_seed is not None
+        validation_losses = _ensemble_losses(obj, c.validation_seed, c.validation_members)
     train_key = jax.random.key(c.seed)
     opt, lr_fn = _optimizer(c)
     say = print if progress else (lambda *a, **k: None)
@@ -281,6 +316,13 @@ def tune(
             "opt": np.asarray(jax.flatten_util.ravel_pytree(opt_state)[0]),
             "hist": np.zeros((0, 6)),  # step, loss, grad_norm, lr, rollouts, stepped_back
             "heldout": np.asarray([[0, 0.0, heldout0]]),  # step, rollouts, loss
+            # the same rows on the validation ensemble (select = "validation"), the start's
+            # evaluation charged to the first step
+            "validation": np.asarray(
+                [[0, 0.0, float(jnp.mean(validation_losses(theta0, fail_loss)))]]
+                if validating
+                else np.zeros((0, 3))
+            ),
             "thetas": np.asarray(theta0)[None],
             "wall": np.asarray(0.0),
             "fail_loss": np.asarray(fail_loss),
@@ -312,6 +354,7 @@ def tune(
     opt_state = unravel_opt(jnp.asarray(state["opt"]))
     hist = [list(r) for r in state["hist"]]
     heldout = [list(r) for r in state["heldout"]]
+    validation = [list(r) for r in state.get("validation", np.zeros((0, 3)))]
     thetas = list(state["thetas"])
     wall0 = float(state["wall"])
     start = int(state["step"])
@@ -381,9 +424,19 @@ def tune(
         thetas.append(np.asarray(theta))
         # a converged BFGS run ends here: its last step is evaluated and checkpointed
         last = step + 1 == c.steps or bool(c.optimizer == "bfgs" and int(state["converged"]))
-        if (step + 1) % c.eval_every == 0 or last:
+        evaluated = (step + 1) % c.eval_every == 0 or last
+        if validating and (evaluated or step == 0):
+            # the selection's evaluations are part of the method: charged (a forward pass per
+            # member; the start's with the first step), in the step's own row too, so that a
+            # resumed run counts from there
+            rollouts += c.validation_members * (int(evaluated) + int(step == 0))
+            hist[-1][4] = rollouts
+        if evaluated:
             h = float(jnp.mean(heldout_losses(theta, fail_loss)))
             heldout.append([step + 1, rollouts, h])
+            if validating:
+                v = float(jnp.mean(validation_losses(theta, fail_loss)))
+                validation.append([step + 1, rollouts, v])
         if bar:
             bar.update(step + 1, f"loss {float(loss):.5g} held-out {heldout[-1][2]:.5g}")
         done_here += 1
@@ -398,6 +451,7 @@ def tune(
                 opt=np.asarray(jax.flatten_util.ravel_pytree(opt_state)[0]),
                 hist=np.asarray(hist),
                 heldout=np.asarray(heldout),
+                validation=np.asarray(validation).reshape(-1, 3),
                 thetas=np.asarray(thetas),
                 wall=np.asarray(wall0 + time.perf_counter() - t_run),
                 anchor=np.asarray(anchor),
@@ -415,18 +469,37 @@ def tune(
     wall_grad = wall0 + time.perf_counter() - t_run
     # the last step's training ensemble (BFGS: its one fixed ensemble)
     final_key = jax.random.fold_in(train_key, 0 if c.optimizer == "bfgs" else max(c.steps - 1, 0))
+    # the parameters handed over: the last step's, or those of the evaluated step with the
+    # lowest validation loss (the first such; the held-out curve has a row at the same step)
+    selected = {}
+    if validating:
+        iv = int(np.argmin([r[2] for r in validation]))
+        sel = int(validation[iv][0])
+        theta = jnp.asarray(thetas[sel], sc.dtype)
+        selected = {
+            "step": sel,
+            "validation_loss": validation[iv][2],
+            "rollouts": validation[iv][1],
+        }
+    heldout_out = (
+        next(r[2] for r in heldout if r[0] == selected["step"]) if selected else heldout[-1][2]
+    )
     final_loss = float(fwd(theta, final_key, fail_loss)[0])
     initial_loss = hist[0][1] if hist else float("nan")
     params_final = obj.param_map.to_params(theta, obj.built.ctrl_params)
     params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
 
     package = package_default_heldout(obj, heldout_losses, fail_loss)
-    best, warnings = _heldout_report(obj, heldout, thetas, heldout_losses(theta, jnp.nan))
+    best, warnings = _heldout_report(
+        obj, heldout, thetas, heldout_losses(theta, jnp.nan), heldout_out, selected.get("step")
+    )
     result = {
         "initial_loss": initial_loss,
         "final_loss": final_loss,
         "heldout_initial_loss": heldout[0][2],
-        "heldout_final_loss": heldout[-1][2],
+        # the held-out loss of the parameters handed over (tuned.toml's), and of the last step's
+        "heldout_final_loss": heldout_out,
+        "heldout_last_loss": heldout[-1][2],
         "params": obj.param_map.describe(params_final),
         "initial_params": obj.param_map.describe(params_init),
         "steps": c.steps,
@@ -452,13 +525,30 @@ def tune(
         "stepped_back": int(sum(r[5] for r in hist)),
         "converged_at_step": (int(state["converged"]) or None if c.optimizer == "bfgs" else None),
         "heldout_curve": heldout,
+        "select": c.select,
         "seeds": {"train": c.seed, "heldout": c.heldout_seed},
         **best,
         "warnings": warnings,
     }
+    if validating:
+        result["selected"] = selected
+        result["validation_members"] = c.validation_members
+        result["validation_curve"] = validation
+        result["seeds"]["validation"] = c.validation_seed
     if c.baseline:
         result["baseline"] = _baseline(
-            sc, c, obj, theta0, fail_loss, rollouts, heldout, heldout_losses, out, say, progress
+            sc,
+            c,
+            obj,
+            theta0,
+            fail_loss,
+            rollouts,
+            heldout,
+            heldout_out,
+            heldout_losses,
+            out,
+            say,
+            progress,
         )
     result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
     _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
@@ -482,12 +572,16 @@ TUNED_RUN_KEYS = (
 WORSE_THAN_BEST = 1.1
 
 
-def _heldout_report(obj, heldout, thetas, final_members) -> tuple[dict, list]:
+def _heldout_report(
+    obj, heldout, thetas, final_members, final=None, selected=None
+) -> tuple[dict, list]:
     """What result.json says of the held-out ensemble beyond its curve: the fraction of its
     members that diverge with the tuned parameters (``final_members``: per-member losses, NaN
     for a diverged one), the curve's best evaluation and its parameters, and a warning for each
-    of: held-out members that diverge, and a final held-out loss above the curve's best (the
-    tuner does not select on the held-out set: tuned.toml has the last parameters)."""
+    of: held-out members that diverge, and a held-out loss of the tuned parameters (``final``,
+    default the curve's last) above the curve's best. The tuner never selects on the held-out
+    set: tuned.toml has the last parameters, or those of step ``selected`` (chosen on the
+    validation set)."""
     ho = np.asarray(heldout)
     i = int(np.argmin(ho[:, 2]))
     step = int(ho[i, 0])
@@ -506,10 +600,12 @@ def _heldout_report(obj, heldout, thetas, final_members) -> tuple[dict, list]:
             f"{failed} of {n} held-out members diverge with the tuned parameters (each counted "
             "at fail_loss): the closed loop is unstable on part of the sea"
         )
-    if ho[-1, 2] > WORSE_THAN_BEST * best["loss"]:
+    final = ho[-1, 2] if final is None else final
+    if final > WORSE_THAN_BEST * best["loss"]:
+        which = "the last" if selected is None else f"step {selected}'s (best on validation)"
         warnings.append(
-            f"the held-out loss ended at {ho[-1, 2]:.5g}, above its best {best['loss']:.5g} "
-            f"(step {step}); tuned.toml has the last parameters, result.json's heldout_best "
+            f"the held-out loss ended at {final:.5g}, above its best {best['loss']:.5g} "
+            f"(step {step}); tuned.toml has {which} parameters, result.json's heldout_best "
             "those of that step"
         )
     report = {"heldout_final_failed_fraction": failed / n, "heldout_best": best}
@@ -523,11 +619,12 @@ def _placed(obj, fn):
     return lambda theta, *args: jitted(obj.place(theta), *args)
 
 
-def _heldout_losses(obj, c: TuneConfig):
-    """(θ, fail_loss) -> per-member losses on the held-out ensemble: one jitted function for
-    the tuner's curve, the package defaults' figure and the baseline's (compiled once)."""
-    key = jax.random.key(c.heldout_seed)
-    return _placed(obj, lambda th, fl: obj.per_member(th, key, fl, c.heldout_members)[0])
+def _ensemble_losses(obj, seed: int, n: int):
+    """(θ, fail_loss) -> per-member losses on the n-member ensemble of ``seed``: one jitted
+    function per ensemble (the held-out one serves the tuner's curve, the package defaults'
+    figure and the baseline's; the validation one the selection)."""
+    key = jax.random.key(seed)
+    return _placed(obj, lambda th, fl: obj.per_member(th, key, fl, n)[0])
 
 
 def package_default_heldout(obj, heldout_losses, fail_loss: float) -> float | None:
@@ -542,9 +639,21 @@ def package_default_heldout(obj, heldout_losses, fail_loss: float) -> float | No
 
 
 def _baseline(
-    sc, c, obj, theta0, fail_loss, grad_rollouts, grad_heldout, heldout_losses, out, say, progress
+    sc,
+    c,
+    obj,
+    theta0,
+    fail_loss,
+    grad_rollouts,
+    grad_heldout,
+    grad_final,
+    heldout_losses,
+    out,
+    say,
+    progress,
 ):
-    """CMA-ES on the same objective, per-generation ensembles and held-out set."""
+    """CMA-ES on the same objective, per-generation ensembles and held-out set; ``grad_final``
+    is the held-out loss of the parameters the gradient run hands over."""
     n = int(theta0.size)
     lam = cmaes.popsize(n)
     gens = max(1, int(c.baseline_budget * grad_rollouts / (lam * c.n_members)))
@@ -582,7 +691,6 @@ def _baseline(
             path, **es, curve=np.asarray(curve), wall=np.asarray(wall0 + time.perf_counter() - t0)
         )
     wall = wall0 + time.perf_counter() - t0
-    grad_final = grad_heldout[-1][2]
     cma_final = curve[-1][2]
 
     def first(curve_rows, target, col=1):
@@ -659,7 +767,13 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
     header = (
         f"# Tuned by `ahc tune` ({result['steps']} steps, loss '{c.loss}'):\n"
         f"# held-out loss {result['heldout_initial_loss']:.6g} -> {result['heldout_final_loss']:.6g}\n"
-    ) + "".join(f"# warning: {w}\n" for w in result["warnings"])
+    )
+    if "selected" in result:
+        header += (
+            f"# parameters of step {result['selected']['step']}, the evaluated step best on the "
+            f"validation ensemble (seed {c.validation_seed}, {c.validation_members} members)\n"
+        )
+    header += "".join(f"# warning: {w}\n" for w in result["warnings"])
     io.write_text(out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"])))
     buf = _io.StringIO()
     w = csv.writer(buf)
@@ -677,6 +791,10 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
     fig, axs = plt.subplots(1, 2, figsize=(11, 4))
     axs[0].plot(h[:, 0] + 1, h[:, 1], lw=0.8, label=f"training ({result['training_ensemble']})")
     axs[0].plot(ho[:, 0], ho[:, 2], "o-", label="held-out")
+    if "selected" in result:
+        va = np.asarray(result["validation_curve"])
+        axs[0].plot(va[:, 0], va[:, 2], "^-", ms=4, label="validation")
+        axs[0].axvline(result["selected"]["step"], color="k", lw=0.6, ls=":", label="selected")
     axs[0].set(xlabel="step", ylabel=f"loss ({c.loss})", yscale="log", title="gradient tuner")
     axs[0].legend()
     axs[1].plot(ho[:, 1], ho[:, 2], "o-", label="gradient (optax)")
@@ -733,9 +851,10 @@ def baseline_summary(bl: dict) -> str:
 def main(args) -> int:
     sc = scn.load(args.config)
     res = tune(sc, Path(args.out), resume=args.resume)
+    chosen = f" (step {res['selected']['step']}, best on validation)" if "selected" in res else ""
     msg = (
         f"[tune] held-out loss {res['heldout_initial_loss']:.5g} -> {res['heldout_final_loss']:.5g}"
-        f" in {res['steps']} steps ({res['wall_s']:.0f} s); params {res['params']}"
+        f"{chosen} in {res['steps']} steps ({res['wall_s']:.0f} s); params {res['params']}"
     )
     print(msg)
     if "baseline" in res:

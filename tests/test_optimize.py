@@ -432,6 +432,45 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     assert r["gradient_mode_used"] == "reverse" and r["gradient_mode_costs"]["forward"] is None
 
 
+def test_validation_selects_the_step_it_hands_over_and_resumes_exactly(tmp_path):
+    """select = "validation": the parameters handed over are those of the evaluated step with
+    the lowest validation loss (here a learning rate that overshoots, so not the last step's),
+    the same as a run stopped at that step; the held-out figure is that step's, the
+    validation evaluations are charged to the rollouts, and a killed run resumes exactly."""
+    tune = {**TUNE, "gradient": "reverse", "select": "validation", "learning_rate": 2.0}
+    tune["eval_every"] = 1
+    sc = _sc(PD_POOR, t_final=4.0, delay=0.0, tune=tune)
+    full = tn.tune(sc, tmp_path / "full", progress=False)
+    val = np.asarray(full["validation_curve"])
+    ho = np.asarray(full["heldout_curve"])
+    assert val.shape == (7, 3) and np.array_equal(val[:, :2], ho[:, :2])  # same steps, rollouts
+    sel = full["selected"]["step"]
+    assert sel == int(val[np.argmin(val[:, 2]), 0]) and 0 < sel < 6
+    assert not np.allclose(val[:, 2], ho[:, 2], rtol=1e-3)  # another ensemble than held-out
+    assert full["heldout_final_loss"] == ho[sel, 2] and full["heldout_last_loss"] == ho[-1, 2]
+    # 6 steps of 2 members at the gradient's cost, and 2 validation members at the start and
+    # after each step
+    ratio = full["gradient_cost_in_forward_passes"]
+    assert full["rollouts"] == pytest.approx(6 * 2 * ratio + 2 * 7, rel=1e-12)
+    # the path does not depend on the selection (constant schedule): a run of `sel` steps ends
+    # at the selected parameters
+    short = {**tune, "select": "last", "steps": sel}
+    del short["eval_every"]
+    stopped = tn.tune(_sc(PD_POOR, t_final=4.0, delay=0.0, tune=short), tmp_path / "short", False)
+    assert full["params"] == pytest.approx(stopped["params"], rel=1e-12)
+    assert "heldout_last_loss" in stopped and "selected" not in stopped
+    tuned = scn.load(tmp_path / "full" / "tuned.toml")
+    assert tuned.section("controller")["kp"] == pytest.approx(full["params"]["kp"])
+    assert f"# parameters of step {sel}," in (tmp_path / "full" / "tuned.toml").read_text()
+    with pytest.raises(KeyboardInterrupt):
+        tn.tune(sc, tmp_path / "killed", progress=False, _stop_after=3)
+    resumed = tn.tune(sc, tmp_path / "killed", resume=True, progress=False)
+    assert resumed["selected"]["step"] == sel and resumed["params"] == full["params"]
+    assert np.array_equal(np.asarray(resumed["validation_curve"])[:, 2], val[:, 2])
+    ratio = resumed["gradient_cost_in_forward_passes"]  # timed by the killed run
+    assert resumed["rollouts"] == pytest.approx(6 * 2 * ratio + 2 * 7, rel=1e-12)
+
+
 def test_heldout_report_warns_of_diverged_members_and_a_worse_end():
     """result.json's heldout_best (the curve's best evaluation and that step's parameters) and
     the two warnings: held-out members that diverge with the tuned parameters, and a held-out
@@ -552,6 +591,9 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
         ({"optimizer": "sgd"}, "[tune] optimizer = 'sgd': use one of ['adam', 'bfgs']"),
         ({"optimizer": "bfgs", "truncate_s": 5.0}, "[tune] optimizer = 'bfgs' needs the loss's"),
         ({"max_step": 0.0}, "[tune] max_step = 0.0"),
+        ({"select": "best"}, "[tune] select = 'best': use one of ['last', 'validation']"),
+        ({"select": "validation", "validation_seed": 1}, "[tune] validation_seed = 1: must differ"),
+        ({"validation_members": 8}, "[tune] validation_members: read only with select"),
     ],
 )
 def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
