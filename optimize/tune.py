@@ -438,7 +438,8 @@ def tune(
                 v = float(jnp.mean(validation_losses(theta, fail_loss)))
                 validation.append([step + 1, rollouts, v])
         if bar:
-            bar.update(step + 1, f"loss {float(loss):.5g} held-out {heldout[-1][2]:.5g}")
+            val = f" validation {validation[-1][2]:.5g}" if validating else ""
+            bar.update(step + 1, f"loss {float(loss):.5g} held-out {heldout[-1][2]:.5g}{val}")
         done_here += 1
         if (
             (step + 1) % c.checkpoint_every == 0
@@ -491,7 +492,13 @@ def tune(
 
     package = package_default_heldout(obj, heldout_losses, fail_loss)
     best, warnings = _heldout_report(
-        obj, heldout, thetas, heldout_losses(theta, jnp.nan), heldout_out, selected.get("step")
+        obj,
+        heldout,
+        thetas,
+        heldout_losses(theta, jnp.nan),
+        heldout_out,
+        selected.get("step"),
+        validation if validating else None,
     )
     result = {
         "initial_loss": initial_loss,
@@ -573,7 +580,7 @@ WORSE_THAN_BEST = 1.1
 
 
 def _heldout_report(
-    obj, heldout, thetas, final_members, final=None, selected=None
+    obj, heldout, thetas, final_members, final=None, selected=None, validation=None
 ) -> tuple[dict, list]:
     """What result.json says of the held-out ensemble beyond its curve: the fraction of its
     members that diverge with the tuned parameters (``final_members``: per-member losses, NaN
@@ -581,7 +588,8 @@ def _heldout_report(
     of: held-out members that diverge, and a held-out loss of the tuned parameters (``final``,
     default the curve's last) above the curve's best. The tuner never selects on the held-out
     set: tuned.toml has the last parameters, or those of step ``selected`` (chosen on the
-    validation set)."""
+    ``validation`` curve, whose losses must then differ from the held-out ones for the held-out
+    figure to be independent of the choice: warned of when they do not)."""
     ho = np.asarray(heldout)
     i = int(np.argmin(ho[:, 2]))
     step = int(ho[i, 0])
@@ -607,6 +615,14 @@ def _heldout_report(
             f"the held-out loss ended at {final:.5g}, above its best {best['loss']:.5g} "
             f"(step {step}); tuned.toml has {which} parameters, result.json's heldout_best "
             "those of that step"
+        )
+    if validation is not None and np.allclose(
+        np.asarray(validation)[:, 2], ho[:, 2], rtol=1e-12, atol=0
+    ):
+        warnings.append(
+            "the validation and held-out ensembles gave the same losses (a regular wave without "
+            "sensor noise: every member is the same run), so the held-out figure of the selected "
+            "step is not independent of the selection"
         )
     report = {"heldout_final_failed_fraction": failed / n, "heldout_best": best}
     return report, warnings

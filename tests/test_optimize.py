@@ -488,6 +488,14 @@ def test_heldout_report_warns_of_diverged_members_and_a_worse_end():
     assert "ended at 0.8, above its best 0.5 (step 2)" in warnings[1]
     heldout[-1][2] = 0.54  # within 10 % of the best, no member diverged: nothing to say
     assert tn._heldout_report(obj, heldout, thetas, np.array([0.1, 0.2]))[1] == []
+    # selected on a validation curve: the warning names that step; a validation curve equal
+    # to the held-out one (a regular wave) is reported, another one is not
+    heldout[-1][2] = 0.8
+    warned = tn._heldout_report(obj, heldout, thetas, np.array([0.1]), 0.7, 4, heldout)[1]
+    assert len(warned) == 2 and "ended at 0.7" in warned[0] and "step 4's" in warned[0]
+    assert "validation and held-out ensembles gave the same losses" in warned[1]
+    other = [[0, 0.0, 0.9], [2, 10.0, 0.6], [4, 20.0, 0.7]]
+    assert tn._heldout_report(obj, heldout, thetas, np.array([0.1]), 0.5, 2, other)[1] == []
 
 
 def test_bfgs_tune_descends_on_its_fixed_ensemble_and_resumes_exactly(tmp_path):
