@@ -162,6 +162,7 @@ def test_a_law_that_amplifies_the_heave_is_reported(tmp_path, capsys):
         ({"type": "smc", "k": -1.0}, r"\[controller\] k = -1.0: must be >= 0"),
         ({"type": "fl_pd", "poles": [1.0, -2.0]}, r"poles = \[1.0, -2.0\]: must be >= 0"),
         ({"type": "smc+ngpc", "horizon": 7.0}, r"horizon = 7.0: must be within \[0.01, 5\]"),
+        ({"type": "smc+ngpc", "blend": 1.5}, r"blend = 1.5: must be within \[0, 1\]"),
         ({"type": "smc", "delay_steps": -5}, r"delay_steps = -5: must be an integer >= 0"),
         ({"type": "smc", "u_limit": -1.0}, r"u_limit = -1.0: must be > 0"),
     ],

@@ -154,6 +154,49 @@ def test_smc_gradients_nonzero_and_right():
         assert float(getattr(g, name)) == pytest.approx(fd, rel=1e-3, abs=1e-10), name
 
 
+def test_smc_ngpc_blend_spans_the_two_laws():
+    """smc+ngpc's blend β: at 0 (the default) with k = 0 it is the ngpc law of the same
+    horizon, at 1 the smc law of the same λ, k, φ, η (1 s delay, harmonic prediction, payload
+    output); between them the closed loop moves with β, and d/dβ of a metric matches central
+    differences."""
+    plant = pl.make_params()
+    delays = {g: 1.0 for g in dl.GROUPS}
+    kw = {"output": "payload", "predict": "harmonic", "delay_steps": 1000}
+    both, ngpc, smc = SMCNGPC(**kw), NGPC(**kw), SMC(**kw)
+    cp = both.default_params(plant, 1e-3)
+    assert float(cp.blend) == 0.0 and both.tunable() == ("horizon", "lam", "k", "phi", "forget_s")
+
+    def x(ctrl, params):
+        return np.asarray(run(ctrl, 12.0, delays=delays, params=params).traj.x)
+
+    ng = ngpc.default_params(plant, 1e-3)._replace(horizon=cp.horizon)
+    np.testing.assert_allclose(x(both, cp._replace(k=cp.k * 0)), x(ngpc, ng), rtol=0, atol=1e-12)
+    sp = smc.default_params(plant, 1e-3)
+    as_smc = cp._replace(blend=cp.blend + 1, lam=sp.lam, k=sp.k, phi=sp.phi, eta=sp.eta)
+    np.testing.assert_allclose(x(both, as_smc), x(smc, sp), rtol=0, atol=1e-12)
+
+    spec, frac = ro.make_spec(1e-3, 12.0, delays, record=False)
+
+    def f(beta):
+        r = ro._rollout(
+            both,
+            spec,
+            plant,
+            cp._replace(blend=beta),
+            wv.thesis_w1(),
+            ro.sensor_params(frac),
+            ro.mt.window(),
+            None,
+        )
+        return r.metrics["rms_payload_heave"]
+
+    fj, b, h = jax.jit(f), jnp.asarray(0.5), 1e-5
+    fd = (float(fj(b + h)) - float(fj(b - h))) / (2 * h)
+    g = float(jax.jit(jax.grad(f))(b))
+    assert abs(float(fj(b)) - float(fj(b * 0))) > 1e-6  # β moves the closed loop
+    assert g != 0.0 and g == pytest.approx(fd, rel=1e-4)
+
+
 def test_delay_compensation_by_prediction_beats_no_prediction():
     delays = {g: 1.0 for g in dl.GROUPS}
     plain = run(SMC(output="payload"), 40.0, delays=delays, record=False)

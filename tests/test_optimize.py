@@ -275,6 +275,16 @@ def test_transforms_roundtrip_and_bounds():
     assert float(far.horizon) <= 2.0 and float(far.k) > 0
     with pytest.raises(ValueError, match=r"\[tune\] params: 'gain'"):
         make_param_map(b.controller, b.ctrl_params, ["gain"])
+    # smc+ngpc's blend: in [0, 1] by a logistic transform, so it is tuned when named and
+    # started inside; its default 0 (the thesis's law) is refused by name
+    assert "blend" not in make_param_map(b.controller, b.ctrl_params).names
+    with pytest.raises(ValueError, match=r"\[controller\] blend = 0.0 must lie strictly inside"):
+        make_param_map(b.controller, b.ctrl_params, ["blend"]).to_theta(b.ctrl_params)
+    mid = b.ctrl_params._replace(blend=jnp.asarray(0.25))
+    pm = make_param_map(b.controller, mid, ["blend", "eta"])
+    back = pm.to_params(jnp.asarray(pm.to_theta(mid)), mid)
+    assert float(back.blend) == pytest.approx(0.25) and float(back.eta) == pytest.approx(5.0)
+    assert 0 < float(pm.to_params(jnp.asarray([-40.0, 0.0]), mid).blend) < 1e-12
 
 
 def test_lambda_names_the_sliding_gain_as_spec_spells_it():

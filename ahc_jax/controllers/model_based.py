@@ -10,7 +10,9 @@ and inverts u = (v − L_f^ρ h + r^(ρ)) / (L_g L_f^(ρ−1) h):
   switching term −k·sw(s/φ) with sw = sgn (fidelity), sat or tanh (smooth: gradients pass).
 - ``ngpc`` (thesis 3.3, Chen, Ballance & Gawthrop 2003): v = −K M_ρ with K from the T-matrix
   of the Taylor-series prediction over the horizon T (a differentiable leaf).
-- ``smc+ngpc`` (thesis 4.3): the NGPC law plus SMC's switching term on s.
+- ``smc+ngpc`` (thesis 4.3): the NGPC law plus SMC's switching term on s; its ``blend`` β
+  moves the linear part from NGPC's (β = 0, the thesis's combined law) to SMC's (β = 1: the
+  ``smc`` law with the same λ, k, φ, η).
 
 Outputs: ``rope`` e = Δl (ρ = 2 — the thesis's "relative motion"), ``payload``
 e = z = r_w ψ + Δl + w (payload heave; ρ = 3 when d_r > 0, 4 when d_r = 0). The derivatives
@@ -459,12 +461,17 @@ class SMCNGPCParams(NamedTuple):
     lam: jax.Array
     k: jax.Array
     phi: jax.Array
+    eta: jax.Array  # SMC's linear reaching gain [1/s]: acts only through blend > 0
+    blend: jax.Array  # β in [0, 1]: the linear part's share that is SMC's (0: all NGPC's)
     forget_s: jax.Array  # forgetting time of the crane-tip frequency estimate [s] (ModelBased)
 
 
 @dataclass(frozen=True)
 class SMCNGPC(ModelBased):
-    """NGPC plus the sliding-mode switching term for robustness (thesis 4.3)."""
+    """NGPC plus the sliding-mode switching term for robustness (thesis 4.3), with a blend of
+    the two laws' linear parts: e^(ρ) = (1 − β)·(−K M_ρ) + β·(eq − η s) − k·sw(s/φ), eq − η s
+    being the ``smc`` law's (the equivalent control making ṡ = −η s). β = 0, the default, is
+    the thesis's combined law; β = 1 is the ``smc`` law with the same λ, k, φ, η."""
 
     switching: str = "tanh"
     order: int = 0
@@ -473,10 +480,22 @@ class SMCNGPC(ModelBased):
 
     def default_params(self, plant, dt):
         d = plant.equivalent_mass.dtype
-        gains = (jnp.asarray(v, d) for v in (0.3, 10.0, 0.5, 0.05))
+        gains = (jnp.asarray(v, d) for v in (0.3, 10.0, 0.5, 0.05, 5.0, 0.0))
         return SMCNGPCParams(*gains, self.forget_default(d))
 
+    def transforms(self):
+        return {**super().transforms(), "blend": ("bounded", 0.0, 1.0)}
+
+    def tunable(self):
+        # blend's default 0 is its bound, where the tuner's logistic transform cannot start,
+        # and eta acts only through it: both are tuned when [tune] params names them (with
+        # blend started inside (0, 1))
+        return tuple(n for n in self.Params._fields if n not in ("blend", "eta"))
+
     def law(self, params, e, rho):
-        s = _dot(sliding_coefficients(params.lam, rho), e)
+        c = sliding_coefficients(params.lam, rho)
+        s = _dot(c, e)
         v = -_dot(ngpc_gain(params.horizon, rho, self.order), e)
-        return v - params.k * switch(s, params.phi, self.switching)
+        smc = -_dot(c[:-1], e[1:]) - params.eta * s  # as SMC.law, without its switching term
+        b = params.blend
+        return ((1 - b) * v + b * smc) - params.k * switch(s, params.phi, self.switching)
