@@ -76,6 +76,12 @@ def sliding_coefficients(lam, rho: int):
     return jnp.stack([math.comb(rho - 1, i) * lam ** (rho - 1 - i) for i in range(rho)])
 
 
+def reaching(c, e, s, eta):
+    """SMC's linear part, the e^(ρ) that makes ṡ = −η s: ṡ = Σ_{i<ρ−1} c_i e^(i+1) + e^(ρ), so
+    e^(ρ) = −Σ_{i<ρ−1} c_i e^(i+1) − η s (``smc``, and ``smc+ngpc``'s blend)."""
+    return -_dot(c[:-1], e[1:]) - eta * s
+
+
 def switch(s, phi, kind: str):
     if kind == "sgn":
         return jnp.sign(s)
@@ -430,9 +436,7 @@ class SMC(ModelBased):
 
     def law(self, params, e, rho):
         s, c = self.sliding(params, e, rho)
-        # ṡ = Σ_{i<ρ−1} c_i e^(i+1) + e^(ρ)
-        eq = -_dot(c[:-1], e[1:])
-        return eq - params.eta * s - params.k * switch(s, params.phi, self.switching)
+        return reaching(c, e, s, params.eta) - params.k * switch(s, params.phi, self.switching)
 
 
 class NGPCParams(NamedTuple):
@@ -496,6 +500,6 @@ class SMCNGPC(ModelBased):
         c = sliding_coefficients(params.lam, rho)
         s = _dot(c, e)
         v = -_dot(ngpc_gain(params.horizon, rho, self.order), e)
-        smc = -_dot(c[:-1], e[1:]) - params.eta * s  # as SMC.law, without its switching term
+        smc = reaching(c, e, s, params.eta)  # SMC.law without its switching term
         b = params.blend
         return ((1 - b) * v + b * smc) - params.k * switch(s, params.phi, self.switching)
