@@ -126,8 +126,13 @@ class Objective:
         return sh.over_members(fn, self.mesh, 2, 2, out_specs)
 
     def _losses(self, theta, fail_loss, waves, keys, differentiated=False):
+        cp = self.param_map.to_params(theta, self.built.ctrl_params)
+        return self.losses_of(cp, fail_loss, waves, keys, differentiated)
+
+    def losses_of(self, cp, fail_loss, waves, keys, differentiated=False):
+        """(per-member losses, rollout result) of the controller parameters ``cp`` themselves,
+        not of a θ: also for values the transforms cannot express (a leaf on its bound)."""
         b = self.built
-        cp = self.param_map.to_params(theta, b.ctrl_params)
         # under derivatives the crane filter runs per block (faster there, see SimSpec)
         spec = dataclasses.replace(b.spec, prefilter=True) if differentiated else b.spec
         res = ro._ensemble(b.controller, spec, b.plant, cp, waves, b.sensors, b.window, keys)

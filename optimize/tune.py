@@ -490,7 +490,7 @@ def tune(
     params_final = obj.param_map.to_params(theta, obj.built.ctrl_params)
     params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
 
-    package = package_default_heldout(obj, heldout_losses, fail_loss)
+    package = package_default_heldout(obj, heldout_losses, fail_loss, c)
     best, warnings = _heldout_report(
         obj,
         heldout,
@@ -643,14 +643,20 @@ def _ensemble_losses(obj, seed: int, n: int):
     return _placed(obj, lambda th, fl: obj.per_member(th, key, fl, n)[0])
 
 
-def package_default_heldout(obj, heldout_losses, fail_loss: float) -> float | None:
-    """Held-out loss of the controller's shipped default parameters (for "how much did tuning
-    move the defaults"); None when they cannot be expressed in the tuned transforms."""
+def package_default_heldout(obj, heldout_losses, fail_loss: float, c: TuneConfig) -> float:
+    """Held-out loss of the controller's shipped defaults for the tuned leaves, the others as
+    the scenario sets them (for "how much did tuning move the defaults"): through θ when the
+    tuned transforms express them, else (a default on a transform's bound, as smc+ngpc's
+    blend 0 or a zero gain) by a rollout of the parameters themselves on the same members."""
     b = obj.built
+    shipped = b.controller.default_params(b.plant, obj.sc.dt)
+    cp = b.ctrl_params._replace(**{n: getattr(shipped, n) for n in obj.param_map.names})
     try:
-        th = obj.param_map.to_theta(b.controller.default_params(b.plant, obj.sc.dt))
+        th = obj.param_map.to_theta(cp)
     except ValueError:
-        return None
+        waves, keys = obj.members(jax.random.key(c.heldout_seed), c.heldout_members)
+        losses = jax.jit(lambda p: obj.losses_of(p, fail_loss, waves, keys)[0])(cp)
+        return float(jnp.mean(losses))
     return float(jnp.mean(heldout_losses(jnp.asarray(th, obj.sc.dtype), fail_loss)))
 
 

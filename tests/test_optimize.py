@@ -287,6 +287,33 @@ def test_transforms_roundtrip_and_bounds():
     assert 0 < float(pm.to_params(jnp.asarray([-40.0, 0.0]), mid).blend) < 1e-12
 
 
+def test_package_defaults_on_a_transform_bound_still_get_their_heldout_figure():
+    """result.json's heldout_package_default_loss: smc+ngpc's shipped blend 0 lies on its
+    transform's bound (no θ expresses it), so it is evaluated as parameters; on the same
+    held-out members that gives what the θ path gives for a leaf it can express."""
+    raw = {"type": "smc+ngpc", "output": "payload", "predict": "harmonic", "blend": 0.5, "k": 0.2}
+    sc = _sc(raw, t_final=2.0, tune={"heldout_members": 2, "heldout_seed": 3})
+    c = tn.TuneConfig.from_scenario(sc)
+    figures = {}
+    for names in (["blend"], ["k"]):  # blend: the fallback; k: through θ (k shipped 0.5)
+        obj = make_objective(sc, names, n_members=2)
+        ho = tn._ensemble_losses(obj, c.heldout_seed, c.heldout_members)
+        figures[names[0]] = tn.package_default_heldout(obj, ho, 10.0, c)
+    # the tuned leaf at its default (blend 0 or k 0.5), the other as the scenario sets it
+    obj_b = make_objective(sc, ["blend", "k"], n_members=2)
+    shipped = obj_b.built.ctrl_params._replace(blend=jnp.asarray(0.0), k=jnp.asarray(0.5))
+    waves, keys = obj_b.members(jax.random.key(3), 2)
+    both = float(jnp.mean(obj_b.losses_of(shipped, 10.0, waves, keys)[0]))
+    blend_only = obj_b.built.ctrl_params._replace(blend=jnp.asarray(0.0))
+    only = float(jnp.mean(obj_b.losses_of(blend_only, 10.0, waves, keys)[0]))
+    assert figures["blend"] == pytest.approx(only, rel=1e-12) and 0 < only < 10.0  # no fail
+    k_only = obj_b.built.ctrl_params._replace(k=jnp.asarray(0.5))
+    assert figures["k"] == pytest.approx(
+        float(jnp.mean(obj_b.losses_of(k_only, 10.0, waves, keys)[0])), rel=1e-12
+    )
+    assert abs(both - only) > 1e-9  # k's default moves the loss: the leaves are told apart
+
+
 def test_lambda_names_the_sliding_gain_as_spec_spells_it():
     """SPEC §9's own example tunes ``params = ["k", "lambda"]``; "lambda" is a Python keyword, so
     the leaf is ``lam``, and "lambda" is accepted for it in [controller], [tune] params and
