@@ -219,9 +219,9 @@ def make_objective(
 AUTO_MAX_FORWARD = 2
 
 
-def auto_mode(n: int) -> str:
+def auto_mode(n: int, max_forward: int = AUTO_MAX_FORWARD) -> str:
     """The mode ``"auto"`` stands for with n parameters (see :data:`AUTO_MAX_FORWARD`)."""
-    return "forward" if n <= AUTO_MAX_FORWARD else "reverse"
+    return "forward" if n <= max_forward else "reverse"
 
 
 def value_and_grad(f, mode: str = "auto", max_forward: int = AUTO_MAX_FORWARD):
@@ -249,7 +249,7 @@ def value_and_grad(f, mode: str = "auto", max_forward: int = AUTO_MAX_FORWARD):
 
     def dispatch(theta, *args):
         n = ravel_pytree(theta)[0].size
-        use = mode if mode != "auto" else ("forward" if n <= max_forward else "reverse")
+        use = mode if mode != "auto" else auto_mode(n, max_forward)
         return (forward if use == "forward" else reverse)(theta, *args)
 
     return dispatch
