@@ -92,6 +92,7 @@ TUNE_KEYS = {
     "select",
     "validation_members",
     "validation_seed",
+    "patience",
 }
 
 
@@ -125,6 +126,9 @@ class TuneConfig:
     select: str = "last"
     validation_members: int = 0  # 0: heldout_members
     validation_seed: int | None = None  # None: heldout_seed + 1
+    # select = "validation": stop once this many evaluations in a row have not lowered the
+    # validation loss (0: run every step)
+    patience: int = 0
 
     @staticmethod
     def from_scenario(sc: scn.Scenario) -> TuneConfig:
@@ -132,7 +136,7 @@ class TuneConfig:
         scn._check_keys("tune", t, TUNE_KEYS)
         c = TuneConfig()
         ints = ("n_members", "steps", "seed", "heldout_members", "heldout_seed", "eval_every")
-        for k in ints + ("checkpoint_every", "validation_members", "validation_seed"):
+        for k in ints + ("checkpoint_every", "validation_members", "validation_seed", "patience"):
             if k in t:
                 v = t[k]
                 if isinstance(v, bool) or not isinstance(v, int):
@@ -202,7 +206,7 @@ class TuneConfig:
                     "heldout_seed (the held-out set judges the selected parameters)"
                 )
         else:
-            for k in ("validation_members", "validation_seed"):
+            for k in ("validation_members", "validation_seed", "patience"):
                 if k in t:
                     raise scn.ScenarioError(
                         f"[tune] {k}: read only with select = 'validation' (select = 'last')"
@@ -333,6 +337,7 @@ def tune(
             "digest": np.asarray(digest),
             "anchor": np.asarray(theta0),
             "scale": np.asarray(1.0),
+            "stopped": np.asarray(0),  # the step after which patience stopped the run
         }
         if c.optimizer == "bfgs":
             (loss0, _), g0 = first
@@ -386,6 +391,8 @@ def tune(
             return float(v), np.asarray(gr)
 
     for step in range(start, c.steps):
+        if int(state.get("stopped", 0)):  # stopped early (patience), in the checkpoint resumed
+            break
         if c.optimizer == "bfgs":
             # one fixed training ensemble; the first point's evaluation is step 0's `first`
             if int(state["converged"]):
@@ -437,6 +444,15 @@ def tune(
             if validating:
                 v = float(jnp.mean(validation_losses(theta, fail_loss)))
                 validation.append([step + 1, rollouts, v])
+                since = len(validation) - 1 - int(np.argmin([r[2] for r in validation]))
+                if c.patience and since >= c.patience and not last:
+                    # early stopping: this step is the run's last, evaluated and checkpointed
+                    state["stopped"] = np.asarray(step + 1)
+                    last = True
+                    say(
+                        f"[tune] stopped after step {step + 1}: {since} evaluations without a "
+                        f"lower validation loss (patience = {c.patience})"
+                    )
         if bar:
             val = f" validation {validation[-1][2]:.5g}" if validating else ""
             bar.update(step + 1, f"loss {float(loss):.5g} held-out {heldout[-1][2]:.5g}{val}")
@@ -469,7 +485,7 @@ def tune(
             raise KeyboardInterrupt
     wall_grad = wall0 + time.perf_counter() - t_run
     # the last step's training ensemble (BFGS: its one fixed ensemble)
-    final_key = jax.random.fold_in(train_key, 0 if c.optimizer == "bfgs" else max(c.steps - 1, 0))
+    final_key = jax.random.fold_in(train_key, 0 if c.optimizer == "bfgs" else max(len(hist) - 1, 0))
     # the parameters handed over: the last step's, or those of the evaluated step with the
     # lowest validation loss (the first such; the held-out curve has a row at the same step)
     selected = {}
@@ -541,6 +557,8 @@ def tune(
         result["selected"] = selected
         result["validation_members"] = c.validation_members
         result["validation_curve"] = validation
+        result["patience"] = c.patience or None
+        result["stopped_early_at_step"] = int(state.get("stopped", 0)) or None
         result["seeds"]["validation"] = c.validation_seed
     if c.baseline:
         result["baseline"] = _baseline(

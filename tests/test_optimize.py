@@ -506,6 +506,21 @@ def test_validation_selects_the_step_it_hands_over_and_resumes_exactly(tmp_path)
     assert np.array_equal(np.asarray(resumed["validation_curve"])[:, 2], val[:, 2])
     ratio = resumed["gradient_cost_in_forward_passes"]  # timed by the killed run
     assert resumed["rollouts"] == pytest.approx(6 * 2 * ratio + 2 * 7, rel=1e-12)
+    # patience = 1: the run stops at the first evaluation that does not lower the validation
+    # loss; up to there it is the full run (curves, selection), and a killed run resumes to it
+    since = [i - int(np.argmin(val[: i + 1, 2])) for i in range(len(val))]
+    stop = next(i for i, n in enumerate(since) if n >= 1)  # evaluation i is after step i here
+    assert 1 < stop < 6
+    patient = _sc(PD_POOR, t_final=4.0, delay=0.0, tune={**tune, "patience": 1})
+    with pytest.raises(KeyboardInterrupt):
+        tn.tune(patient, tmp_path / "patient", progress=False, _stop_after=1)
+    pat = tn.tune(patient, tmp_path / "patient", resume=True, progress=False)
+    assert pat["stopped_early_at_step"] == stop == pat["steps_done"] and pat["patience"] == 1
+    assert np.array_equal(np.asarray(pat["validation_curve"])[:, 2], val[: stop + 1, 2])
+    assert pat["selected"]["step"] == int(np.argmin(val[: stop + 1, 2]))
+    ratio = pat["gradient_cost_in_forward_passes"]
+    assert pat["rollouts"] == pytest.approx(stop * 2 * ratio + 2 * (stop + 1), rel=1e-12)
+    assert full["stopped_early_at_step"] is None and full["patience"] is None
 
 
 def test_heldout_report_warns_of_diverged_members_and_a_worse_end():
@@ -639,6 +654,8 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
         ({"select": "best"}, "[tune] select = 'best': use one of ['last', 'validation']"),
         ({"select": "validation", "validation_seed": 1}, "[tune] validation_seed = 1: must differ"),
         ({"validation_members": 8}, "[tune] validation_members: read only with select"),
+        ({"patience": 2}, "[tune] patience: read only with select"),
+        ({"select": "validation", "patience": 0}, "[tune] patience = 0: must be >= 1"),
     ],
 )
 def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
