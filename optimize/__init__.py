@@ -4,6 +4,8 @@
 - :mod:`optimize.objective` — a differentiable ensemble loss from the SPEC §7 metrics, and
   its gradient by forward or reverse mode.
 - :mod:`optimize.cmaes` — a black-box CMA-ES baseline on the same objective.
+- :mod:`optimize.neldermead` — Nelder–Mead as SciPy's, the other baseline (a hand-rolled
+  SciPy loop's method).
 - :mod:`optimize.tune` — the optax loop with checkpoints and resume, ``ahc tune``.
 """
 

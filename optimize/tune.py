@@ -1,6 +1,7 @@
 """`ahc tune CONFIG [--out DIR] [--resume]`: gradient descent (optax) on controller parameters
 through the whole closed loop, over fresh ensembles each step, judged on a held-out ensemble;
-optionally a CMA-ES baseline on the same objective, ensembles and budget.
+optionally a black-box baseline on the same objective and budget: CMA-ES on the same
+per-generation ensembles, or Nelder-Mead (a hand-rolled SciPy loop's method) on one fixed one.
 
 Outputs in DIR: ``result.json``, ``tuned.toml`` (runnable by ``ahc simulate``),
 ``history.csv``, ``loss.png`` (loss curves, and held-out loss against rollouts for both
@@ -60,7 +61,7 @@ from ahc_jax import scenario as scn
 from ahc_jax import simulate_cmd as simc
 from ahc_jax.progress import Progress
 
-from . import bfgs, cmaes
+from . import bfgs, cmaes, neldermead
 from .objective import LossSpec, auto_mode, make_objective
 
 COST_REPEATS = 3  # timed calls of the forward pass and of the gradient at the start
@@ -174,9 +175,11 @@ class TuneConfig:
                     raise scn.ScenarioError(f"[tune] {k} = {t[k]!r}: must be a table")
                 setattr(c, k, dict(t[k]))
         if "baseline" in t:
-            if t["baseline"] not in ("cma", "none"):
-                raise scn.ScenarioError(f"[tune] baseline = {t['baseline']!r}: use 'cma' or 'none'")
-            c.baseline = None if t["baseline"] == "none" else "cma"
+            if t["baseline"] not in ("cma", "nelder-mead", "none"):
+                raise scn.ScenarioError(
+                    f"[tune] baseline = {t['baseline']!r}: use 'cma', 'nelder-mead' or 'none'"
+                )
+            c.baseline = None if t["baseline"] == "none" else t["baseline"]
         for k, allowed in (
             ("schedule", ("cosine", "constant")),
             ("gradient", ("auto", "forward", "reverse")),
@@ -678,6 +681,10 @@ def package_default_heldout(obj, heldout_losses, fail_loss: float, c: TuneConfig
     return float(jnp.mean(heldout_losses(jnp.asarray(th, obj.sc.dtype), fail_loss)))
 
 
+#: result.json's baseline "method" in words
+METHOD_LABELS = {"cma-es": "CMA-ES", "nelder-mead": "Nelder-Mead"}
+
+
 def _baseline(
     sc,
     c,
@@ -692,16 +699,29 @@ def _baseline(
     say,
     progress,
 ):
-    """CMA-ES on the same objective, per-generation ensembles and held-out set; ``grad_final``
-    is the held-out loss of the parameters the gradient run hands over."""
+    """The black-box baseline (``c.baseline``) on the same objective, held-out set and budget
+    of rollouts, and the comparison both ways; ``grad_final`` is the held-out loss of the
+    parameters the gradient run hands over."""
+    run = _run_cma if c.baseline == "cma" else _run_nelder_mead
+    path = out / "baseline_checkpoint.npz"
+    budget = c.baseline_budget * grad_rollouts
+    h0 = grad_heldout[0][2]  # the start's held-out loss (the gradient run's first evaluation)
+    curve, wall, theta, info = run(
+        c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, progress
+    )
+    return _compare(obj, theta0.dtype, curve, wall, theta, info, grad_heldout, grad_final)
+
+
+def _run_cma(c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, progress):
+    """CMA-ES with per-generation training ensembles (the gradient's fresh keys): (held-out
+    curve [generation, rollouts, loss], wall s, final mean, result.json's method keys)."""
     n = int(theta0.size)
     lam = cmaes.popsize(n)
-    gens = max(1, int(c.baseline_budget * grad_rollouts / (lam * c.n_members)))
+    gens = max(1, int(budget / (lam * c.n_members)))
     eval_every = max(1, gens // 40)  # a fine curve: the rollouts to reach a loss are read off it
     pobj = obj.batched(lam)  # the engine sizes its blocks for the population's vmap
     pop = jax.jit(jax.vmap(lambda th, k, fl: pobj(th, k, fl)[0], in_axes=(0, None, None)))
     train_key = jax.random.key(c.seed)
-    path = out / "baseline_checkpoint.npz"
     if path.exists():
         ck = dict(np.load(path, allow_pickle=False))
         es = {k: ck[k] for k in ("mean", "sigma", "C", "pc", "ps", "gen")}
@@ -710,7 +730,7 @@ def _baseline(
         say(f"[tune] baseline: resuming CMA-ES at generation {int(es['gen'])}")
     else:
         es = cmaes.init(np.asarray(theta0), c.baseline_sigma)
-        curve = [[0, 0.0, grad_heldout[0][2]]]
+        curve = [[0, 0.0, h0]]
         wall0 = 0.0
     say(f"[tune] baseline CMA-ES: {gens} generations x {lam} candidates x {c.n_members} members")
     bar = Progress(gens, "cma", int(es["gen"])) if progress else None
@@ -730,8 +750,70 @@ def _baseline(
         _save(
             path, **es, curve=np.asarray(curve), wall=np.asarray(wall0 + time.perf_counter() - t0)
         )
-    wall = wall0 + time.perf_counter() - t0
-    cma_final = curve[-1][2]
+    info = {
+        "method": "cma-es",
+        "popsize": lam,
+        "generations": gens,
+        "rollouts": gens * lam * c.n_members,
+        "training_ensemble": "fresh each generation",
+    }
+    return curve, wall0 + time.perf_counter() - t0, es["mean"], info
+
+
+def _run_nelder_mead(c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, progress):
+    """Nelder-Mead (:mod:`optimize.neldermead`) on one fixed training ensemble (the seed's
+    first, as BFGS's), its first simplex θ0 + baseline_sigma·e_i, until its evaluations reach
+    the budget: (held-out curve [evaluations, rollouts, loss] of the best vertex, wall s, best
+    vertex, result.json's method keys)."""
+    n = int(theta0.size)
+    max_evals = max(n + 2, int(budget / c.n_members))
+    eval_every = max(1, max_evals // 40)
+    dtype = theta0.dtype
+    key = jax.random.fold_in(jax.random.key(c.seed), 0)
+    f = jax.jit(lambda th, fl: obj(th, key, fl)[0])
+
+    def evaluate(x):
+        return float(f(obj.place(jnp.asarray(x, dtype)), fail_loss))
+
+    t0 = time.perf_counter()
+    if path.exists():
+        ck = dict(np.load(path, allow_pickle=False))
+        st = {k: ck[k] for k in ("sim", "fsim", "evals")}
+        curve = [list(r) for r in ck["curve"]]
+        wall0 = float(ck["wall"])
+        say(f"[tune] baseline: resuming Nelder-Mead at evaluation {int(st['evals'])}")
+    else:
+        curve = [[0, 0.0, h0]]
+        st = neldermead.init(evaluate, np.asarray(theta0), c.baseline_sigma)
+        wall0 = 0.0
+    say(f"[tune] baseline Nelder-Mead: {max_evals} evaluations x {c.n_members} members")
+    bar = Progress(max_evals, "nelder-mead", int(st["evals"])) if progress else None
+    last_eval = int(curve[-1][0])
+    while int(st["evals"]) < max_evals:
+        st = neldermead.iterate(evaluate, st)
+        e = int(st["evals"])
+        if e // eval_every > last_eval // eval_every or e >= max_evals:
+            h = float(jnp.mean(heldout_losses(jnp.asarray(st["sim"][0], dtype), fail_loss)))
+            curve.append([e, e * c.n_members, h])
+            last_eval = e
+        if bar:
+            bar.update(min(e, max_evals), f"best {st['fsim'][0]:.5g} held-out {curve[-1][2]:.5g}")
+        _save(
+            path, **st, curve=np.asarray(curve), wall=np.asarray(wall0 + time.perf_counter() - t0)
+        )
+    evals = int(st["evals"])
+    info = {
+        "method": "nelder-mead",
+        "evaluations": evals,
+        "rollouts": evals * c.n_members,
+        "training_ensemble": "fixed",
+    }
+    return curve, wall0 + time.perf_counter() - t0, st["sim"][0], info
+
+
+def _compare(obj, dtype, curve, wall, theta, info, grad_heldout, grad_final) -> dict:
+    """result.json's ``baseline``: its held-out curve against the gradient's, both ways."""
+    bl_final = curve[-1][2]
 
     def first(curve_rows, target, col=1):
         for r in curve_rows:
@@ -739,39 +821,36 @@ def _baseline(
                 return r[col]
         return None
 
-    cma_to_grad = first(curve, grad_final)
-    grad_to_cma = first(grad_heldout, cma_final)
+    bl_to_grad = first(curve, grad_final)
+    grad_to_bl = first(grad_heldout, bl_final)
     grad_to_grad = first(grad_heldout, grad_final)
-    if cma_to_grad is not None and grad_to_grad:
-        speedup, bound = cma_to_grad / grad_to_grad, "="
+    if bl_to_grad is not None and grad_to_grad:
+        speedup, bound = bl_to_grad / grad_to_grad, "="
     else:
-        speedup, bound = (lam * c.n_members * gens) / grad_to_grad if grad_to_grad else None, ">="
+        speedup, bound = info["rollouts"] / grad_to_grad if grad_to_grad else None, ">="
     # the other way round (issue 4's target): the rollouts the gradient needs to reach the best
-    # held-out loss CMA-ES found (its mean's held-out loss is not monotone), against the
-    # rollouts CMA-ES took to find it; both read off the held-out curves, so each is an upper
-    # bound by up to one evaluation interval
-    cma_best = min(r[2] for r in curve)
-    cma_to_best = first(curve, cma_best)
-    grad_to_best = first(grad_heldout, cma_best)
+    # held-out loss the baseline found (CMA-ES's mean's held-out loss is not monotone), against
+    # the rollouts the baseline took to find it; both read off the held-out curves, so each is
+    # an upper bound by up to one evaluation interval
+    bl_best = min(r[2] for r in curve)
+    bl_to_best = first(curve, bl_best)
+    grad_to_best = first(grad_heldout, bl_best)
     # (None when the gradient never got there, or when the start was already as good)
-    at_best = cma_to_best / grad_to_best if grad_to_best else None
+    at_best = bl_to_best / grad_to_best if grad_to_best else None
     return {
-        "method": "cma-es",
-        "popsize": lam,
-        "generations": gens,
-        "rollouts": gens * lam * c.n_members,
+        **info,
         "wall_s": wall,
-        "heldout_final_loss": cma_final,
+        "heldout_final_loss": bl_final,
         "params": obj.param_map.describe(
-            obj.param_map.to_params(jnp.asarray(es["mean"], dtype), obj.built.ctrl_params)
+            obj.param_map.to_params(jnp.asarray(theta, dtype), obj.built.ctrl_params)
         ),
-        "rollouts_to_reach_gradient_final": cma_to_grad,
+        "rollouts_to_reach_gradient_final": bl_to_grad,
         "gradient_rollouts_to_reach_its_final": grad_to_grad,
-        "gradient_rollouts_to_reach_baseline_final": grad_to_cma,
+        "gradient_rollouts_to_reach_baseline_final": grad_to_bl,
         "rollout_ratio_baseline_over_gradient": speedup,
         "rollout_ratio_is": bound,
-        "heldout_best_loss": cma_best,
-        "rollouts_to_reach_best": cma_to_best,
+        "heldout_best_loss": bl_best,
+        "rollouts_to_reach_best": bl_to_best,
         "gradient_rollouts_to_reach_baseline_best": grad_to_best,
         "rollout_ratio_at_baseline_best": at_best,
         "curve": curve,
@@ -840,7 +919,7 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
     axs[1].plot(ho[:, 1], ho[:, 2], "o-", label="gradient (optax)")
     if "baseline" in result:
         bc = np.asarray(result["baseline"]["curve"])
-        axs[1].plot(bc[:, 1], bc[:, 2], "s-", label="CMA-ES")
+        axs[1].plot(bc[:, 1], bc[:, 2], "s-", label=METHOD_LABELS[result["baseline"]["method"]])
     axs[1].set(xlabel="rollout-equivalents", ylabel="held-out loss", yscale="log", xscale="symlog")
     axs[1].legend()
     fig.tight_layout()
@@ -861,29 +940,30 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
 
 
 def baseline_summary(bl: dict) -> str:
-    """The CMA-ES comparison of ``result.json``'s ``baseline`` in words, both ways."""
+    """The baseline comparison of ``result.json``'s ``baseline`` in words, both ways."""
+    name = METHOD_LABELS[bl["method"]]
     ratio = bl["rollout_ratio_baseline_over_gradient"]
     if bl["gradient_rollouts_to_reach_its_final"] == 0:
         first = "no ratio: the gradient ended no better than its start"
     else:
-        first = f"CMA-ES / gradient rollouts to the gradient's final {bl['rollout_ratio_is']} {ratio:.3g}"
+        first = f"{name} / gradient rollouts to the gradient's final {bl['rollout_ratio_is']} {ratio:.3g}"
         if bl["rollout_ratio_is"] == ">=":
-            first += " (CMA-ES never reached it)"
+            first += f" ({name} never reached it)"
     if bl["rollouts_to_reach_best"] == 0:
-        second = "CMA-ES found nothing better than the start"
+        second = f"{name} found nothing better than the start"
     elif bl["gradient_rollouts_to_reach_baseline_best"] is None:
         second = (
-            f"the gradient never reached CMA-ES's best {bl['heldout_best_loss']:.5g} (found "
+            f"the gradient never reached {name}'s best {bl['heldout_best_loss']:.5g} (found "
             f"after {bl['rollouts_to_reach_best']:.0f} rollouts)"
         )
     else:
         second = (
-            f"CMA-ES's best {bl['heldout_best_loss']:.5g} after {bl['rollouts_to_reach_best']:.0f}"
+            f"{name}'s best {bl['heldout_best_loss']:.5g} after {bl['rollouts_to_reach_best']:.0f}"
             f" rollouts, the gradient after {bl['gradient_rollouts_to_reach_baseline_best']:.0f}"
             f" (ratio {bl['rollout_ratio_at_baseline_best']:.3g})"
         )
     return (
-        f"CMA-ES: held-out {bl['heldout_final_loss']:.5g} after {bl['rollouts']} rollouts "
+        f"{name}: held-out {bl['heldout_final_loss']:.5g} after {bl['rollouts']} rollouts "
         f"({bl['wall_s']:.0f} s); {first}; {second}"
     )
 
@@ -894,7 +974,7 @@ def main(args) -> int:
     chosen = f" (step {res['selected']['step']}, best on validation)" if "selected" in res else ""
     msg = (
         f"[tune] held-out loss {res['heldout_initial_loss']:.5g} -> {res['heldout_final_loss']:.5g}"
-        f"{chosen} in {res['steps']} steps ({res['wall_s']:.0f} s); params {res['params']}"
+        f"{chosen} in {res['steps_done']} steps ({res['wall_s']:.0f} s); params {res['params']}"
     )
     print(msg)
     if "baseline" in res:

@@ -13,7 +13,7 @@ from ahc_jax import cli
 from ahc_jax import delay as dl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
-from optimize import LossSpec, bfgs, cmaes, make_objective, value_and_grad
+from optimize import LossSpec, bfgs, cmaes, make_objective, neldermead, value_and_grad
 from optimize import objective as obj_mod
 from optimize import tune as tn
 from optimize.transforms import make_param_map
@@ -336,7 +336,7 @@ def test_baseline_summary_says_why_a_ratio_is_missing():
     """The CMA-ES line of `ahc tune` states each comparison, or why there is none (it printed
     "ratio >= None" when the gradient ended no better than its start)."""
     bl = {
-        "heldout_final_loss": 0.3, "rollouts": 960, "wall_s": 2.0,
+        "method": "cma-es", "heldout_final_loss": 0.3, "rollouts": 960, "wall_s": 2.0,
         "rollout_ratio_baseline_over_gradient": 0.5, "rollout_ratio_is": "=",
         "gradient_rollouts_to_reach_its_final": 640.0, "heldout_best_loss": 0.25,
         "rollouts_to_reach_best": 320.0, "gradient_rollouts_to_reach_baseline_best": 160.0,
@@ -350,6 +350,8 @@ def test_baseline_summary_says_why_a_ratio_is_missing():
     text = tn.baseline_summary(flat)
     assert "the gradient ended no better than its start" in text and "None" not in text
     assert "CMA-ES found nothing better than the start" in text
+    nm = tn.baseline_summary(never | {"method": "nelder-mead"})
+    assert nm.startswith("Nelder-Mead: held-out 0.3") and "CMA" not in nm
 
 
 def test_whitened_fir_basis_roundtrips_and_conditions_the_taps():
@@ -609,6 +611,73 @@ def test_auto_gradient_mode_is_a_rule_of_the_parameter_count(tmp_path):
     assert res["gradient_mode_used"] == "forward"
     cost = pytest.approx(float(ck["cost_ratio"]))
     assert res["gradient_mode_costs"] == {"forward": cost, "reverse": None}
+
+
+def _rough(x):
+    """A bowl with a deterministic jitter: Nelder-Mead's contractions fail on it and it shrinks."""
+    v = np.sin(x @ np.array([12.9898, 78.233, 37.719, 4.581])) * 43758.5453
+    return float(np.sum(x**2) + 0.5 * (v % 1.0))
+
+
+@pytest.mark.parametrize("name", ["rosen", "rough"])
+def test_nelder_mead_follows_scipys_simplices_and_resumes_from_its_state(tmp_path, name):
+    """optimize.neldermead against scipy.optimize.minimize(method="Nelder-Mead") from the same
+    first simplex: the same simplex and evaluation count after each number of iterations, on
+    the 4-D Rosenbrock function (reflections, expansions, contractions) and on a rough bowl
+    (shrinks too); a state saved to .npz and loaded continues identically."""
+    from scipy.optimize import minimize, rosen
+
+    f = rosen if name == "rosen" else _rough
+    x0 = np.array([-1.2, 1.0, 0.5, 2.0])
+    st = neldermead.init(f, x0, 0.5)
+    sim0 = st["sim"].copy()
+    assert int(st["evals"]) == 5
+    per_iter = []
+    for k in (1, 7, 40, 150):
+        while len(per_iter) < k:
+            e = int(st["evals"])
+            st = neldermead.iterate(f, st)
+            per_iter.append(int(st["evals"]) - e)
+        ref = minimize(
+            f, x0, method="Nelder-Mead",
+            # (SciPy counts the first simplex as iteration 1)
+            options={"initial_simplex": sim0, "maxiter": k + 1, "maxfev": 10**6, "xatol": 0, "fatol": 0},
+        )  # fmt: skip
+        assert np.allclose(st["sim"], ref.final_simplex[0], rtol=1e-13, atol=1e-15)
+        assert np.allclose(st["fsim"], ref.final_simplex[1], rtol=1e-13, atol=1e-300)
+        assert int(st["evals"]) == ref.nfev
+    assert st["fsim"][0] < 0.05 * f(x0)
+    counts = set(per_iter)  # 1: reflected; 2: expanded or contracted; 6 = n + 2: shrunk
+    assert counts == ({1, 2} if name == "rosen" else {1, 2, 6})
+    np.savez(tmp_path / "nm.npz", **{k: st[k] for k in ("sim", "fsim", "evals")})
+    loaded = dict(np.load(tmp_path / "nm.npz"))
+    a, b = neldermead.iterate(f, st), neldermead.iterate(f, loaded)
+    assert all(np.array_equal(a[k], b[k]) for k in ("sim", "fsim", "evals"))
+
+
+def test_nelder_mead_ranks_a_diverged_evaluation_last():
+    """A loss that is not finite (the closed loop diverged) is the worst vertex."""
+    st = neldermead.init(lambda x: np.nan if x[0] > 5 else float(x @ x), np.array([4.8, 0.0]), 1.0)
+    assert st["fsim"][-1] == np.inf and np.all(st["sim"][:-1, 0] <= 5)
+
+
+def test_tune_with_the_nelder_mead_baseline(tmp_path):
+    """baseline = "nelder-mead": run on the training ensemble of the seed, within the gradient
+    run's rollouts (plus at most one iteration), its held-out curve of the best vertex read
+    consistently, and named in the summary."""
+    tune = {**TUNE, "baseline": "nelder-mead", "steps": 8}
+    res = tn.tune(_sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune), tmp_path, progress=False)
+    bl = res["baseline"]
+    assert bl["method"] == "nelder-mead" and bl["training_ensemble"] == "fixed"
+    assert bl["rollouts"] == bl["evaluations"] * TUNE["n_members"]
+    n = 2  # kp, kd: an iteration takes at most n + 2 evaluations
+    budget = res["rollouts"] / TUNE["n_members"]
+    assert budget <= bl["evaluations"] < budget + n + 2
+    curve = np.asarray(bl["curve"])
+    assert curve[0, 2] == res["heldout_initial_loss"] and curve[-1, 0] == bl["evaluations"]
+    assert bl["heldout_final_loss"] == curve[-1, 2] < curve[0, 2]
+    assert bl["heldout_best_loss"] == curve[:, 2].min()
+    assert tn.baseline_summary(bl).startswith("Nelder-Mead: held-out")
 
 
 def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
