@@ -3,6 +3,7 @@ a tune that must lower the held-out loss, bad [tune] input."""
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -661,23 +662,47 @@ def test_nelder_mead_ranks_a_diverged_evaluation_last():
     assert st["fsim"][-1] == np.inf and np.all(st["sim"][:-1, 0] <= 5)
 
 
-def test_tune_with_the_nelder_mead_baseline(tmp_path):
+def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
     """baseline = "nelder-mead": run on the training ensemble of the seed, within the gradient
     run's rollouts (plus at most one iteration), its held-out curve of the best vertex read
-    consistently, and named in the summary."""
+    consistently, named in the summary; killed during the baseline, the run resumes to the
+    same baseline."""
     tune = {**TUNE, "baseline": "nelder-mead", "steps": 8}
-    res = tn.tune(_sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune), tmp_path, progress=False)
+    sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune)
+    res = tn.tune(sc, tmp_path / "full", progress=False)
     bl = res["baseline"]
     assert bl["method"] == "nelder-mead" and bl["training_ensemble"] == "fixed"
     assert bl["rollouts"] == bl["evaluations"] * TUNE["n_members"]
     n = 2  # kp, kd: an iteration takes at most n + 2 evaluations
-    budget = res["rollouts"] / TUNE["n_members"]
+    budget = int(res["rollouts"] / TUNE["n_members"])  # evaluations, rounded down
     assert budget <= bl["evaluations"] < budget + n + 2
     curve = np.asarray(bl["curve"])
     assert curve[0, 2] == res["heldout_initial_loss"] and curve[-1, 0] == bl["evaluations"]
     assert bl["heldout_final_loss"] == curve[-1, 2] < curve[0, 2]
     assert bl["heldout_best_loss"] == curve[:, 2].min()
     assert tn.baseline_summary(bl).startswith("Nelder-Mead: held-out")
+    calls = {"n": 0}
+    iterate = neldermead.iterate
+
+    def killed_after_5(evaluate, st):
+        calls["n"] += 1
+        if calls["n"] > 5:
+            raise KeyboardInterrupt
+        return iterate(evaluate, st)
+
+    # the gradient part done (the full run's last checkpoint, so the same budget: it follows
+    # the gradient's cost as timed at the start), the baseline killed after 5 iterations
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    shutil.copy(tmp_path / "full" / "checkpoint.npz", killed)
+    monkeypatch.setattr(neldermead, "iterate", killed_after_5)
+    with pytest.raises(KeyboardInterrupt):
+        tn.tune(sc, killed, resume=True, progress=False)
+    assert (killed / "baseline_checkpoint.npz").exists() and calls["n"] == 6
+    monkeypatch.setattr(neldermead, "iterate", iterate)
+    again = tn.tune(sc, killed, resume=True, progress=False)["baseline"]
+    assert again["curve"] == bl["curve"] and again["params"] == bl["params"]
+    assert again["evaluations"] == bl["evaluations"]
 
 
 def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
