@@ -510,14 +510,16 @@ def test_validation_selects_the_step_it_hands_over_and_resumes_exactly(tmp_path)
     ratio = resumed["gradient_cost_in_forward_passes"]  # timed by the killed run
     assert resumed["rollouts"] == pytest.approx(6 * 2 * ratio + 2 * 7, rel=1e-12)
     # patience = 1: the run stops at the first evaluation that does not lower the validation
-    # loss; up to there it is the full run (curves, selection), and a killed run resumes to it
+    # loss; up to there it is the full run (curves, selection), and --resume on a stopped run
+    # does not run on
     since = [i - int(np.argmin(val[: i + 1, 2])) for i in range(len(val))]
     stop = next(i for i, n in enumerate(since) if n >= 1)  # evaluation i is after step i here
     assert 1 < stop < 6
     patient = _sc(PD_POOR, t_final=4.0, delay=0.0, tune={**tune, "patience": 1})
-    with pytest.raises(KeyboardInterrupt):
-        tn.tune(patient, tmp_path / "patient", progress=False, _stop_after=1)
+    first = tn.tune(patient, tmp_path / "patient", progress=False)
+    assert int(np.load(tmp_path / "patient" / "checkpoint.npz")["stopped"]) == stop
     pat = tn.tune(patient, tmp_path / "patient", resume=True, progress=False)
+    assert pat["params"] == first["params"] and pat["validation_curve"] == first["validation_curve"]
     assert pat["stopped_early_at_step"] == stop == pat["steps_done"] and pat["patience"] == 1
     assert np.array_equal(np.asarray(pat["validation_curve"])[:, 2], val[: stop + 1, 2])
     assert pat["selected"]["step"] == int(np.argmin(val[: stop + 1, 2]))
