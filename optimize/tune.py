@@ -565,7 +565,6 @@ def tune(
         result["seeds"]["validation"] = c.validation_seed
     if c.baseline:
         result["baseline"] = _baseline(
-            sc,
             c,
             obj,
             theta0,
@@ -686,7 +685,6 @@ METHOD_LABELS = {"cma-es": "CMA-ES", "nelder-mead": "Nelder-Mead"}
 
 
 def _baseline(
-    sc,
     c,
     obj,
     theta0,
@@ -770,10 +768,10 @@ def _run_nelder_mead(c, obj, theta0, fail_loss, budget, h0, heldout_losses, path
     eval_every = max(1, max_evals // 40)
     dtype = theta0.dtype
     key = jax.random.fold_in(jax.random.key(c.seed), 0)
-    f = jax.jit(lambda th, fl: obj(th, key, fl)[0])
+    f = _placed(obj, obj)  # the tuner's forward pass, (loss, aux)
 
     def evaluate(x):
-        return float(f(obj.place(jnp.asarray(x, dtype)), fail_loss))
+        return float(f(jnp.asarray(x, dtype), key, fail_loss)[0])
 
     t0 = time.perf_counter()
     if path.exists():
