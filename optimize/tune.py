@@ -39,6 +39,13 @@ evaluated step whose θ is best on a validation ensemble of its own seed, not th
 early stopping for a run that walks over a stability edge late. The held-out set stays out of
 the choice, so its figure is not an optimistic one; the validation evaluations are charged to
 the rollouts.
+
+Rollouts are counted in forward passes of one member: a gradient counts as its cost timed at
+the start (the fastest of a few interleaved calls against the forward pass), and a baseline's
+budget is the gradient run's count. The timing moves with the shared machine's speed, and the
+baseline's budget and final value with it (the smc+ngpc JONSWAP run: 9.70 and 11.99 passes in
+two runs, the same gradient path); ``gradient_cost = C`` counts each gradient as C passes
+instead, so that a rerun gives the baseline the same budget.
 """
 
 from __future__ import annotations
@@ -94,6 +101,7 @@ TUNE_KEYS = {
     "validation_members",
     "validation_seed",
     "patience",
+    "gradient_cost",
 }
 
 
@@ -130,6 +138,9 @@ class TuneConfig:
     # select = "validation": stop once this many evaluations in a row have not lowered the
     # validation loss (0: run every step)
     patience: int = 0
+    # forward passes a gradient counts as in the rollouts (and so in a baseline's budget);
+    # None: the cost timed at the start, which moves with the machine's speed from run to run
+    gradient_cost: float | None = None
 
     @staticmethod
     def from_scenario(sc: scn.Scenario) -> TuneConfig:
@@ -155,6 +166,13 @@ class TuneConfig:
             c.truncate_s = scn._num("tune", "truncate_s", t["truncate_s"], nonneg=True)
         if "fail_loss" in t:
             c.fail_loss = scn._num("tune", "fail_loss", t["fail_loss"], positive=True)
+        if "gradient_cost" in t:
+            c.gradient_cost = scn._num("tune", "gradient_cost", t["gradient_cost"])
+            if c.gradient_cost < 1:
+                raise scn.ScenarioError(
+                    f"[tune] gradient_cost = {c.gradient_cost:g}: must be >= 1 (forward passes: "
+                    "a gradient includes its loss's forward pass)"
+                )
         if "params" in t:
             if not isinstance(t["params"], list) or not all(
                 isinstance(p, str) for p in t["params"]
@@ -333,7 +351,9 @@ def tune(
             "thetas": np.asarray(theta0)[None],
             "wall": np.asarray(0.0),
             "fail_loss": np.asarray(fail_loss),
-            "cost_ratio": np.asarray(t_g / t_f),
+            # the cost counted: [tune] gradient_cost, else the timed one
+            "cost_ratio": np.asarray(c.gradient_cost or t_g / t_f),
+            "cost_timed": np.asarray(t_g / t_f),
             "mode": np.asarray(mode),
             "forward_s": np.asarray(t_f),
             "initial_failed": np.asarray(np.mean(~np.isfinite(m0))),
@@ -352,6 +372,7 @@ def tune(
             )
     fail_loss = float(state["fail_loss"])
     ratio = float(state["cost_ratio"])
+    timed = float(state.get("cost_timed", ratio))  # checkpoints before gradient_cost: the same
     if str(state["mode"]) != mode:
         raise scn.ScenarioError(
             f"--resume: the checkpoint used gradient = {str(state['mode'])!r}, [tune] gradient = "
@@ -368,7 +389,8 @@ def tune(
     start = int(state["step"])
     say(
         f"[tune] {obj.built.controller.name}: tuning {', '.join(obj.param_map.names)} "
-        f"on '{c.loss}'; gradient ({mode} mode) = {ratio:.2f} forward passes; "
+        f"on '{c.loss}'; gradient ({mode} mode) = {ratio:.2f} forward passes"
+        f"{f' ([tune] gradient_cost; timed {timed:.2f})' if c.gradient_cost else ''}; "
         f"held-out loss at start {heldout[0][2]:.5g}"
     )
 
@@ -539,8 +561,10 @@ def tune(
         "gradient_mode": c.gradient,
         "gradient_mode_used": mode,
         # the mode used, timed at the start, in forward passes (the other: None, not timed)
-        "gradient_mode_costs": {m: (ratio if m == mode else None) for m in ("forward", "reverse")},
+        "gradient_mode_costs": {m: (timed if m == mode else None) for m in ("forward", "reverse")},
+        # what the rollouts count: [tune] gradient_cost ("config") or the timed cost ("timed")
         "gradient_cost_in_forward_passes": ratio,
+        "gradient_cost_from": "config" if c.gradient_cost else "timed",
         "forward_s": float(state["forward_s"]),
         "fail_loss": fail_loss,
         "initial_heldout_failed_fraction": float(state["initial_failed"]),

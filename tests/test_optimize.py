@@ -705,6 +705,17 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
     again = tn.tune(sc, killed, resume=True, progress=False)["baseline"]
     assert again["curve"] == bl["curve"] and again["params"] == bl["params"]
     assert again["evaluations"] == bl["evaluations"]
+    # gradient_cost: each gradient counted as that many forward passes, not as timed; the
+    # baseline's budget follows (8 steps of 2 members at 1.5 passes: 24 rollouts)
+    sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune={**tune, "gradient_cost": 1.5})
+    fixed = tn.tune(sc, tmp_path / "fixed", progress=False)
+    assert fixed["gradient_cost_from"] == "config" and res["gradient_cost_from"] == "timed"
+    assert fixed["gradient_cost_in_forward_passes"] == 1.5
+    assert fixed["gradient_mode_costs"][fixed["gradient_mode_used"]] > 1  # timed, reported
+    assert fixed["rollouts"] == pytest.approx(8 * TUNE["n_members"] * 1.5, rel=1e-12)
+    budget = int(fixed["rollouts"] / TUNE["n_members"])
+    assert budget <= fixed["baseline"]["evaluations"] < budget + n + 2
+    assert fixed["params"] == res["params"]  # the count does not touch the path
 
 
 def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
@@ -752,6 +763,8 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
         ({"validation_members": 8}, "[tune] validation_members: read only with select"),
         ({"patience": 2}, "[tune] patience: read only with select"),
         ({"select": "validation", "patience": 0}, "[tune] patience = 0: must be >= 1"),
+        ({"gradient_cost": 0.5}, "[tune] gradient_cost = 0.5: must be >= 1"),
+        ({"gradient_cost": "fast"}, "[tune] gradient_cost = 'fast': must be a number"),
     ],
 )
 def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
