@@ -259,6 +259,11 @@ class _Timer:
         return dt
 
 
+def _best_row(curve) -> int:
+    """Index of the first row with the lowest loss of a [step, rollouts, loss] curve."""
+    return int(np.argmin([r[2] for r in curve]))
+
+
 def _save(path: Path, **arrays) -> None:
     io.write_npz(path, **{k: np.asarray(v) for k, v in arrays.items()})
 
@@ -351,9 +356,7 @@ def tune(
             "thetas": np.asarray(theta0)[None],
             "wall": np.asarray(0.0),
             "fail_loss": np.asarray(fail_loss),
-            # the cost counted: [tune] gradient_cost, else the timed one
-            "cost_ratio": np.asarray(c.gradient_cost or t_g / t_f),
-            "cost_timed": np.asarray(t_g / t_f),
+            "cost_ratio": np.asarray(t_g / t_f),  # timed; the count may be gradient_cost
             "mode": np.asarray(mode),
             "forward_s": np.asarray(t_f),
             "initial_failed": np.asarray(np.mean(~np.isfinite(m0))),
@@ -371,8 +374,8 @@ def tune(
                 converged=np.asarray(0),
             )
     fail_loss = float(state["fail_loss"])
-    ratio = float(state["cost_ratio"])
-    timed = float(state.get("cost_timed", ratio))  # checkpoints before gradient_cost: the same
+    timed = float(state["cost_ratio"])
+    ratio = c.gradient_cost or timed  # what each gradient counts as, in forward passes
     if str(state["mode"]) != mode:
         raise scn.ScenarioError(
             f"--resume: the checkpoint used gradient = {str(state['mode'])!r}, [tune] gradient = "
@@ -469,7 +472,7 @@ def tune(
             if validating:
                 v = float(jnp.mean(validation_losses(theta, fail_loss)))
                 validation.append([step + 1, rollouts, v])
-                since = len(validation) - 1 - int(np.argmin([r[2] for r in validation]))
+                since = len(validation) - 1 - _best_row(validation)
                 if c.patience and since >= c.patience and not last:
                     # early stopping: this step is the run's last, evaluated and checkpointed
                     state["stopped"] = np.asarray(step + 1)
@@ -515,7 +518,7 @@ def tune(
     # lowest validation loss (the first such; the held-out curve has a row at the same step)
     selected = {}
     if validating:
-        iv = int(np.argmin([r[2] for r in validation]))
+        iv = _best_row(validation)
         sel = int(validation[iv][0])
         theta = jnp.asarray(thetas[sel], sc.dtype)
         selected = {
@@ -734,6 +737,16 @@ def _baseline(
     return _compare(obj, theta0.dtype, curve, wall, theta, info, grad_heldout, grad_final)
 
 
+def _load_baseline(path: Path, keys) -> tuple[dict, list, float] | None:
+    """(method state, held-out curve, wall s so far) from a baseline's checkpoint, or None
+    when there is none; the checkpoint is written once per generation / iteration (``_save``
+    of the state's ``keys`` with ``curve`` and ``wall``)."""
+    if not path.exists():
+        return None
+    ck = dict(np.load(path, allow_pickle=False))
+    return {k: ck[k] for k in keys}, [list(r) for r in ck["curve"]], float(ck["wall"])
+
+
 def _run_cma(c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, progress):
     """CMA-ES with per-generation training ensembles (the gradient's fresh keys): (held-out
     curve [generation, rollouts, loss], wall s, final mean, result.json's method keys)."""
@@ -744,16 +757,13 @@ def _run_cma(c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, p
     pobj = obj.batched(lam)  # the engine sizes its blocks for the population's vmap
     pop = jax.jit(jax.vmap(lambda th, k, fl: pobj(th, k, fl)[0], in_axes=(0, None, None)))
     train_key = jax.random.key(c.seed)
-    if path.exists():
-        ck = dict(np.load(path, allow_pickle=False))
-        es = {k: ck[k] for k in ("mean", "sigma", "C", "pc", "ps", "gen")}
-        curve = [list(r) for r in ck["curve"]]
-        wall0 = float(ck["wall"])
+    resumed = _load_baseline(path, ("mean", "sigma", "C", "pc", "ps", "gen"))
+    if resumed:
+        es, curve, wall0 = resumed
         say(f"[tune] baseline: resuming CMA-ES at generation {int(es['gen'])}")
     else:
         es = cmaes.init(np.asarray(theta0), c.baseline_sigma)
-        curve = [[0, 0.0, h0]]
-        wall0 = 0.0
+        curve, wall0 = [[0, 0.0, h0]], 0.0
     say(f"[tune] baseline CMA-ES: {gens} generations x {lam} candidates x {c.n_members} members")
     bar = Progress(gens, "cma", int(es["gen"])) if progress else None
     t0 = time.perf_counter()
@@ -798,16 +808,13 @@ def _run_nelder_mead(c, obj, theta0, fail_loss, budget, h0, heldout_losses, path
         return float(f(jnp.asarray(x, dtype), key, fail_loss)[0])
 
     t0 = time.perf_counter()
-    if path.exists():
-        ck = dict(np.load(path, allow_pickle=False))
-        st = {k: ck[k] for k in ("sim", "fsim", "evals")}
-        curve = [list(r) for r in ck["curve"]]
-        wall0 = float(ck["wall"])
+    resumed = _load_baseline(path, ("sim", "fsim", "evals"))
+    if resumed:
+        st, curve, wall0 = resumed
         say(f"[tune] baseline: resuming Nelder-Mead at evaluation {int(st['evals'])}")
     else:
-        curve = [[0, 0.0, h0]]
         st = neldermead.init(evaluate, np.asarray(theta0), c.baseline_sigma)
-        wall0 = 0.0
+        curve, wall0 = [[0, 0.0, h0]], 0.0
     say(f"[tune] baseline Nelder-Mead: {max_evals} evaluations x {c.n_members} members")
     bar = Progress(max_evals, "nelder-mead", int(st["evals"])) if progress else None
     last_eval = int(curve[-1][0])

@@ -669,7 +669,10 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
     run's rollouts (plus at most one iteration), its held-out curve of the best vertex read
     consistently, named in the summary; killed during the baseline, the run resumes to the
     same baseline."""
-    tune = {**TUNE, "baseline": "nelder-mead", "steps": 8}
+    # gradient_cost fixes the budget (8 steps of 2 members at 4 passes: 32 evaluations, more
+    # than the 5 iterations the kill below needs); with the timed cost (about 2 passes, less
+    # on a fast moment) the baseline could end within 5 iterations and the kill not happen
+    tune = {**TUNE, "baseline": "nelder-mead", "steps": 8, "gradient_cost": 4.0}
     sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune)
     res = tn.tune(sc, tmp_path / "full", progress=False)
     bl = res["baseline"]
@@ -692,8 +695,8 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return iterate(evaluate, st)
 
-    # the gradient part done (the full run's last checkpoint, so the same budget: it follows
-    # the gradient's cost as timed at the start), the baseline killed after 5 iterations
+    # the gradient part done (the full run's last checkpoint, so the same budget), the
+    # baseline killed after 5 iterations
     killed = tmp_path / "killed"
     killed.mkdir()
     shutil.copy(tmp_path / "full" / "checkpoint.npz", killed)
@@ -706,16 +709,18 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
     assert again["curve"] == bl["curve"] and again["params"] == bl["params"]
     assert again["evaluations"] == bl["evaluations"]
     # gradient_cost: each gradient counted as that many forward passes, not as timed; the
-    # baseline's budget follows (8 steps of 2 members at 1.5 passes: 24 rollouts)
-    sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune={**tune, "gradient_cost": 1.5})
-    fixed = tn.tune(sc, tmp_path / "fixed", progress=False)
-    assert fixed["gradient_cost_from"] == "config" and res["gradient_cost_from"] == "timed"
-    assert fixed["gradient_cost_in_forward_passes"] == 1.5
+    # baseline's budget follows (8 steps of 2 members at 4 passes: 64 rollouts)
+    timed_tune = {k: v for k, v in tune.items() if k != "gradient_cost"}
+    timed_sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune=timed_tune)
+    timed = tn.tune(timed_sc, tmp_path / "timed", progress=False)
+    fixed = res
+    assert fixed["gradient_cost_from"] == "config" and timed["gradient_cost_from"] == "timed"
+    assert fixed["gradient_cost_in_forward_passes"] == 4.0
     assert fixed["gradient_mode_costs"][fixed["gradient_mode_used"]] > 1  # timed, reported
-    assert fixed["rollouts"] == pytest.approx(8 * TUNE["n_members"] * 1.5, rel=1e-12)
+    assert fixed["rollouts"] == pytest.approx(8 * TUNE["n_members"] * 4.0, rel=1e-12)
     budget = int(fixed["rollouts"] / TUNE["n_members"])
     assert budget <= fixed["baseline"]["evaluations"] < budget + n + 2
-    assert fixed["params"] == res["params"]  # the count does not touch the path
+    assert fixed["params"] == timed["params"]  # the count does not touch the path
 
 
 def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
