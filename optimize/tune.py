@@ -604,6 +604,7 @@ def tune(
             say,
             progress,
         )
+        result["warnings"] += _short_budget_warning(c, result)
     result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
     _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
     return result
@@ -735,6 +736,29 @@ def _baseline(
         c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, progress
     )
     return _compare(obj, theta0.dtype, curve, wall, theta, info, grad_heldout, grad_final)
+
+
+def _short_budget_warning(c: TuneConfig, result: dict) -> list[str]:
+    """A warning when the gradient run stopped before its ``steps`` (BFGS converged, or
+    patience stopped it) and the baseline, whose budget is that run's rollouts, ended above
+    the gradient's held-out final: the baseline's figures are then those of a budget the
+    gradient's early stop cut short (on 4 FIR taps CMA-ES ended at 0.19 on such a budget and
+    at 0.065, where BFGS ended, with four times as much), so the comparison at the baseline's
+    best reads differently with more (5.5x against 9.6x there)."""
+    bl = result["baseline"]
+    stopped = result["converged_at_step"] or result.get("stopped_early_at_step")
+    # (within WORSE_THAN_BEST of the gradient's final is the curves' noise, not a shortfall)
+    if not stopped or bl["heldout_best_loss"] <= WORSE_THAN_BEST * result["heldout_final_loss"]:
+        return []
+    why = "converged" if result["converged_at_step"] else "stopped (patience)"
+    name = METHOD_LABELS[bl["method"]]
+    return [
+        f"the gradient run {why} at step {stopped} of {c.steps}, so {name}'s budget "
+        f"({c.baseline_budget:g} x its {result['rollouts']:.0f} rollout-equivalents) was cut "
+        f"short with it: {name}'s best {bl['heldout_best_loss']:.5g} is above the gradient's "
+        f"final {result['heldout_final_loss']:.5g}, and more rollouts could move it "
+        "([tune] baseline_budget gives it more)"
+    ]
 
 
 def _load_baseline(path: Path, keys) -> tuple[dict, list, float] | None:

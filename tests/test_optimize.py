@@ -588,12 +588,45 @@ def test_bfgs_run_ends_where_its_line_search_fails(tmp_path, monkeypatch):
 
     monkeypatch.setattr(bfgs, "search", search)
     tune = {**TUNE, "gradient": "reverse", "optimizer": "bfgs", "eval_every": 5}
+    # the baseline's budget is the 3 steps' rollouts (a fixed cost, so the same every run)
+    tune |= {"baseline": "nelder-mead", "gradient_cost": 3.0}
     res = tn.tune(_sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune), tmp_path, progress=False)
     assert res["converged_at_step"] == 3 and res["steps_done"] == 3 and len(calls) == 3
+    # Nelder-Mead on that short budget (the 3 steps' 36 rollouts) got below the gradient's
+    # final, so the early stop is not reported as a short budget
+    assert res["baseline"]["heldout_best_loss"] < res["heldout_final_loss"]
+    assert res["warnings"] == []
     assert [r[0] for r in res["heldout_curve"]] == [0, 3]
     hist = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
     assert hist.shape[0] == 3 and hist[-1, 5] == 3 and hist[-1, 3] == 0.0
     assert int(np.load(tmp_path / "checkpoint.npz")["step"]) == 3
+
+
+def test_a_baseline_budget_cut_short_by_an_early_stop_is_reported():
+    """When the gradient run stops early (BFGS converged, patience) the baseline's budget, the
+    gradient run's rollouts, stops with it: a baseline whose best then stays above the
+    gradient's final (by more than the curves' noise) is warned of, naming the knob."""
+    c = tn.TuneConfig(params=["taps"], steps=200, baseline="cma", baseline_budget=1.0)
+    bl = {"method": "cma-es", "heldout_best_loss": 0.1589}
+    res = {
+        "converged_at_step": 25,
+        "rollouts": 2359.4,
+        "heldout_final_loss": 0.0649,
+        "baseline": bl,
+    }
+    (w,) = tn._short_budget_warning(c, res)
+    assert w.startswith("the gradient run converged at step 25 of 200, so CMA-ES's budget (1 x ")
+    assert "its 2359 rollout-equivalents) was cut short" in w and "best 0.1589 is above" in w
+    assert w.endswith("([tune] baseline_budget gives it more)")
+    stopped = res | {"converged_at_step": None, "stopped_early_at_step": 100}
+    assert "stopped (patience) at step 100 of 200" in tn._short_budget_warning(c, stopped)[0]
+    # not warned: a run that used all its steps, a baseline within 10 % of the gradient's
+    # final (the 4-tap run with four times the budget: 0.064906 against 0.064899), or below it
+    assert tn._short_budget_warning(c, res | {"converged_at_step": None}) == []
+    assert (
+        tn._short_budget_warning(c, res | {"baseline": bl | {"heldout_best_loss": 0.064906}}) == []
+    )
+    assert tn._short_budget_warning(c, res | {"baseline": bl | {"heldout_best_loss": 0.05}}) == []
 
 
 def test_auto_gradient_mode_is_a_rule_of_the_parameter_count(tmp_path):
