@@ -753,11 +753,11 @@ def _short_budget_warning(c: TuneConfig, result: dict) -> list[str]:
     why = "converged" if result["converged_at_step"] else "stopped (patience)"
     name = METHOD_LABELS[bl["method"]]
     return [
-        f"the gradient run {why} at step {stopped} of {c.steps}, so {name}'s budget "
-        f"({c.baseline_budget:g} x its {result['rollouts']:.0f} rollout-equivalents) was cut "
-        f"short with it: {name}'s best {bl['heldout_best_loss']:.5g} is above the gradient's "
-        f"final {result['heldout_final_loss']:.5g}, and more rollouts could move it "
-        "([tune] baseline_budget gives it more)"
+        f"the gradient run {why} at step {stopped} of {c.steps}, and {name}'s budget "
+        f"({c.baseline_budget:g} x its {result['rollouts']:.0f} rollout-equivalents) ended "
+        f"with it: {name}'s best {bl['heldout_best_loss']:.5g} is above the gradient's final "
+        f"{result['heldout_final_loss']:.5g}, a figure of that budget, which more rollouts "
+        "could move ([tune] baseline_budget gives it more)"
     ]
 
 

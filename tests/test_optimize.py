@@ -615,8 +615,8 @@ def test_a_baseline_budget_cut_short_by_an_early_stop_is_reported():
         "baseline": bl,
     }
     (w,) = tn._short_budget_warning(c, res)
-    assert w.startswith("the gradient run converged at step 25 of 200, so CMA-ES's budget (1 x ")
-    assert "its 2359 rollout-equivalents) was cut short" in w and "best 0.1589 is above" in w
+    assert w.startswith("the gradient run converged at step 25 of 200, and CMA-ES's budget (1 x")
+    assert "its 2359 rollout-equivalents) ended with it" in w and "best 0.1589 is above" in w
     assert w.endswith("([tune] baseline_budget gives it more)")
     stopped = res | {"converged_at_step": None, "stopped_early_at_step": 100}
     assert "stopped (patience) at step 100 of 200" in tn._short_budget_warning(c, stopped)[0]
