@@ -22,6 +22,11 @@ from optimize.transforms import make_param_map
 JS = {"type": "jonswap", "hs": 3.0, "tp": 9.0, "rao": {"omega_n": 0.8, "zeta": 0.2}}
 SMC = {"type": "smc", "output": "payload", "predict": "harmonic"}
 SMC = {**SMC, "lam": 3.0, "k": 0.2, "phi": 0.05, "eta": 2.0}
+# the engine's own mechanisms (checkpoint plans, cache-sized blocks, truncation, sharding) are
+# tested on the FIR feed-forward: it has a crane filter (run per block under derivatives) and a
+# tap register in its state, and compiles in about 0.4x the time of SMC with its Smith
+# predictor (reverse mode, measured), which the controllers' own tests cover
+FIR4 = {"type": "fir", "n_taps": 4, "sample_s": 0.1}
 
 
 def _sc(controller=SMC, t_final=4.0, delay=0.3, tune=None, wave=JS):
@@ -90,13 +95,13 @@ import json, sys
 import jax, jax.numpy as jnp, numpy as np
 import ahc_jax
 sys.path.insert(0, sys.argv[1])
-from test_optimize import _sc
+from test_optimize import _sc, FIR4
 from optimize import LossSpec, make_objective
 loss = LossSpec.make("rms_payload_heave", {"rms_u": 0.01})
 out = {"devices": len(jax.devices())}
 res = {}
 for d in (1, 2):
-    obj = make_objective(_sc(t_final=2.0), None, loss, 4, devices=jax.devices()[:d])
+    obj = make_objective(_sc(FIR4, t_final=2.0), None, loss, 4, devices=jax.devices()[:d])
     th = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
     key = jax.random.key(5)
     (v, aux), g = jax.jit(obj.value_and_grad("forward"))(th, key, 10.0)
@@ -129,7 +134,7 @@ def test_tuner_objective_sharded_over_two_devices_matches_one(tmp_path):
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2
     np.testing.assert_allclose(out["two"], out["one"], rtol=1e-10, atol=1e-14)
-    assert all(np.isfinite(out["one"])) and any(abs(x) > 0 for x in out["one"][3:7])
+    assert all(np.isfinite(out["one"])) and all(abs(x) > 0 for x in out["one"][3:13])
 
 
 def test_truncation_limits_the_gradient_horizon():
@@ -137,7 +142,7 @@ def test_truncation_limits_the_gradient_horizon():
     key = jax.random.key(0)
     grads = {}
     for trunc in (0.0, 100.0, 0.5):
-        obj = make_objective(_sc(t_final=3.0), ["lam", "eta"], loss, 2, truncate_s=trunc)
+        obj = make_objective(_sc(FIR4, t_final=3.0), None, loss, 2, truncate_s=trunc)
         theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
         grads[trunc] = np.asarray(jax.jit(value_and_grad(obj))(theta, key, 10.0)[1])
     np.testing.assert_allclose(grads[100.0], grads[0.0], rtol=1e-10)  # window longer than run
@@ -169,7 +174,7 @@ def test_cache_sized_blocks_change_nothing():
     # into 100 by the default cap once an outer vmap of 64 (SimSpec.batch) widens the arrays
     sizes = ({"block_bytes": 1 << 30}, {"block_bytes": 2 * 8 * 60})
     for size in sizes + ({"block_steps": 100, "block_min_bytes": 1}, {"batch": 64}):
-        obj = make_objective(_sc(t_final=3.0), ["lam", "eta"], loss, 2, truncate_s=0.6)
+        obj = make_objective(_sc(FIR4, t_final=3.0), None, loss, 2, truncate_s=0.6)
         obj.built.spec = dataclasses.replace(obj.built.spec, **size)
         theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
         (v, _), g = jax.jit(value_and_grad(obj, "reverse"))(theta, key, 10.0)
@@ -182,9 +187,9 @@ def test_cache_sized_blocks_change_nothing():
 
 def test_checkpointing_schemes_give_the_same_gradients(monkeypatch):
     """SimSpec.checkpoint: blocks alone, √-nested super-blocks, or super-blocks for the first
-    blocks only, the same loss and reverse-mode gradient (Smith predictor with its own delay
-    line, truncation windows), and the same recorded run; "auto" puts the fewest blocks into
-    super-blocks that keep the stored rows within checkpoint_bytes."""
+    blocks only, the same loss and reverse-mode gradient (the FIR feed-forward's crane filter
+    per block and tap register, truncation windows), and the same recorded run; "auto" puts
+    the fewest blocks into super-blocks that keep the stored rows within checkpoint_bytes."""
     spec = ro.SimSpec(dt=1e-3, n_steps=100_000)
     mib = 1 << 20
     assert ro._checkpoint_plan(spec, 50, 500, 2048, 2, 1500) == (1, 0)  # 103 MB: blocks alone
@@ -210,7 +215,7 @@ def test_checkpointing_schemes_give_the_same_gradients(monkeypatch):
     with pytest.raises(ValueError, match="checkpoint = 'none'"):
         dataclasses.replace(spec, checkpoint="none")
     loss = LossSpec.make("rms_payload_heave")
-    obj = make_objective(_sc(t_final=4.0), ["lam", "k", "eta"], loss, 2, truncate_s=1.5)
+    obj = make_objective(_sc(FIR4, t_final=4.0), None, loss, 2, truncate_s=1.5)
     theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
     base = obj.built.spec
     plan = ro._checkpoint_plan
@@ -223,7 +228,7 @@ def test_checkpointing_schemes_give_the_same_gradients(monkeypatch):
         )
         (v, _), g = jax.jit(value_and_grad(obj, "reverse"))(theta, jax.random.key(0), 10.0)
         out.append(np.asarray([float(v), *np.asarray(g)]))
-        b = scn.build(_sc(t_final=4.0))
+        b = scn.build(_sc(FIR4, t_final=4.0))
         b.spec = dataclasses.replace(b.spec, checkpoint=obj.built.spec.checkpoint)
         traj.append(np.asarray(ro.simulate(*b.args()).traj.x))
     monkeypatch.setattr(ro, "_checkpoint_plan", plan)
