@@ -82,21 +82,25 @@ class LossSpec:
         return jnp.where(ok, jnp.where(ok, total, 0.0), fail_loss)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Objective:
     """f(θ, key, fail_loss) -> (mean loss, aux) over ``n_members`` members drawn from ``key``.
 
     With a ``mesh`` of several devices (axis "members"; e.g. one host device per CPU core) the
     members are split over them (``shard_map``) whenever their number divides evenly; the
     values are the same up to the order of the final sums.
+
+    Equal and hashed by identity: ``jax.jit`` keys its cache on the function, so an objective
+    (or its bound methods) that compared equal to another of the same parameters, loss and
+    member count would run the other's compiled rollout, whatever its scenario.
     """
 
-    sc: scn.Scenario = dataclasses.field(hash=False, compare=False)
-    built: scn.Built = dataclasses.field(hash=False, compare=False)
+    sc: scn.Scenario
+    built: scn.Built
     param_map: ParamMap
     loss: LossSpec
     n_members: int
-    mesh: jax.sharding.Mesh | None = dataclasses.field(default=None, hash=False, compare=False)
+    mesh: jax.sharding.Mesh | None = None
 
     def batched(self, k: int) -> Objective:
         """This objective for use under a vmap of ``k`` θ (SimSpec.batch): the same values,

@@ -85,6 +85,24 @@ def test_fir_taps_gradient_matches_finite_differences():
     np.testing.assert_allclose(g_rev, fd, rtol=1e-5, atol=1e-10)
 
 
+def test_objectives_of_different_scenarios_do_not_share_compiled_code():
+    """Two objectives alike in parameters, loss and member count but not in their sea: each
+    jitted (as the tuner jits its forward pass) gives its own loss, the eager one. Objectives
+    used to compare equal on those fields alone, and jax.jit, which keys its cache on the
+    function, ran the first one's rollout for the second."""
+    a = make_objective(_sc(PD_POOR, t_final=1.0, delay=0.0), ["kp", "kd"], n_members=2)
+    b = make_objective(
+        _sc(PD_POOR, t_final=1.0, delay=0.0, wave={**JS, "hs": 6.0}), ["kp", "kd"], n_members=2
+    )
+    theta = jnp.asarray(a.param_map.to_theta(a.built.ctrl_params))
+    key = jax.random.key(0)
+    eager = [float(o(theta, key, 10.0)[0]) for o in (a, b)]
+    jitted = [float(jax.jit(o)(theta, key, 10.0)[0]) for o in (a, b)]
+    assert eager[1] > 1.2 * eager[0]  # twice the wave height: a larger payload heave
+    np.testing.assert_allclose(jitted, eager, rtol=1e-12)
+    assert a != b and a == a and len({a, b}) == 2
+
+
 def test_array_leaf_of_the_wrong_shape_is_rejected():
     with pytest.raises(scn.ScenarioError, match=r"\[controller\] poles: must be an array of shape"):
         _sc({"type": "fl_pd", "output": "payload", "poles": [5.0, 6.0]})  # ρ = 3 poles
