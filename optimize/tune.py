@@ -54,6 +54,7 @@ import csv
 import io as _io
 import sys
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -69,7 +70,7 @@ from ahc_jax import simulate_cmd as simc
 from ahc_jax.progress import Progress
 
 from . import bfgs, cmaes, neldermead
-from .objective import LossSpec, auto_mode, make_objective
+from .objective import LossSpec, Objective, auto_mode, make_objective
 
 COST_REPEATS = 3  # timed calls of the forward pass and of the gradient at the start
 
@@ -279,10 +280,7 @@ def tune(
     out = Path(out)
     c = TuneConfig.from_scenario(sc)
     try:
-        loss_spec = LossSpec.make(c.loss, c.weights)
-        obj = make_objective(
-            sc, c.params, loss_spec, c.n_members, c.bounds, c.truncate_s, jax.devices()
-        )
+        obj, jitted = _objective(sc, c)
         theta0 = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params), sc.dtype)
     except ValueError as e:
         raise scn.ScenarioError(str(e)) from None
@@ -294,17 +292,17 @@ def tune(
             "or choose another --out"
         )
 
-    fwd = _placed(obj, obj)
+    fwd = _memo(jitted, "forward", lambda: _placed(obj, obj))
     # "auto": a rule of the parameter count (objective.auto_mode), so that a run is repeatable;
     # the mode used is timed at the start for the rollout count
     n_theta = int(theta0.size)
     mode = c.gradient if c.gradient != "auto" else auto_mode(n_theta)
-    vg = _placed(obj, obj.value_and_grad(mode))
-    heldout_losses = _ensemble_losses(obj, c.heldout_seed, c.heldout_members)
+    vg = _memo(jitted, ("gradient", mode), lambda: _placed(obj, obj.value_and_grad(mode)))
+    heldout_losses = _ensemble_losses(obj, c.heldout_seed, c.heldout_members, jitted)
     validating = c.select == "validation"
     if validating:
         assert c.validation_seed is not None
-        validation_losses = _ensemble_losses(obj, c.validation_seed, c.validation_members)
+        validation_losses = _ensemble_losses(obj, c.validation_seed, c.validation_members, jitted)
     train_key = jax.random.key(c.seed)
     opt, lr_fn = _optimizer(c)
     say = print if progress else (lambda *a, **k: None)
@@ -560,7 +558,7 @@ def tune(
         "controller": obj.built.controller.name,
         "loss": c.loss,
         "weights": c.weights,
-        "loss_terms": dict(loss_spec.terms),
+        "loss_terms": dict(obj.loss.terms),
         "gradient_mode": c.gradient,
         "gradient_mode_used": mode,
         # the mode used, timed at the start, in forward passes (the other: None, not timed)
@@ -676,6 +674,41 @@ def _heldout_report(
     return report, warnings
 
 
+#: the objectives of this process's recent runs and their jitted functions, by what builds
+#: them (:func:`_objective`): a run of the same problem again in one process (from Python: a
+#: resume, more steps, another optimiser, selection or baseline) reuses the traced and
+#: compiled functions. Measured, PD, 2 members × 4 s: a second run 8.2 s, 4.3 s of it
+#: compiling five functions again
+_RECENT: OrderedDict[str, tuple[Objective, dict]] = OrderedDict()
+RECENT_KEPT = 4
+
+
+def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
+    """(the run's objective, a memo of its jitted functions): a recent run's when the
+    scenario apart from its [tune] section, and what [tune] passes to make_objective, are the
+    same (the devices too)."""
+    rest = scn.Scenario(sc.name, {k: v for k, v in sc.raw.items() if k != "tune"}, sc.base_dir)
+    key = repr(
+        (scn.digest(rest), str(sc.base_dir), c.params, c.loss, c.weights, c.n_members)
+        + (c.bounds, c.truncate_s, jax.devices())
+    )
+    if key not in _RECENT:
+        loss = LossSpec.make(c.loss, c.weights)
+        obj = make_objective(sc, c.params, loss, c.n_members, c.bounds, c.truncate_s, jax.devices())
+        _RECENT[key] = (obj, {})
+        while len(_RECENT) > RECENT_KEPT:
+            _RECENT.popitem(last=False)
+    _RECENT.move_to_end(key)
+    return _RECENT[key]
+
+
+def _memo(jitted: dict, key, make):
+    """jitted[key], made by make() the first time."""
+    if key not in jitted:
+        jitted[key] = make()
+    return jitted[key]
+
+
 def _placed(obj, fn):
     """fn(θ, ...) jitted, θ first put where the optimiser's updates leave it
     (:meth:`Objective.place`): one input sharding for every call, so one compilation."""
@@ -683,12 +716,13 @@ def _placed(obj, fn):
     return lambda theta, *args: jitted(obj.place(theta), *args)
 
 
-def _ensemble_losses(obj, seed: int, n: int):
+def _ensemble_losses(obj, seed: int, n: int, jitted: dict | None = None):
     """(θ, fail_loss) -> per-member losses on the n-member ensemble of ``seed``: one jitted
     function per ensemble (the held-out one serves the tuner's curve, the package defaults'
-    figure and the baseline's; the validation one the selection)."""
+    figure and the baseline's; the validation one the selection), kept in ``jitted``."""
     key = jax.random.key(seed)
-    return _placed(obj, lambda th, fl: obj.per_member(th, key, fl, n)[0])
+    make = lambda: _placed(obj, lambda th, fl: obj.per_member(th, key, fl, n)[0])  # noqa: E731
+    return make() if jitted is None else _memo(jitted, ("ensemble", seed, n), make)
 
 
 def package_default_heldout(obj, heldout_losses, fail_loss: float, c: TuneConfig) -> float:

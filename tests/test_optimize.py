@@ -103,6 +103,27 @@ def test_objectives_of_different_scenarios_do_not_share_compiled_code():
     assert a != b and a == a and len({a, b}) == 2
 
 
+def test_a_run_of_the_same_problem_reuses_the_objective_and_its_jitted_functions():
+    """The tuner keeps its recent runs' objectives (and their jitted functions) by the scenario
+    apart from [tune] and what [tune] passes to make_objective: another number of steps or
+    optimiser reuses them, another sea, member count or parameter list does not."""
+    tune = {**TUNE, "steps": 3}
+    c_of = lambda sc: tn.TuneConfig.from_scenario(sc)  # noqa: E731
+    first = _sc(PD_POOR, t_final=1.0, delay=0.0, tune=tune)
+    obj, jitted = tn._objective(first, c_of(first))
+    jitted["probe"] = 1
+    same = _sc(PD_POOR, t_final=1.0, delay=0.0, tune={**tune, "steps": 7, "optimizer": "bfgs"})
+    assert tn._objective(same, c_of(same)) == (obj, {"probe": 1})
+    others = [
+        _sc(PD_POOR, t_final=1.0, delay=0.0, tune=tune, wave={**JS, "hs": 6.0}),
+        _sc(PD_POOR, t_final=1.0, delay=0.0, tune={**tune, "n_members": 3}),
+        _sc(PD_POOR, t_final=1.0, delay=0.0, tune={**tune, "params": ["kp"]}),
+    ]
+    for other in others:
+        assert tn._objective(other, c_of(other))[0] is not obj
+    assert len(tn._RECENT) <= tn.RECENT_KEPT
+
+
 def test_array_leaf_of_the_wrong_shape_is_rejected():
     with pytest.raises(scn.ScenarioError, match=r"\[controller\] poles: must be an array of shape"):
         _sc({"type": "fl_pd", "output": "payload", "poles": [5.0, 6.0]})  # ρ = 3 poles
@@ -316,7 +337,7 @@ def test_package_defaults_on_a_transform_bound_still_get_their_heldout_figure():
     transform's bound (no θ expresses it), so it is evaluated as parameters; on the same
     held-out members that gives what the θ path gives for a leaf it can express."""
     raw = {"type": "smc+ngpc", "output": "payload", "predict": "harmonic", "blend": 0.5, "k": 0.2}
-    sc = _sc(raw, t_final=2.0, tune={"heldout_members": 2, "heldout_seed": 3})
+    sc = _sc(raw, t_final=2.0, delay=0.0, tune={"heldout_members": 2, "heldout_seed": 3})
     c = tn.TuneConfig.from_scenario(sc)
     figures = {}
     for names in (["blend"], ["k"]):  # blend: the fallback; k: through θ (k shipped 0.5)
