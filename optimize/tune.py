@@ -292,7 +292,7 @@ def tune(
             "or choose another --out"
         )
 
-    fwd = _memo(jitted, "forward", lambda: _placed(obj, obj))
+    fwd = _placed(obj, obj)  # jax.jit caches on the function: the same objective, no retrace
     # "auto": a rule of the parameter count (objective.auto_mode), so that a run is repeatable;
     # the mode used is timed at the start for the rollout count
     n_theta = int(theta0.size)
