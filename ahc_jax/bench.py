@@ -213,20 +213,24 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
 
     blocks = dataclasses.replace(spec, checkpoint="blocks")
 
-    def loss_aux(args):
-        return loss(*args), ()
-
     from optimize.objective import value_and_grad
 
     fwd = jax.jit(loss)
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
     grad_gains = jax.jit(jax.grad(loss))
     grad_gains_blocks = jax.jit(jax.grad(lambda cp, p: loss(cp, p, blocks)))
-    # forward mode: one batched JVP per parameter (2 gains + 12 plant parameters)
-    grad_fwd = jax.jit(lambda cp, p: value_and_grad(loss_aux, "forward", 64)((cp, p)))
+    # forward mode: one batched JVP per parameter (2 gains + 12 plant parameters), the
+    # rollout's arrays sized for the tangent lanes (SimSpec.lanes), as the tuner and the
+    # sensitivities run it
+    n_gains, n_all = len(jax.tree.leaves(cp)), len(jax.tree.leaves((cp, plant)))
+    lanes_all = dataclasses.replace(spec, lanes=1 + n_all)
+    grad_fwd = jax.jit(
+        lambda cp, p: value_and_grad(lambda a: (loss(*a, lanes_all), ()), "forward", 64)((cp, p))
+    )
     # what the tuner uses for a handful of gains ("auto"): one JVP with a tangent per gain
+    lanes_gains = dataclasses.replace(spec, lanes=1 + n_gains)
     grad_gains_fwd = jax.jit(
-        lambda cp, p: value_and_grad(lambda c: (loss(c, p), ()), "forward", 64)(cp)
+        lambda cp, p: value_and_grad(lambda c: (loss(c, p, lanes_gains), ()), "forward", 64)(cp)
     )
     out: dict = {"gradient_rounds": rounds}
     runs = (

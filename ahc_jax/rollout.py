@@ -115,6 +115,12 @@ class SimSpec:
     # on it (see _member_chunks)
     member_bytes: int = 1 << 11
     member_min: int = 32
+    # how many lanes every array of the rollout carries: a forward-mode derivative with p
+    # tangents (vmapped over them, the primal unbatched: optimize.objective.value_and_grad)
+    # carries 1 + p, and the member chunks and blocks are sized for arrays that many times
+    # wider (PD's two gains, 256 members x 50 s: the forward-mode gradient 5-6 % faster in
+    # four processes). Results do not depend on it
+    lanes: int = 1
 
     def __post_init__(self):
         if self.checkpoint not in ("auto", "blocks", "nested"):
@@ -125,6 +131,8 @@ class SimSpec:
             raise ValueError(f"member_bytes = {self.member_bytes!r}: must be >= 0")
         if self.member_min < 1:
             raise ValueError(f"member_min = {self.member_min!r}: must be >= 1")
+        if self.lanes < 1:
+            raise ValueError(f"lanes = {self.lanes!r}: must be >= 1")
 
 
 def make_spec(
@@ -211,7 +219,7 @@ def _ensemble(
     itemsize = jnp.dtype(plant.equivalent_mass.dtype).itemsize
     # not under an outer vmap (spec.batch > 1): there chunks of 32 and 64 members ran 1.13x
     # faster at 8 sets x 512 members and 1.10x slower at 4 x 256 (PD, 10 s, wall time)
-    budget = spec.member_bytes if spec.batch == 1 else 0
+    budget = spec.member_bytes // spec.lanes if spec.batch == 1 else 0
     n_chunks, size = _member_chunks(n, itemsize, budget, spec.member_min)
     if n_chunks == 1:
         return _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model, True)
@@ -267,7 +275,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     mshape: tuple = (jax.tree.leaves(waves)[0].shape[0],) if batched else ()  # member axis
     lay = dl.with_aux(spec.layout, controller.aux_delay())
     # blocks sized to the cache: a truncation window of k spec blocks is k·split engine blocks
-    row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize * spec.batch
+    row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize * spec.batch * spec.lanes
     zero = jnp.zeros((), dtype)
     cstate0 = controller.init(ctrl_params, model, dt)
     fstate0 = controller.crane_init(ctrl_params, model, dt)

@@ -129,22 +129,25 @@ class Objective:
         assert self.mesh is not None
         return sh.over_members(fn, self.mesh, 2, 2, out_specs)
 
-    def _losses(self, theta, fail_loss, waves, keys, differentiated=False):
+    def _losses(self, theta, fail_loss, waves, keys, differentiated=False, lanes=1):
         cp = self.param_map.to_params(theta, self.built.ctrl_params)
-        return self.losses_of(cp, fail_loss, waves, keys, differentiated)
+        return self.losses_of(cp, fail_loss, waves, keys, differentiated, lanes)
 
-    def losses_of(self, cp, fail_loss, waves, keys, differentiated=False):
+    def losses_of(self, cp, fail_loss, waves, keys, differentiated=False, lanes=1):
         """(per-member losses, rollout result) of the controller parameters ``cp`` themselves,
-        not of a θ: also for values the transforms cannot express (a leaf on its bound)."""
+        not of a θ: also for values the transforms cannot express (a leaf on its bound).
+        ``lanes``: 1 + the tangents of a forward-mode derivative taken of it (SimSpec)."""
         b = self.built
         # under derivatives the crane filter runs per block (faster there, see SimSpec)
-        spec = dataclasses.replace(b.spec, prefilter=True) if differentiated else b.spec
+        spec = b.spec
+        if differentiated:
+            spec = dataclasses.replace(spec, prefilter=True, lanes=lanes)
         res = ro._ensemble(b.controller, spec, b.plant, cp, waves, b.sensors, b.window, keys)
         return self.loss.member(res.metrics, res.status, fail_loss), res
 
-    def _sums(self, theta, fail_loss, waves, keys, differentiated=False):
+    def _sums(self, theta, fail_loss, waves, keys, differentiated=False, lanes=1):
         """(Σ loss, Σ aux) over the given members."""
-        losses, res = self._losses(theta, fail_loss, waves, keys, differentiated)
+        losses, res = self._losses(theta, fail_loss, waves, keys, differentiated, lanes)
         aux = {
             "failed": jnp.sum((res.status != 0).astype(losses.dtype)),
             **{k: jnp.sum(res.metrics[k]) for k, _ in self.loss.terms},
@@ -183,10 +186,15 @@ class Objective:
         module-level :func:`value_and_grad`) and the sums are added across the mesh, so the
         derivative is never taken through the sharding itself."""
 
+        use = mode if mode != "auto" else auto_mode(self.param_map.size)
+        # forward mode carries a tangent per θ entry beside the primal through the rollout
+        lanes = 1 + self.param_map.size if use == "forward" else 1
+
         def local(theta, fail_loss, waves, keys):
-            return value_and_grad(lambda th: self._sums(th, fail_loss, waves, keys, True), mode)(
-                theta
-            )
+            def f(th):
+                return self._sums(th, fail_loss, waves, keys, True, lanes)
+
+            return value_and_grad(f, use)(theta)
 
         return lambda theta, key, fail_loss, n=None: self._mean(local, theta, key, fail_loss, n)
 

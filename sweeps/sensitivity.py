@@ -72,7 +72,8 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     dtype = b.plant.equivalent_mass.dtype
     mask = np.zeros(4)
     mask[delayed] = 1.0
-    spec = dataclasses.replace(b.spec, prefilter=True)  # f is only differentiated (SimSpec)
+    # f is only differentiated, in forward mode with a tangent per parameter (SimSpec)
+    spec = dataclasses.replace(b.spec, prefilter=True, lanes=1 + len(names))
 
     def f(s):
         upd = {n: getattr(b.plant, n) * s[i] for i, n in enumerate(names) if n != DELAY}

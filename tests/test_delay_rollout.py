@@ -127,7 +127,9 @@ def test_vmap_equals_loop():
 def test_member_chunks_change_nothing(monkeypatch):
     """SimSpec.member_bytes: an ensemble run in chunks of members (the last one filled by
     repeating the last member) gives the same results, time history and reverse- and
-    forward-mode gradients as in one piece; the checkpoint budget counts every chunk's rows."""
+    forward-mode gradients as in one piece, also with the chunks and blocks sized for
+    forward mode's tangent lanes (SimSpec.lanes); the checkpoint budget counts every chunk's
+    rows, lanes included."""
     assert ro._member_chunks(1024, 8, 1 << 11, 32) == (4, 256)
     assert ro._member_chunks(256, 8, 1 << 11, 32) == (1, 256)  # fits: one piece
     assert ro._member_chunks(1021, 8, 1 << 10, 32) == (8, 128)  # 3 members repeated
@@ -137,6 +139,8 @@ def test_member_chunks_change_nothing(monkeypatch):
         A.SimSpec(dt=1e-3, n_steps=10, member_bytes=-1)
     with pytest.raises(ValueError, match="member_min = 0"):
         A.SimSpec(dt=1e-3, n_steps=10, member_min=0)
+    with pytest.raises(ValueError, match="lanes = 0"):
+        A.SimSpec(dt=1e-3, n_steps=10, lanes=0)
     plant = pl.make_params()
     spec, frac = A.make_spec(1e-3, 1.5, {g: 0.2 for g in dl.GROUPS}, record=True, noise=True)
     ctrl = PD(output="payload")
@@ -174,7 +178,12 @@ def test_member_chunks_change_nothing(monkeypatch):
 
         grads.append(jax.jit(jax.grad(loss))(cp))
     grads.append(jax.jit(jax.jacfwd(loss))(cp))  # forward mode, in chunks
-    assert rows == [n * 8, 3 * 4 * 8, 3 * 4 * 8]  # every chunk's rows, the repeated too
+    # the same with the rows counted 3 lanes wide (2 tangents): chunks of one member
+    lanes = dataclasses.replace(chunks, record=False, lanes=3)
+    assert ro._member_chunks(n, 8, lanes.member_bytes // 3, 1) == (10, 1)
+    grads.append(jax.jit(jax.jacfwd(lambda c: loss(c, lanes)))(cp))
+    # every chunk's rows, the repeated too
+    assert rows == [n * 8, 3 * 4 * 8, 3 * 4 * 8, 10 * 1 * 8 * 3]
     for g in grads[1:]:
         for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(g), strict=True):
             np.testing.assert_allclose(float(b), float(a), rtol=1e-12)
