@@ -3,12 +3,14 @@
 Workload (issue 2): N members, each a regular wave a·sin(ωt + φ), a ~ U(0.4, 0.6) m,
 ω ~ U(4.5, 5.5) rad/s, φ ~ U(0, 2π); thesis plant, linear rope; PD u = −(0.5 z_m + 0.1 ż_m) on
 payload heave and rate measured with the delay; RK4, dt = 1 ms. Timings are after a warm-up
-call, with ``block_until_ready``; ratios are against the baseline run in the same call.
+call, with ``block_until_ready``; ratios are against the baseline run in the same call, the
+two timed in turn, each the fastest of a few rounds (:func:`fastest_in_turn`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -176,9 +178,10 @@ def ensemble_on(ctrl, spec, devices):
     return jax.jit(sh.over_members(run, sh.member_mesh(devices), 4, 2))
 
 
-def time_forward(n_traj, t_final, delay, dtype, n_devices=1, repeats=3):
-    """(n_steps, compile_s, run_s, result) of the forward pass on ``n_devices`` devices, the
-    members split over them; run_s is the fastest of ``repeats`` calls after a warm-up."""
+def compile_forward(n_traj, t_final, delay, dtype, n_devices=1):
+    """(n_steps, compile_s, call, result) of the forward pass on ``n_devices`` devices, the
+    members split over them: ``call()`` runs the compiled pass once more (the result is
+    that of the warm-up call)."""
     ctrl, spec, plant, cp, waves, sens, win, keys = ro._canonical(
         *_jax_setup(n_traj, t_final, delay, dtype)
     )
@@ -188,12 +191,20 @@ def time_forward(n_traj, t_final, delay, dtype, n_devices=1, repeats=3):
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     res = jax.block_until_ready(compiled(*args))  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    return spec.n_steps, compile_s, min(times), res
+    return spec.n_steps, compile_s, lambda: jax.block_until_ready(compiled(*args)), res
+
+
+def fastest_in_turn(calls: dict, rounds: int) -> dict[str, float]:
+    """The fastest of ``rounds`` calls of each function, called in turn (one of each per
+    round): the shared VM's speed drifts within seconds, and a ratio of two timings then
+    compares calls made under the same conditions."""
+    best = dict.fromkeys(calls, np.inf)
+    for _ in range(rounds):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
 
 
 def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, rounds=4):
@@ -250,19 +261,19 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
         mem = compiled[name].memory_analysis()
         if mem is not None:
             out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0))
+
     # The ratios are what counts, and the shared VM's speed drifts within seconds (the same
     # forward pass took 0.08-0.14 s in consecutive calls): the forward pass and the gains'
     # gradients are called in turn, ``rounds`` times, and each keeps its fastest call, so
     # that a ratio compares calls made under the same conditions. The 14-parameter
     # gradients (5-20 s each) are called once.
-    for r in range(rounds):
-        for name, _ in runs:
-            if r > 0 and not (name == "forward" or name.startswith("gradient_gains")):
-                continue
-            t0 = time.perf_counter()
-            jax.block_until_ready(compiled[name](cp, plant))
-            t = time.perf_counter() - t0
-            out[f"{name}_s"] = min(out.get(f"{name}_s", np.inf), t)
+    def caller(name):
+        return lambda: jax.block_until_ready(compiled[name](cp, plant))
+
+    in_turn = [n for n, _ in runs if n == "forward" or n.startswith("gradient_gains")]
+    once = [n for n, _ in runs if n not in in_turn]
+    for names, r in ((in_turn, rounds), (once, 1)):
+        out |= {f"{k}_s": v for k, v in fastest_in_turn({n: caller(n) for n in names}, r).items()}
     out["gradient_gains_over_forward"] = out["gradient_gains_s"] / out["forward_s"]
     out["gradient_gains_blocks_over_forward"] = out["gradient_gains_blocks_s"] / out["forward_s"]
     out["gradient_over_forward"] = out["gradient_s"] / out["forward_s"]
@@ -287,15 +298,22 @@ def run(
     grad_t_final=100.0,
     devices=2,
     progress=print,
+    rounds=3,
 ):
+    """The bench's figures (see the module docstring). The forward passes (one device, all
+    devices) and the two NumPy baselines are called in turn, ``rounds`` times, each keeping
+    its fastest call (:func:`fastest_in_turn`)."""
     dt_np = np.float64 if dtype == "float64" else np.float32
     jdtype = jnp.float64 if dtype == "float64" else jnp.float32
     n_dev = len(jax.devices())
     progress(f"[bench] JAX forward: {n_traj} members x {t_final} s, delay {delay} s, {dtype}")
-    n_steps, compile_s, run_s, res = time_forward(n_traj, t_final, delay, jdtype)
+    n_steps, compile_s, call, res = compile_forward(n_traj, t_final, delay, jdtype)
+    calls = {"jax": call}
     if n_dev > 1 and n_traj % n_dev == 0:
         progress(f"[bench] JAX forward, the members split over {n_dev} devices")
-        _, compile_all_s, run_all_s, res_all = time_forward(n_traj, t_final, delay, jdtype, n_dev)
+        _, compile_all_s, calls["jax_all"], res_all = compile_forward(
+            n_traj, t_final, delay, jdtype, n_dev
+        )
         same = bool(
             np.array_equal(np.asarray(res.status), np.asarray(res_all.status))
             and np.allclose(
@@ -306,7 +324,7 @@ def run(
             )
         )
     else:
-        n_dev, compile_all_s, run_all_s, same = 1, compile_s, run_s, True
+        n_dev, compile_all_s, same = 1, compile_s, True
     # A second call of the public entry point with new parameter values must not recompile:
     # measured, not assumed.
     ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, jdtype)
@@ -316,19 +334,22 @@ def run(
     jax.block_until_ready(ro.simulate_ensemble(ctrl, spec, plant, cp2, waves, sens, win, keys))
     recompiled = ro.simulate_ensemble._cache_size() != before
 
-    progress(f"[bench] NumPy baseline: {n_traj} members x {baseline_steps} steps")
+    progress(
+        f"[bench] NumPy baseline: {n_traj} members x {baseline_steps} steps, timed in turn "
+        f"with the JAX runs ({rounds} rounds)"
+    )
     a, om, ph = workload(n_traj, dt_np)
-    np_s = {}
     for every in (False, True):  # Σ Δl² alone, then the JAX run's 15 metric terms
         args = (a, om, ph, baseline_steps, 1e-3, int(round(delay / 1e-3)), dt_np, every)
         numpy_baseline(*args[:3], 50, *args[4:])  # warm-up
-        t0 = time.perf_counter()
-        numpy_baseline(*args)
-        np_s[every] = time.perf_counter() - t0
+        calls["numpy_all_metrics" if every else "numpy"] = functools.partial(numpy_baseline, *args)
+    best = fastest_in_turn(calls, rounds)
+    run_s = best["jax"]
+    run_all_s = best.get("jax_all", run_s)
     rate = n_traj * n_steps / run_s
     rate_all = n_traj * n_steps / run_all_s
-    np_rate = n_traj * baseline_steps / np_s[False]
-    np_rate_same = n_traj * baseline_steps / np_s[True]
+    np_rate = n_traj * baseline_steps / best["numpy"]
+    np_rate_same = n_traj * baseline_steps / best["numpy_all_metrics"]
     # RK4 step cost: ≈ 4 stages × ~40 flops of plant + ~30 for the wave/PD/metrics per step.
     flops_per_step = 190
     peak = peak_flops(dtype)
@@ -364,6 +385,7 @@ def run(
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "versions": io.versions(),  # like every result file's meta
         "seed": 0,  # the workload's members (bench.workload)
+        "rounds": rounds,  # the forward passes and NumPy's, timed in turn (fastest_in_turn)
     }
     if gradient:
         progress(f"[bench] gradient: {grad_members} members x {grad_t_final} s")

@@ -118,8 +118,9 @@ class SimSpec:
     # how many lanes every array of the rollout carries: a forward-mode derivative with p
     # tangents (vmapped over them, the primal unbatched: optimize.objective.value_and_grad)
     # carries 1 + p, and the member chunks and blocks are sized for arrays that many times
-    # wider (PD's two gains, 256 members x 50 s: the forward-mode gradient 5-6 % faster in
-    # four processes). Results do not depend on it
+    # wider (the forward-mode gradient w.r.t. PD's two gains, 256 members x 50 s, 12 % faster
+    # in two processes; w.r.t. 14 parameters, x 20 s, 12 % and 16 %). Results do not depend
+    # on it
     lanes: int = 1
 
     def __post_init__(self):
