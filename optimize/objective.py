@@ -8,9 +8,10 @@ ensemble of crane-tip histories drawn from a key, as a function of the unconstra
 - A member whose run failed (diverged, non-finite) counts ``fail_loss``, a constant: its
   metrics are over the steps before failure and would otherwise reward instability.
 
-Gradients (:func:`value_and_grad`): forward mode (one batched JVP with a tangent per θ entry)
-costs about one forward pass for the handful of gains a controller has and needs no
-checkpointing; reverse mode (checkpointed blocks) is used when θ is large.
+Gradients (:func:`value_and_grad`): forward mode (one batched JVP with a tangent per θ entry,
+the rollout's arrays sized for the 1 + p lanes: ``SimSpec.lanes``) needs no checkpointing and
+costs about 1 + 1.2 p forward passes (PD's two gains, the bench: 3.2-3.5); reverse mode
+(checkpointed blocks) is used beyond two parameters (see :data:`AUTO_MAX_FORWARD`).
 """
 
 from __future__ import annotations
