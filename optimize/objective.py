@@ -9,9 +9,9 @@ ensemble of crane-tip histories drawn from a key, as a function of the unconstra
   metrics are over the steps before failure and would otherwise reward instability.
 
 Gradients (:func:`value_and_grad`): forward mode (one batched JVP with a tangent per θ entry,
-the rollout's arrays sized for the 1 + p lanes: ``SimSpec.lanes``) needs no checkpointing and
-costs about 1 + 1.2 p forward passes (PD's two gains, the bench: 3.2-3.5); reverse mode
-(checkpointed blocks) is used beyond two parameters (see :data:`AUTO_MAX_FORWARD`).
+the rollout's arrays sized for the 1 + p lanes: ``SimSpec.lanes``) needs no checkpointing; in
+the bench it costs 3.2-3.5 forward passes for PD's two gains and 35-38 for 14 parameters, so
+"auto" takes reverse mode (checkpointed blocks) beyond two (see :data:`AUTO_MAX_FORWARD`).
 """
 
 from __future__ import annotations
