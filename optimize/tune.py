@@ -3,8 +3,8 @@ through the whole closed loop, over fresh ensembles each step, judged on a held-
 optionally a black-box baseline on the same objective and budget: CMA-ES on the same
 per-generation ensembles, or Nelder-Mead (a hand-rolled SciPy loop's method) on one fixed one.
 
-Outputs in DIR: ``result.json``, ``tuned.toml`` (runnable by ``ahc simulate``),
-``history.csv``, ``loss.png`` (loss curves, and held-out loss against rollouts for both
+Outputs in DIR: ``result.json``, ``tuned.toml`` (runnable by ``ahc simulate``), with a
+baseline ``baseline.toml`` (the baseline's final parameters, as runnable), ``history.csv``, ``loss.png`` (loss curves, and held-out loss against rollouts for both
 methods), ``before_after.png`` (a held-out member's Δl and payload heave before and after).
 ``checkpoint.npz`` (and ``baseline_checkpoint.npz``) are written as it goes; a killed run
 continues with ``--resume`` and ends where an uninterrupted run would (the per-step ensembles
@@ -602,7 +602,8 @@ def tune(
             say,
             progress,
         )
-        result["warnings"] += _short_budget_warning(c, result)
+        result["baseline"]["toml"] = BASELINE_TOML
+        result["warnings"] += _short_budget_warning(c, result) + _baseline_lower_warning(result)
     result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
     _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
     return result
@@ -795,6 +796,25 @@ def _short_budget_warning(c: TuneConfig, result: dict) -> list[str]:
     ]
 
 
+#: the baseline's final parameters as a scenario, beside tuned.toml (the gradient's)
+BASELINE_TOML = "baseline.toml"
+
+
+def _baseline_lower_warning(result: dict) -> list[str]:
+    """A warning when the baseline's final parameters gave a held-out loss clearly below those
+    tuned.toml hands over (by more than the curves' noise, :data:`WORSE_THAN_BEST`): on a few
+    gains CMA-ES often ends lower, and a user should then know that baseline.toml has them."""
+    bl = result["baseline"]
+    if result["heldout_final_loss"] <= WORSE_THAN_BEST * bl["heldout_final_loss"]:
+        return []
+    name = METHOD_LABELS[bl["method"]]
+    return [
+        f"{name}'s final parameters gave a lower held-out loss than the gradient's "
+        f"({bl['heldout_final_loss']:.5g} against {result['heldout_final_loss']:.5g}): they "
+        f"are in {BASELINE_TOML}, tuned.toml has the gradient's"
+    ]
+
+
 def _load_baseline(path: Path, keys) -> tuple[dict, list, float] | None:
     """(method state, held-out curve, wall s so far) from a baseline's checkpoint, or None
     when there is none; the checkpoint is written once per generation / iteration (``_save``
@@ -981,6 +1001,17 @@ def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_f
         )
     header += "".join(f"# warning: {w}\n" for w in result["warnings"])
     io.write_text(out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"])))
+    if "baseline" in result:
+        bl = result["baseline"]
+        io.write_text(
+            out / BASELINE_TOML,
+            f"# Found by the {METHOD_LABELS[bl['method']]} baseline of `ahc tune` "
+            f"({bl['rollouts']} rollouts, loss '{c.loss}'), its final parameters:\n"
+            f"# held-out loss {result['heldout_initial_loss']:.6g} -> "
+            f"{bl['heldout_final_loss']:.6g} (the gradient's, tuned.toml: "
+            f"{result['heldout_final_loss']:.6g})\n"
+            + io.toml_dumps(tuned_scenario(sc, bl["params"])),
+        )
     buf = _io.StringIO()
     w = csv.writer(buf)
     w.writerow(["step", "loss", "grad_norm", "learning_rate", "rollouts", "stepped_back"])
@@ -1071,8 +1102,10 @@ def main(args) -> int:
         print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:
         print(f"[tune] note (tuned parameters, held-out member 0): {note}")
+    also = f", {BASELINE_TOML}" if "baseline" in res else ""
     print(
-        f"[tune] wrote {args.out}/result.json, tuned.toml, history.csv, loss.png, before_after.png"
+        f"[tune] wrote {args.out}/result.json, tuned.toml{also}, history.csv, loss.png, "
+        "before_after.png"
     )
     return 0
 

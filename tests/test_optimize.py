@@ -502,6 +502,7 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     assert resumed["heldout_final_loss"] == full["heldout_final_loss"]
     for f in ("result.json", "tuned.toml", "history.csv", "loss.png", "before_after.png"):
         assert (tmp_path / "full" / f).exists()
+    assert not (tmp_path / "full" / "baseline.toml").exists()  # no baseline in this run
     # the tuned parameters' run on held-out member 0, with `ahc simulate`'s notes
     tuned = full["tuned_heldout_member0"]
     assert tuned["metrics"]["status"] == "ok" and isinstance(tuned["notes"], list)
@@ -763,6 +764,10 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
     assert bl["heldout_final_loss"] == curve[-1, 2] < curve[0, 2]
     assert bl["heldout_best_loss"] == curve[:, 2].min()
     assert tn.baseline_summary(bl).startswith("Nelder-Mead: held-out")
+    path = tmp_path / "full" / "baseline.toml"
+    found = scn.load(path)
+    assert path.read_text().startswith("# Found by the Nelder-Mead")
+    assert {k: found.section("controller")[k] for k in bl["params"]} == pytest.approx(bl["params"])
     calls = {"n": 0}
     iterate = neldermead.iterate
 
@@ -823,6 +828,25 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
     tuned = scn.load(tmp_path / "tuned.toml")
     assert tuned.section("controller")["taps"] == pytest.approx(res["params"]["taps"])
     assert len(res["params"]["taps"]) == 6
+    # the baseline's final parameters, as runnable as tuned.toml
+    assert bl["toml"] == "baseline.toml"
+    text = (tmp_path / "baseline.toml").read_text()
+    assert text.startswith("# Found by the CMA-ES baseline")
+    assert f"{bl['heldout_final_loss']:.6g} (the gradient's, tuned.toml: " in text
+    found = scn.load(tmp_path / "baseline.toml")
+    scn.validate(found)
+    assert found.section("controller")["taps"] == pytest.approx(bl["params"]["taps"])
+    assert found.section("controller")["taps"] != pytest.approx(res["params"]["taps"])
+
+
+def test_a_baseline_ending_lower_is_warned_of():
+    """result.json's warnings say so when the baseline's final parameters gave a held-out loss
+    more than the curves' noise (10 %) below the gradient's, and name baseline.toml."""
+    bl = {"method": "cma-es", "heldout_final_loss": 0.19}
+    (w,) = tn._baseline_lower_warning({"heldout_final_loss": 0.25, "baseline": bl})
+    assert "CMA-ES's final parameters" in w and "0.19 against 0.25" in w and "baseline.toml" in w
+    for grad in (0.20, 0.19, 0.15):  # within 10 % above, equal, below
+        assert tn._baseline_lower_warning({"heldout_final_loss": grad, "baseline": bl}) == []
 
 
 @pytest.mark.parametrize(
