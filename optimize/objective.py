@@ -228,7 +228,10 @@ def make_objective(
 #: passes): 2 gains, PD 256 members × 100 s, forward 3.3–4.9 against reverse 4.1–5.3, forward
 #: the cheaper in each of seven bench runs; 4 SMC gains, forward / reverse 5.93 / 4.25 (JONSWAP,
 #: harmonic prediction), 1.79 / 1.75 and 1.69 / 2.08 (Wiener), 3.08 / 3.05 and 2.91 / 3.15
-#: (W1): close, and a JVP per parameter grows with their number
+#: (W1): close, and a JVP per parameter grows with their number. Measured again with forward
+#: mode's arrays sized for its lanes (``SimSpec.lanes``; the shipped configs' objectives, one
+#: process, fastest of 5 calls in turn): forward / reverse 4.34 / 3.38 (W1), 5.33 / 4.05
+#: (harmonic), 2.56 / 2.08 (Wiener): reverse the cheaper for four gains on all three
 AUTO_MAX_FORWARD = 2
 
 
