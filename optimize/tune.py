@@ -4,8 +4,9 @@ optionally a black-box baseline on the same objective and budget: CMA-ES on the 
 per-generation ensembles, or Nelder-Mead (a hand-rolled SciPy loop's method) on one fixed one.
 
 Outputs in DIR: ``result.json``, ``tuned.toml`` (runnable by ``ahc simulate``), with a
-baseline ``baseline.toml`` (the baseline's final parameters, as runnable), ``history.csv``, ``loss.png`` (loss curves, and held-out loss against rollouts for both
-methods), ``before_after.png`` (a held-out member's Δl and payload heave before and after).
+baseline ``baseline.toml`` (the baseline's final parameters, as runnable), ``history.csv``,
+``loss.png`` (loss curves, and held-out loss against rollouts for both methods),
+``before_after.png`` (a held-out member's Δl and payload heave before and after).
 ``checkpoint.npz`` (and ``baseline_checkpoint.npz``) are written as it goes; a killed run
 continues with ``--resume`` and ends where an uninterrupted run would (the per-step ensembles
 come from ``fold_in(seed, step)``, the optimiser state is saved exactly).

@@ -638,9 +638,13 @@ def test_bfgs_run_ends_where_its_line_search_fails(tmp_path, monkeypatch):
     res = tn.tune(_sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune), tmp_path, progress=False)
     assert res["converged_at_step"] == 3 and res["steps_done"] == 3 and len(calls) == 3
     # Nelder-Mead on that short budget (the 3 steps' 36 rollouts) got below the gradient's
-    # final, so the early stop is not reported as a short budget
-    assert res["baseline"]["heldout_best_loss"] < res["heldout_final_loss"]
-    assert res["warnings"] == []
+    # final, so the early stop is not reported as a short budget; its final parameters did
+    # better than the gradient's by more than 10 %, which is (baseline.toml has them)
+    bl = res["baseline"]
+    assert bl["heldout_best_loss"] < res["heldout_final_loss"]
+    assert res["heldout_final_loss"] > tn.WORSE_THAN_BEST * bl["heldout_final_loss"]
+    assert res["warnings"] == tn._baseline_lower_warning(res) != []
+    assert "# warning: Nelder-Mead's final parameters" in (tmp_path / "tuned.toml").read_text()
     assert [r[0] for r in res["heldout_curve"]] == [0, 3]
     hist = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
     assert hist.shape[0] == 3 and hist[-1, 5] == 3 and hist[-1, 3] == 0.0
