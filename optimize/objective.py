@@ -122,6 +122,12 @@ class Objective:
             return jax.device_put(theta, jax.devices()[0])
         return jax.device_put(theta, jax.sharding.NamedSharding(self.mesh, P()))
 
+    def jit(self, fn):
+        """fn(θ, ...) jitted, θ first :meth:`place`-d: one input sharding for every call, so
+        one compilation (the tuner's forward pass, gradient, ensemble losses, baselines)."""
+        jitted = jax.jit(fn)
+        return lambda theta, *args: jitted(self.place(theta), *args)
+
     def _sharded(self, n: int) -> bool:
         return sh.splits(self.mesh, n)
 

@@ -51,8 +51,6 @@ instead, so that a rerun gives the baseline the same budget.
 
 from __future__ import annotations
 
-import csv
-import io as _io
 import sys
 import time
 from collections import OrderedDict
@@ -67,11 +65,11 @@ import optax
 
 from ahc_jax import outputs as io
 from ahc_jax import scenario as scn
-from ahc_jax import simulate_cmd as simc
 from ahc_jax.progress import Progress
 
-from . import bfgs, cmaes, neldermead
+from . import baselines, bfgs, report
 from .objective import LossSpec, Objective, auto_mode, make_objective
+from .report import tuned_scenario
 
 COST_REPEATS = 3  # timed calls of the forward pass and of the gradient at the start
 
@@ -266,10 +264,6 @@ def _best_row(curve) -> int:
     return int(np.argmin([r[2] for r in curve]))
 
 
-def _save(path: Path, **arrays) -> None:
-    io.write_npz(path, **{k: np.asarray(v) for k, v in arrays.items()})
-
-
 def tune(
     sc: scn.Scenario, out: Path, resume: bool = False, progress=True, _stop_after=None
 ) -> dict:
@@ -293,12 +287,12 @@ def tune(
             "or choose another --out"
         )
 
-    fwd = _placed(obj, obj)  # jax.jit caches on the function: the same objective, no retrace
+    fwd = obj.jit(obj)  # jax.jit caches on the function: the same objective, no retrace
     # "auto": a rule of the parameter count (objective.auto_mode), so that a run is repeatable;
     # the mode used is timed at the start for the rollout count
     n_theta = int(theta0.size)
     mode = c.gradient if c.gradient != "auto" else auto_mode(n_theta)
-    vg = _memo(jitted, ("gradient", mode), lambda: _placed(obj, obj.value_and_grad(mode)))
+    vg = _memo(jitted, ("gradient", mode), lambda: obj.jit(obj.value_and_grad(mode)))
     heldout_losses = _ensemble_losses(obj, c.heldout_seed, c.heldout_members, jitted)
     validating = c.select == "validation"
     if validating:
@@ -507,7 +501,7 @@ def tune(
                     bfgs_f=np.asarray(bf_f),
                     bfgs_g=bf_g,
                 )
-            _save(ck_path, **state)
+            io.write_npz(ck_path, **state)
         if _stop_after and done_here >= _stop_after and not last:
             raise KeyboardInterrupt
     wall_grad = wall0 + time.perf_counter() - t_run
@@ -534,7 +528,7 @@ def tune(
     params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
 
     package = package_default_heldout(obj, heldout_losses, fail_loss, c)
-    best, warnings = _heldout_report(
+    best, warnings = report.heldout_report(
         obj,
         heldout,
         thetas,
@@ -590,7 +584,7 @@ def tune(
         result["stopped_early_at_step"] = int(state.get("stopped", 0)) or None
         result["seeds"]["validation"] = c.validation_seed
     if c.baseline:
-        result["baseline"] = _baseline(
+        result["baseline"] = baselines.run(
             c,
             obj,
             theta0,
@@ -603,77 +597,13 @@ def tune(
             say,
             progress,
         )
-        result["baseline"]["toml"] = BASELINE_TOML
-        result["warnings"] += _short_budget_warning(c, result) + _baseline_lower_warning(result)
+        result["baseline"]["toml"] = report.BASELINE_TOML
+        result["warnings"] += report.short_budget_warning(
+            c, result
+        ) + report.baseline_lower_warning(result)
     result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
-    _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
+    report.write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
     return result
-
-
-#: result.json's metrics of the tuned parameters on the first held-out member
-TUNED_RUN_KEYS = (
-    "status",
-    "rms_rope_extension",
-    "max_abs_rope_extension",
-    "rms_payload_heave",
-    "compensation_efficiency",
-    "slack_fraction",
-    "saturation_fraction",
-    "max_abs_u",
-)
-
-#: the held-out loss ending this much above its best evaluation is reported (between
-#: evaluations on a plateau it moves by about ±2 %)
-WORSE_THAN_BEST = 1.1
-
-
-def _heldout_report(
-    obj, heldout, thetas, final_members, final=None, selected=None, validation=None
-) -> tuple[dict, list]:
-    """What result.json says of the held-out ensemble beyond its curve: the fraction of its
-    members that diverge with the tuned parameters (``final_members``: per-member losses, NaN
-    for a diverged one), the curve's best evaluation and its parameters, and a warning for each
-    of: held-out members that diverge, and a held-out loss of the tuned parameters (``final``,
-    default the curve's last) above the curve's best. The tuner never selects on the held-out
-    set: tuned.toml has the last parameters, or those of step ``selected`` (chosen on the
-    ``validation`` curve, whose losses must then differ from the held-out ones for the held-out
-    figure to be independent of the choice: warned of when they do not)."""
-    ho = np.asarray(heldout)
-    i = int(np.argmin(ho[:, 2]))
-    step = int(ho[i, 0])
-    th = jnp.asarray(thetas[step], obj.sc.dtype)
-    best = {
-        "loss": float(ho[i, 2]),
-        "step": step,
-        "rollouts": float(ho[i, 1]),
-        "params": obj.param_map.describe(obj.param_map.to_params(th, obj.built.ctrl_params)),
-    }
-    failed = int(np.sum(~np.isfinite(np.asarray(final_members))))
-    n = int(np.size(final_members))
-    warnings = []
-    if failed:
-        warnings.append(
-            f"{failed} of {n} held-out members diverge with the tuned parameters (each counted "
-            "at fail_loss): the closed loop is unstable on part of the sea"
-        )
-    final = ho[-1, 2] if final is None else final
-    if final > WORSE_THAN_BEST * best["loss"]:
-        which = "the last" if selected is None else f"step {selected}'s (best on validation)"
-        warnings.append(
-            f"the held-out loss ended at {final:.5g}, above its best {best['loss']:.5g} "
-            f"(step {step}); tuned.toml has {which} parameters, result.json's heldout_best "
-            "those of that step"
-        )
-    if validation is not None and np.allclose(
-        np.asarray(validation)[:, 2], ho[:, 2], rtol=1e-12, atol=0
-    ):
-        warnings.append(
-            "the validation and held-out ensembles gave the same losses (a regular wave without "
-            "sensor noise: every member is the same run), so the held-out figure of the selected "
-            "step is not independent of the selection"
-        )
-    report = {"heldout_final_failed_fraction": failed / n, "heldout_best": best}
-    return report, warnings
 
 
 #: the objectives of this process's recent runs and their jitted functions, by what builds
@@ -711,19 +641,12 @@ def _memo(jitted: dict, key, make):
     return jitted[key]
 
 
-def _placed(obj, fn):
-    """fn(θ, ...) jitted, θ first put where the optimiser's updates leave it
-    (:meth:`Objective.place`): one input sharding for every call, so one compilation."""
-    jitted = jax.jit(fn)
-    return lambda theta, *args: jitted(obj.place(theta), *args)
-
-
 def _ensemble_losses(obj, seed: int, n: int, jitted: dict | None = None):
     """(θ, fail_loss) -> per-member losses on the n-member ensemble of ``seed``: one jitted
     function per ensemble (the held-out one serves the tuner's curve, the package defaults'
     figure and the baseline's; the validation one the selection), kept in ``jitted``."""
     key = jax.random.key(seed)
-    make = lambda: _placed(obj, lambda th, fl: obj.per_member(th, key, fl, n)[0])  # noqa: E731
+    make = lambda: obj.jit(lambda th, fl: obj.per_member(th, key, fl, n)[0])  # noqa: E731
     return make() if jitted is None else _memo(jitted, ("ensemble", seed, n), make)
 
 
@@ -744,349 +667,6 @@ def package_default_heldout(obj, heldout_losses, fail_loss: float, c: TuneConfig
     return float(jnp.mean(heldout_losses(jnp.asarray(th, obj.sc.dtype), fail_loss)))
 
 
-#: result.json's baseline "method" in words
-METHOD_LABELS = {"cma-es": "CMA-ES", "nelder-mead": "Nelder-Mead"}
-
-
-def _baseline(
-    c,
-    obj,
-    theta0,
-    fail_loss,
-    grad_rollouts,
-    grad_heldout,
-    grad_final,
-    heldout_losses,
-    out,
-    say,
-    progress,
-):
-    """The black-box baseline (``c.baseline``) on the same objective, held-out set and budget
-    of rollouts, and the comparison both ways; ``grad_final`` is the held-out loss of the
-    parameters the gradient run hands over."""
-    run = _run_cma if c.baseline == "cma" else _run_nelder_mead
-    path = out / "baseline_checkpoint.npz"
-    budget = c.baseline_budget * grad_rollouts
-    h0 = grad_heldout[0][2]  # the start's held-out loss (the gradient run's first evaluation)
-    curve, wall, theta, info = run(
-        c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, progress
-    )
-    return _compare(obj, theta0.dtype, curve, wall, theta, info, grad_heldout, grad_final)
-
-
-def _short_budget_warning(c: TuneConfig, result: dict) -> list[str]:
-    """A warning when the gradient run stopped before its ``steps`` (BFGS converged, or
-    patience stopped it) and the baseline, whose budget is that run's rollouts, ended above
-    the gradient's held-out final: the baseline's figures are then those of a budget the
-    gradient's early stop cut short (on 4 FIR taps CMA-ES ended at 0.19 on such a budget and
-    at 0.065, where BFGS ended, with four times as much), so the comparison at the baseline's
-    best reads differently with more (5.5x against 9.6x there)."""
-    bl = result["baseline"]
-    stopped = result["converged_at_step"] or result.get("stopped_early_at_step")
-    # (within WORSE_THAN_BEST of the gradient's final is the curves' noise, not a shortfall)
-    if not stopped or bl["heldout_best_loss"] <= WORSE_THAN_BEST * result["heldout_final_loss"]:
-        return []
-    why = "converged" if result["converged_at_step"] else "stopped (patience)"
-    name = METHOD_LABELS[bl["method"]]
-    return [
-        f"the gradient run {why} at step {stopped} of {c.steps}, and {name}'s budget "
-        f"({c.baseline_budget:g} x its {result['rollouts']:.0f} rollout-equivalents) ended "
-        f"with it: {name}'s best {bl['heldout_best_loss']:.5g} is above the gradient's final "
-        f"{result['heldout_final_loss']:.5g}, a figure of that budget, which more rollouts "
-        "could move ([tune] baseline_budget gives it more)"
-    ]
-
-
-#: the baseline's final parameters as a scenario, beside tuned.toml (the gradient's)
-BASELINE_TOML = "baseline.toml"
-
-
-def _baseline_lower_warning(result: dict) -> list[str]:
-    """A warning when the baseline's final parameters gave a held-out loss clearly below those
-    tuned.toml hands over (by more than the curves' noise, :data:`WORSE_THAN_BEST`): on a few
-    gains CMA-ES often ends lower, and a user should then know that baseline.toml has them."""
-    bl = result["baseline"]
-    if result["heldout_final_loss"] <= WORSE_THAN_BEST * bl["heldout_final_loss"]:
-        return []
-    name = METHOD_LABELS[bl["method"]]
-    return [
-        f"{name}'s final parameters gave a lower held-out loss than the gradient's "
-        f"({bl['heldout_final_loss']:.5g} against {result['heldout_final_loss']:.5g}): they "
-        f"are in {BASELINE_TOML}, tuned.toml has the gradient's"
-    ]
-
-
-def _load_baseline(path: Path, keys) -> tuple[dict, list, float] | None:
-    """(method state, held-out curve, wall s so far) from a baseline's checkpoint, or None
-    when there is none; the checkpoint is written once per generation / iteration (``_save``
-    of the state's ``keys`` with ``curve`` and ``wall``)."""
-    if not path.exists():
-        return None
-    ck = dict(np.load(path, allow_pickle=False))
-    return {k: ck[k] for k in keys}, [list(r) for r in ck["curve"]], float(ck["wall"])
-
-
-def _run_cma(c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, progress):
-    """CMA-ES with per-generation training ensembles (the gradient's fresh keys): (held-out
-    curve [generation, rollouts, loss], wall s, final mean, result.json's method keys)."""
-    n = int(theta0.size)
-    lam = cmaes.popsize(n)
-    gens = max(1, int(budget / (lam * c.n_members)))
-    eval_every = max(1, gens // 40)  # a fine curve: the rollouts to reach a loss are read off it
-    pobj = obj.batched(lam)  # the engine sizes its blocks for the population's vmap
-    pop = jax.jit(jax.vmap(lambda th, k, fl: pobj(th, k, fl)[0], in_axes=(0, None, None)))
-    train_key = jax.random.key(c.seed)
-    resumed = _load_baseline(path, ("mean", "sigma", "C", "pc", "ps", "gen"))
-    if resumed:
-        es, curve, wall0 = resumed
-        say(f"[tune] baseline: resuming CMA-ES at generation {int(es['gen'])}")
-    else:
-        es = cmaes.init(np.asarray(theta0), c.baseline_sigma)
-        curve, wall0 = [[0, 0.0, h0]], 0.0
-    say(f"[tune] baseline CMA-ES: {gens} generations x {lam} candidates x {c.n_members} members")
-    bar = Progress(gens, "cma", int(es["gen"])) if progress else None
-    t0 = time.perf_counter()
-    dtype = theta0.dtype
-    while int(es["gen"]) < gens:
-        g = int(es["gen"])
-        xs = cmaes.ask(es, c.seed, lam)
-        f = np.asarray(pop(jnp.asarray(xs, dtype), jax.random.fold_in(train_key, g), fail_loss))
-        es = cmaes.tell(es, xs, f)
-        g += 1
-        if g % eval_every == 0 or g == gens:
-            h = float(jnp.mean(heldout_losses(jnp.asarray(es["mean"], dtype), fail_loss)))
-            curve.append([g, g * lam * c.n_members, h])
-        if bar:
-            bar.update(g, f"best {np.min(f):.5g} held-out {curve[-1][2]:.5g}")
-        _save(
-            path, **es, curve=np.asarray(curve), wall=np.asarray(wall0 + time.perf_counter() - t0)
-        )
-    info = {
-        "method": "cma-es",
-        "popsize": lam,
-        "generations": gens,
-        "rollouts": gens * lam * c.n_members,
-        "training_ensemble": "fresh each generation",
-    }
-    return curve, wall0 + time.perf_counter() - t0, es["mean"], info
-
-
-def _run_nelder_mead(c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, progress):
-    """Nelder-Mead (:mod:`optimize.neldermead`) on one fixed training ensemble (the seed's
-    first, as BFGS's), its first simplex θ0 + baseline_sigma·e_i, until its evaluations reach
-    the budget: (held-out curve [evaluations, rollouts, loss] of the best vertex, wall s, best
-    vertex, result.json's method keys)."""
-    n = int(theta0.size)
-    max_evals = max(n + 2, int(budget / c.n_members))
-    eval_every = max(1, max_evals // 40)
-    dtype = theta0.dtype
-    key = jax.random.fold_in(jax.random.key(c.seed), 0)
-    f = _placed(obj, obj)  # the tuner's forward pass, (loss, aux)
-
-    def evaluate(x):
-        return float(f(jnp.asarray(x, dtype), key, fail_loss)[0])
-
-    t0 = time.perf_counter()
-    resumed = _load_baseline(path, ("sim", "fsim", "evals"))
-    if resumed:
-        st, curve, wall0 = resumed
-        say(f"[tune] baseline: resuming Nelder-Mead at evaluation {int(st['evals'])}")
-    else:
-        st = neldermead.init(evaluate, np.asarray(theta0), c.baseline_sigma)
-        curve, wall0 = [[0, 0.0, h0]], 0.0
-    say(f"[tune] baseline Nelder-Mead: {max_evals} evaluations x {c.n_members} members")
-    bar = Progress(max_evals, "nelder-mead", int(st["evals"])) if progress else None
-    last_eval = int(curve[-1][0])
-    while int(st["evals"]) < max_evals:
-        st = neldermead.iterate(evaluate, st)
-        e = int(st["evals"])
-        if e // eval_every > last_eval // eval_every or e >= max_evals:
-            h = float(jnp.mean(heldout_losses(jnp.asarray(st["sim"][0], dtype), fail_loss)))
-            curve.append([e, e * c.n_members, h])
-            last_eval = e
-        if bar:
-            bar.update(min(e, max_evals), f"best {st['fsim'][0]:.5g} held-out {curve[-1][2]:.5g}")
-        _save(
-            path, **st, curve=np.asarray(curve), wall=np.asarray(wall0 + time.perf_counter() - t0)
-        )
-    evals = int(st["evals"])
-    info = {
-        "method": "nelder-mead",
-        "evaluations": evals,
-        "rollouts": evals * c.n_members,
-        "training_ensemble": "fixed",
-    }
-    return curve, wall0 + time.perf_counter() - t0, st["sim"][0], info
-
-
-def _compare(obj, dtype, curve, wall, theta, info, grad_heldout, grad_final) -> dict:
-    """result.json's ``baseline``: its held-out curve against the gradient's, both ways."""
-    bl_final = curve[-1][2]
-
-    def first(curve_rows, target, col=1):
-        for r in curve_rows:
-            if r[2] <= target:
-                return r[col]
-        return None
-
-    bl_to_grad = first(curve, grad_final)
-    grad_to_bl = first(grad_heldout, bl_final)
-    grad_to_grad = first(grad_heldout, grad_final)
-    if bl_to_grad is not None and grad_to_grad:
-        speedup, bound = bl_to_grad / grad_to_grad, "="
-    else:
-        speedup, bound = info["rollouts"] / grad_to_grad if grad_to_grad else None, ">="
-    # the other way round (issue 4's target): the rollouts the gradient needs to reach the best
-    # held-out loss the baseline found (CMA-ES's mean's held-out loss is not monotone), against
-    # the rollouts the baseline took to find it; both read off the held-out curves, so each is
-    # an upper bound by up to one evaluation interval
-    bl_best = min(r[2] for r in curve)
-    bl_to_best = first(curve, bl_best)
-    grad_to_best = first(grad_heldout, bl_best)
-    # (None when the gradient never got there, or when the start was already as good)
-    at_best = bl_to_best / grad_to_best if grad_to_best else None
-    return {
-        **info,
-        "wall_s": wall,
-        "heldout_final_loss": bl_final,
-        "params": obj.param_map.describe(
-            obj.param_map.to_params(jnp.asarray(theta, dtype), obj.built.ctrl_params)
-        ),
-        "rollouts_to_reach_gradient_final": bl_to_grad,
-        "gradient_rollouts_to_reach_its_final": grad_to_grad,
-        "gradient_rollouts_to_reach_baseline_final": grad_to_bl,
-        "rollout_ratio_baseline_over_gradient": speedup,
-        "rollout_ratio_is": bound,
-        "heldout_best_loss": bl_best,
-        "rollouts_to_reach_best": bl_to_best,
-        "gradient_rollouts_to_reach_baseline_best": grad_to_best,
-        "rollout_ratio_at_baseline_best": at_best,
-        "curve": curve,
-    }
-
-
-def tuned_scenario(sc: scn.Scenario, params: dict) -> dict:
-    raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict) and k != "tune"}
-    raw.setdefault("controller", {}).update(
-        {k: (v if isinstance(v, list) else float(v)) for k, v in params.items()}
-    )
-    return raw
-
-
-def _write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final):
-    # before/after on the first held-out member, recorded; the tuned run's notes (slack rope,
-    # saturation, amplified heave, as `ahc simulate` prints them) go into result.json
-    b = scn.build(sc, record=True, n_members=None, key=jax.random.key(c.heldout_seed))
-    wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
-    wave = jax.tree.map(lambda a: a[0], wave)
-    runs = {
-        label: simc.ro.simulate(
-            b.controller, b.spec, b.plant, p, wave, b.sensors, b.window, keys[0]
-        )
-        for label, p in (("before", params_init), ("after", params_final))
-    }
-    m = simc.metrics_dict(runs["after"])
-    result["tuned_heldout_member0"] = {
-        "metrics": {k: m[k] for k in TUNED_RUN_KEYS if k in m},
-        "notes": simc.notes(sc, b.controller, m),
-    }
-    io.write_json(out / "result.json", result)
-    header = (
-        f"# Tuned by `ahc tune` ({result['steps']} steps, loss '{c.loss}'):\n"
-        f"# held-out loss {result['heldout_initial_loss']:.6g} -> {result['heldout_final_loss']:.6g}\n"
-    )
-    if "selected" in result:
-        header += (
-            f"# parameters of step {result['selected']['step']}, the evaluated step best on the "
-            f"validation ensemble (seed {c.validation_seed}, {c.validation_members} members)\n"
-        )
-    header += "".join(f"# warning: {w}\n" for w in result["warnings"])
-    io.write_text(out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"])))
-    if "baseline" in result:
-        bl = result["baseline"]
-        io.write_text(
-            out / BASELINE_TOML,
-            f"# Found by the {METHOD_LABELS[bl['method']]} baseline of `ahc tune` "
-            f"({bl['rollouts']} rollouts, loss '{c.loss}'), its final parameters:\n"
-            f"# held-out loss {result['heldout_initial_loss']:.6g} -> "
-            f"{bl['heldout_final_loss']:.6g} (the gradient's, tuned.toml: "
-            f"{result['heldout_final_loss']:.6g})\n"
-            + io.toml_dumps(tuned_scenario(sc, bl["params"])),
-        )
-    buf = _io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["step", "loss", "grad_norm", "learning_rate", "rollouts", "stepped_back"])
-    w.writerows(hist)
-    io.write_text(out / "history.csv", buf.getvalue())
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    h = np.asarray(hist) if hist else np.zeros((0, 6))
-    ho = np.asarray(heldout)
-    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
-    axs[0].plot(h[:, 0] + 1, h[:, 1], lw=0.8, label=f"training ({result['training_ensemble']})")
-    axs[0].plot(ho[:, 0], ho[:, 2], "o-", label="held-out")
-    if "selected" in result:
-        va = np.asarray(result["validation_curve"])
-        axs[0].plot(va[:, 0], va[:, 2], "^-", ms=4, label="validation")
-        axs[0].axvline(result["selected"]["step"], color="k", lw=0.6, ls=":", label="selected")
-    axs[0].set(xlabel="step", ylabel=f"loss ({c.loss})", yscale="log", title="gradient tuner")
-    axs[0].legend()
-    axs[1].plot(ho[:, 1], ho[:, 2], "o-", label="gradient (optax)")
-    if "baseline" in result:
-        bc = np.asarray(result["baseline"]["curve"])
-        axs[1].plot(bc[:, 1], bc[:, 2], "s-", label=METHOD_LABELS[result["baseline"]["method"]])
-    axs[1].set(xlabel="rollout-equivalents", ylabel="held-out loss", yscale="log", xscale="symlog")
-    axs[1].legend()
-    fig.tight_layout()
-    io.save_figure(fig, out / "loss.png")
-    plt.close(fig)
-
-    fig, axs = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
-    for label, res in runs.items():
-        tr = simc.trajectory_arrays(res)
-        axs[0].plot(tr["t"], tr["x"][:, 0], lw=0.7, label=label)
-        axs[1].plot(tr["t"], tr["z"], lw=0.7, label=label)
-    axs[0].set(ylabel="Δl [m]", title=f"{sc.name}: {obj.built.controller.name}, held-out member 0")
-    axs[1].set(ylabel="payload heave z [m]", xlabel="t [s]")
-    axs[0].legend()
-    fig.tight_layout()
-    io.save_figure(fig, out / "before_after.png")
-    plt.close(fig)
-
-
-def baseline_summary(bl: dict) -> str:
-    """The baseline comparison of ``result.json``'s ``baseline`` in words, both ways."""
-    name = METHOD_LABELS[bl["method"]]
-    ratio = bl["rollout_ratio_baseline_over_gradient"]
-    if bl["gradient_rollouts_to_reach_its_final"] == 0:
-        first = "no ratio: the gradient ended no better than its start"
-    else:
-        first = f"{name} / gradient rollouts to the gradient's final {bl['rollout_ratio_is']} {ratio:.3g}"
-        if bl["rollout_ratio_is"] == ">=":
-            first += f" ({name} never reached it)"
-    if bl["rollouts_to_reach_best"] == 0:
-        second = f"{name} found nothing better than the start"
-    elif bl["gradient_rollouts_to_reach_baseline_best"] is None:
-        second = (
-            f"the gradient never reached {name}'s best {bl['heldout_best_loss']:.5g} (found "
-            f"after {bl['rollouts_to_reach_best']:.0f} rollouts)"
-        )
-    else:
-        second = (
-            f"{name}'s best {bl['heldout_best_loss']:.5g} after {bl['rollouts_to_reach_best']:.0f}"
-            f" rollouts, the gradient after {bl['gradient_rollouts_to_reach_baseline_best']:.0f}"
-            f" (ratio {bl['rollout_ratio_at_baseline_best']:.3g})"
-        )
-    return (
-        f"{name}: held-out {bl['heldout_final_loss']:.5g} after {bl['rollouts']} rollouts "
-        f"({bl['wall_s']:.0f} s); {first}; {second}"
-    )
-
-
 def main(args) -> int:
     sc = scn.load(args.config)
     res = tune(sc, Path(args.out), resume=args.resume)
@@ -1098,12 +678,12 @@ def main(args) -> int:
     print(msg)
     if "baseline" in res:
         bl = res["baseline"]
-        print(f"[tune] {baseline_summary(bl)}")
+        print(f"[tune] {report.baseline_summary(bl)}")
     for w in res["warnings"]:
         print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:
         print(f"[tune] note (tuned parameters, held-out member 0): {note}")
-    also = f", {BASELINE_TOML}" if "baseline" in res else ""
+    also = f", {report.BASELINE_TOML}" if "baseline" in res else ""
     print(
         f"[tune] wrote {args.out}/result.json, tuned.toml{also}, history.csv, loss.png, "
         "before_after.png"

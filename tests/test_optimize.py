@@ -16,6 +16,7 @@ from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from optimize import LossSpec, bfgs, cmaes, make_objective, neldermead, value_and_grad
 from optimize import objective as obj_mod
+from optimize import report as rp
 from optimize import tune as tn
 from optimize.transforms import make_param_map
 
@@ -387,15 +388,15 @@ def test_baseline_summary_says_why_a_ratio_is_missing():
         "rollouts_to_reach_best": 320.0, "gradient_rollouts_to_reach_baseline_best": 160.0,
         "rollout_ratio_at_baseline_best": 2.0,
     }  # fmt: skip
-    assert "to the gradient's final = 0.5;" in tn.baseline_summary(bl)
-    assert "the gradient after 160 (ratio 2)" in tn.baseline_summary(bl)
+    assert "to the gradient's final = 0.5;" in rp.baseline_summary(bl)
+    assert "the gradient after 160 (ratio 2)" in rp.baseline_summary(bl)
     never = bl | {"gradient_rollouts_to_reach_baseline_best": None}
-    assert "the gradient never reached CMA-ES's best 0.25" in tn.baseline_summary(never)
+    assert "the gradient never reached CMA-ES's best 0.25" in rp.baseline_summary(never)
     flat = bl | {"gradient_rollouts_to_reach_its_final": 0.0, "rollouts_to_reach_best": 0.0}
-    text = tn.baseline_summary(flat)
+    text = rp.baseline_summary(flat)
     assert "the gradient ended no better than its start" in text and "None" not in text
     assert "CMA-ES found nothing better than the start" in text
-    nm = tn.baseline_summary(never | {"method": "nelder-mead"})
+    nm = rp.baseline_summary(never | {"method": "nelder-mead"})
     assert nm.startswith("Nelder-Mead: held-out 0.3") and "CMA" not in nm
 
 
@@ -580,7 +581,7 @@ def test_heldout_report_warns_of_diverged_members_and_a_worse_end():
     obj = make_objective(_sc(PD_POOR, tune=TUNE), ["kp", "kd"], n_members=2)
     thetas = [np.log([0.05, 0.01]) + 0.1 * i for i in range(5)]
     heldout = [[0, 0.0, 1.0], [2, 10.0, 0.5], [4, 20.0, 0.8]]
-    report, warnings = tn._heldout_report(obj, heldout, thetas, np.array([0.1, np.nan, 0.2, 0.3]))
+    report, warnings = rp.heldout_report(obj, heldout, thetas, np.array([0.1, np.nan, 0.2, 0.3]))
     best = report["heldout_best"]
     assert (best["loss"], best["step"], best["rollouts"]) == (0.5, 2, 10.0)
     assert best["params"]["kp"] == pytest.approx(0.05 * np.exp(0.2))
@@ -589,15 +590,15 @@ def test_heldout_report_warns_of_diverged_members_and_a_worse_end():
     assert warnings[0].startswith("1 of 4 held-out members diverge")
     assert "ended at 0.8, above its best 0.5 (step 2)" in warnings[1]
     heldout[-1][2] = 0.54  # within 10 % of the best, no member diverged: nothing to say
-    assert tn._heldout_report(obj, heldout, thetas, np.array([0.1, 0.2]))[1] == []
+    assert rp.heldout_report(obj, heldout, thetas, np.array([0.1, 0.2]))[1] == []
     # selected on a validation curve: the warning names that step; a validation curve equal
     # to the held-out one (a regular wave) is reported, another one is not
     heldout[-1][2] = 0.8
-    warned = tn._heldout_report(obj, heldout, thetas, np.array([0.1]), 0.7, 4, heldout)[1]
+    warned = rp.heldout_report(obj, heldout, thetas, np.array([0.1]), 0.7, 4, heldout)[1]
     assert len(warned) == 2 and "ended at 0.7" in warned[0] and "step 4's" in warned[0]
     assert "validation and held-out ensembles gave the same losses" in warned[1]
     other = [[0, 0.0, 0.9], [2, 10.0, 0.6], [4, 20.0, 0.7]]
-    assert tn._heldout_report(obj, heldout, thetas, np.array([0.1]), 0.5, 2, other)[1] == []
+    assert rp.heldout_report(obj, heldout, thetas, np.array([0.1]), 0.5, 2, other)[1] == []
 
 
 def test_bfgs_tune_descends_on_its_fixed_ensemble_and_resumes_exactly(tmp_path):
@@ -642,8 +643,8 @@ def test_bfgs_run_ends_where_its_line_search_fails(tmp_path, monkeypatch):
     # better than the gradient's by more than 10 %, which is (baseline.toml has them)
     bl = res["baseline"]
     assert bl["heldout_best_loss"] < res["heldout_final_loss"]
-    assert res["heldout_final_loss"] > tn.WORSE_THAN_BEST * bl["heldout_final_loss"]
-    assert res["warnings"] == tn._baseline_lower_warning(res) != []
+    assert res["heldout_final_loss"] > rp.WORSE_THAN_BEST * bl["heldout_final_loss"]
+    assert res["warnings"] == rp.baseline_lower_warning(res) != []
     assert "# warning: Nelder-Mead's final parameters" in (tmp_path / "tuned.toml").read_text()
     assert [r[0] for r in res["heldout_curve"]] == [0, 3]
     hist = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
@@ -663,19 +664,19 @@ def test_a_baseline_budget_cut_short_by_an_early_stop_is_reported():
         "heldout_final_loss": 0.0649,
         "baseline": bl,
     }
-    (w,) = tn._short_budget_warning(c, res)
+    (w,) = rp.short_budget_warning(c, res)
     assert w.startswith("the gradient run converged at step 25 of 200, and CMA-ES's budget (1 x")
     assert "its 2359 rollout-equivalents) ended with it" in w and "best 0.1589 is above" in w
     assert w.endswith("([tune] baseline_budget gives it more)")
     stopped = res | {"converged_at_step": None, "stopped_early_at_step": 100}
-    assert "stopped (patience) at step 100 of 200" in tn._short_budget_warning(c, stopped)[0]
+    assert "stopped (patience) at step 100 of 200" in rp.short_budget_warning(c, stopped)[0]
     # not warned: a run that used all its steps, a baseline within 10 % of the gradient's
     # final (the 4-tap run with four times the budget: 0.064906 against 0.064899), or below it
-    assert tn._short_budget_warning(c, res | {"converged_at_step": None}) == []
+    assert rp.short_budget_warning(c, res | {"converged_at_step": None}) == []
     assert (
-        tn._short_budget_warning(c, res | {"baseline": bl | {"heldout_best_loss": 0.064906}}) == []
+        rp.short_budget_warning(c, res | {"baseline": bl | {"heldout_best_loss": 0.064906}}) == []
     )
-    assert tn._short_budget_warning(c, res | {"baseline": bl | {"heldout_best_loss": 0.05}}) == []
+    assert rp.short_budget_warning(c, res | {"baseline": bl | {"heldout_best_loss": 0.05}}) == []
 
 
 def test_auto_gradient_mode_is_a_rule_of_the_parameter_count(tmp_path):
@@ -767,7 +768,7 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
     assert curve[0, 2] == res["heldout_initial_loss"] and curve[-1, 0] == bl["evaluations"]
     assert bl["heldout_final_loss"] == curve[-1, 2] < curve[0, 2]
     assert bl["heldout_best_loss"] == curve[:, 2].min()
-    assert tn.baseline_summary(bl).startswith("Nelder-Mead: held-out")
+    assert rp.baseline_summary(bl).startswith("Nelder-Mead: held-out")
     path = tmp_path / "full" / "baseline.toml"
     found = scn.load(path)
     assert path.read_text().startswith("# Found by the Nelder-Mead")
@@ -847,10 +848,10 @@ def test_a_baseline_ending_lower_is_warned_of():
     """result.json's warnings say so when the baseline's final parameters gave a held-out loss
     more than the curves' noise (10 %) below the gradient's, and name baseline.toml."""
     bl = {"method": "cma-es", "heldout_final_loss": 0.19}
-    (w,) = tn._baseline_lower_warning({"heldout_final_loss": 0.25, "baseline": bl})
+    (w,) = rp.baseline_lower_warning({"heldout_final_loss": 0.25, "baseline": bl})
     assert "CMA-ES's final parameters" in w and "0.19 against 0.25" in w and "baseline.toml" in w
     for grad in (0.20, 0.19, 0.15):  # within 10 % above, equal, below
-        assert tn._baseline_lower_warning({"heldout_final_loss": grad, "baseline": bl}) == []
+        assert rp.baseline_lower_warning({"heldout_final_loss": grad, "baseline": bl}) == []
 
 
 @pytest.mark.parametrize(

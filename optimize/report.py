@@ -1,0 +1,247 @@
+"""What ``ahc tune`` reports and writes: result.json's held-out findings and warnings, the
+baseline comparison in words, and DIR's files (result.json, tuned.toml, baseline.toml,
+history.csv, loss.png, before_after.png)."""
+
+from __future__ import annotations
+
+import csv
+import io as _io
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ahc_jax import outputs as io
+from ahc_jax import scenario as scn
+from ahc_jax import simulate_cmd as simc
+
+from .baselines import METHOD_LABELS
+
+#: result.json's metrics of the tuned parameters on the first held-out member
+TUNED_RUN_KEYS = (
+    "status",
+    "rms_rope_extension",
+    "max_abs_rope_extension",
+    "rms_payload_heave",
+    "compensation_efficiency",
+    "slack_fraction",
+    "saturation_fraction",
+    "max_abs_u",
+)
+
+#: the held-out loss ending this much above its best evaluation is reported (between
+#: evaluations on a plateau it moves by about ±2 %)
+WORSE_THAN_BEST = 1.1
+
+
+def heldout_report(
+    obj, heldout, thetas, final_members, final=None, selected=None, validation=None
+) -> tuple[dict, list]:
+    """What result.json says of the held-out ensemble beyond its curve: the fraction of its
+    members that diverge with the tuned parameters (``final_members``: per-member losses, NaN
+    for a diverged one), the curve's best evaluation and its parameters, and a warning for each
+    of: held-out members that diverge, and a held-out loss of the tuned parameters (``final``,
+    default the curve's last) above the curve's best. The tuner never selects on the held-out
+    set: tuned.toml has the last parameters, or those of step ``selected`` (chosen on the
+    ``validation`` curve, whose losses must then differ from the held-out ones for the held-out
+    figure to be independent of the choice: warned of when they do not)."""
+    ho = np.asarray(heldout)
+    i = int(np.argmin(ho[:, 2]))
+    step = int(ho[i, 0])
+    th = jnp.asarray(thetas[step], obj.sc.dtype)
+    best = {
+        "loss": float(ho[i, 2]),
+        "step": step,
+        "rollouts": float(ho[i, 1]),
+        "params": obj.param_map.describe(obj.param_map.to_params(th, obj.built.ctrl_params)),
+    }
+    failed = int(np.sum(~np.isfinite(np.asarray(final_members))))
+    n = int(np.size(final_members))
+    warnings = []
+    if failed:
+        warnings.append(
+            f"{failed} of {n} held-out members diverge with the tuned parameters (each counted "
+            "at fail_loss): the closed loop is unstable on part of the sea"
+        )
+    final = ho[-1, 2] if final is None else final
+    if final > WORSE_THAN_BEST * best["loss"]:
+        which = "the last" if selected is None else f"step {selected}'s (best on validation)"
+        warnings.append(
+            f"the held-out loss ended at {final:.5g}, above its best {best['loss']:.5g} "
+            f"(step {step}); tuned.toml has {which} parameters, result.json's heldout_best "
+            "those of that step"
+        )
+    if validation is not None and np.allclose(
+        np.asarray(validation)[:, 2], ho[:, 2], rtol=1e-12, atol=0
+    ):
+        warnings.append(
+            "the validation and held-out ensembles gave the same losses (a regular wave without "
+            "sensor noise: every member is the same run), so the held-out figure of the selected "
+            "step is not independent of the selection"
+        )
+    report = {"heldout_final_failed_fraction": failed / n, "heldout_best": best}
+    return report, warnings
+
+
+def short_budget_warning(c, result: dict) -> list[str]:
+    """A warning when the gradient run stopped before its ``steps`` (BFGS converged, or
+    patience stopped it) and the baseline, whose budget is that run's rollouts, ended above
+    the gradient's held-out final: the baseline's figures are then those of a budget the
+    gradient's early stop cut short (on 4 FIR taps CMA-ES ended at 0.19 on such a budget and
+    at 0.065, where BFGS ended, with four times as much), so the comparison at the baseline's
+    best reads differently with more (5.5x against 9.6x there)."""
+    bl = result["baseline"]
+    stopped = result["converged_at_step"] or result.get("stopped_early_at_step")
+    # (within WORSE_THAN_BEST of the gradient's final is the curves' noise, not a shortfall)
+    if not stopped or bl["heldout_best_loss"] <= WORSE_THAN_BEST * result["heldout_final_loss"]:
+        return []
+    why = "converged" if result["converged_at_step"] else "stopped (patience)"
+    name = METHOD_LABELS[bl["method"]]
+    return [
+        f"the gradient run {why} at step {stopped} of {c.steps}, and {name}'s budget "
+        f"({c.baseline_budget:g} x its {result['rollouts']:.0f} rollout-equivalents) ended "
+        f"with it: {name}'s best {bl['heldout_best_loss']:.5g} is above the gradient's final "
+        f"{result['heldout_final_loss']:.5g}, a figure of that budget, which more rollouts "
+        "could move ([tune] baseline_budget gives it more)"
+    ]
+
+
+#: the baseline's final parameters as a scenario, beside tuned.toml (the gradient's)
+BASELINE_TOML = "baseline.toml"
+
+
+def baseline_lower_warning(result: dict) -> list[str]:
+    """A warning when the baseline's final parameters gave a held-out loss clearly below those
+    tuned.toml hands over (by more than the curves' noise, :data:`WORSE_THAN_BEST`): on a few
+    gains CMA-ES often ends lower, and a user should then know that baseline.toml has them."""
+    bl = result["baseline"]
+    if result["heldout_final_loss"] <= WORSE_THAN_BEST * bl["heldout_final_loss"]:
+        return []
+    name = METHOD_LABELS[bl["method"]]
+    return [
+        f"{name}'s final parameters gave a lower held-out loss than the gradient's "
+        f"({bl['heldout_final_loss']:.5g} against {result['heldout_final_loss']:.5g}): they "
+        f"are in {BASELINE_TOML}, tuned.toml has the gradient's"
+    ]
+
+
+def tuned_scenario(sc: scn.Scenario, params: dict) -> dict:
+    raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict) and k != "tune"}
+    raw.setdefault("controller", {}).update(
+        {k: (v if isinstance(v, list) else float(v)) for k, v in params.items()}
+    )
+    return raw
+
+
+def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final):
+    # before/after on the first held-out member, recorded; the tuned run's notes (slack rope,
+    # saturation, amplified heave, as `ahc simulate` prints them) go into result.json
+    b = scn.build(sc, record=True, n_members=None, key=jax.random.key(c.heldout_seed))
+    wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
+    wave = jax.tree.map(lambda a: a[0], wave)
+    runs = {
+        label: simc.ro.simulate(
+            b.controller, b.spec, b.plant, p, wave, b.sensors, b.window, keys[0]
+        )
+        for label, p in (("before", params_init), ("after", params_final))
+    }
+    m = simc.metrics_dict(runs["after"])
+    result["tuned_heldout_member0"] = {
+        "metrics": {k: m[k] for k in TUNED_RUN_KEYS if k in m},
+        "notes": simc.notes(sc, b.controller, m),
+    }
+    io.write_json(out / "result.json", result)
+    header = (
+        f"# Tuned by `ahc tune` ({result['steps']} steps, loss '{c.loss}'):\n"
+        f"# held-out loss {result['heldout_initial_loss']:.6g} -> {result['heldout_final_loss']:.6g}\n"
+    )
+    if "selected" in result:
+        header += (
+            f"# parameters of step {result['selected']['step']}, the evaluated step best on the "
+            f"validation ensemble (seed {c.validation_seed}, {c.validation_members} members)\n"
+        )
+    header += "".join(f"# warning: {w}\n" for w in result["warnings"])
+    io.write_text(out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"])))
+    if "baseline" in result:
+        bl = result["baseline"]
+        io.write_text(
+            out / BASELINE_TOML,
+            f"# Found by the {METHOD_LABELS[bl['method']]} baseline of `ahc tune` "
+            f"({bl['rollouts']} rollouts, loss '{c.loss}'), its final parameters:\n"
+            f"# held-out loss {result['heldout_initial_loss']:.6g} -> "
+            f"{bl['heldout_final_loss']:.6g} (the gradient's, tuned.toml: "
+            f"{result['heldout_final_loss']:.6g})\n"
+            + io.toml_dumps(tuned_scenario(sc, bl["params"])),
+        )
+    buf = _io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["step", "loss", "grad_norm", "learning_rate", "rollouts", "stepped_back"])
+    w.writerows(hist)
+    io.write_text(out / "history.csv", buf.getvalue())
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = np.asarray(hist) if hist else np.zeros((0, 6))
+    ho = np.asarray(heldout)
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
+    axs[0].plot(h[:, 0] + 1, h[:, 1], lw=0.8, label=f"training ({result['training_ensemble']})")
+    axs[0].plot(ho[:, 0], ho[:, 2], "o-", label="held-out")
+    if "selected" in result:
+        va = np.asarray(result["validation_curve"])
+        axs[0].plot(va[:, 0], va[:, 2], "^-", ms=4, label="validation")
+        axs[0].axvline(result["selected"]["step"], color="k", lw=0.6, ls=":", label="selected")
+    axs[0].set(xlabel="step", ylabel=f"loss ({c.loss})", yscale="log", title="gradient tuner")
+    axs[0].legend()
+    axs[1].plot(ho[:, 1], ho[:, 2], "o-", label="gradient (optax)")
+    if "baseline" in result:
+        bc = np.asarray(result["baseline"]["curve"])
+        axs[1].plot(bc[:, 1], bc[:, 2], "s-", label=METHOD_LABELS[result["baseline"]["method"]])
+    axs[1].set(xlabel="rollout-equivalents", ylabel="held-out loss", yscale="log", xscale="symlog")
+    axs[1].legend()
+    fig.tight_layout()
+    io.save_figure(fig, out / "loss.png")
+    plt.close(fig)
+
+    fig, axs = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    for label, res in runs.items():
+        tr = simc.trajectory_arrays(res)
+        axs[0].plot(tr["t"], tr["x"][:, 0], lw=0.7, label=label)
+        axs[1].plot(tr["t"], tr["z"], lw=0.7, label=label)
+    axs[0].set(ylabel="Δl [m]", title=f"{sc.name}: {obj.built.controller.name}, held-out member 0")
+    axs[1].set(ylabel="payload heave z [m]", xlabel="t [s]")
+    axs[0].legend()
+    fig.tight_layout()
+    io.save_figure(fig, out / "before_after.png")
+    plt.close(fig)
+
+
+def baseline_summary(bl: dict) -> str:
+    """The baseline comparison of ``result.json``'s ``baseline`` in words, both ways."""
+    name = METHOD_LABELS[bl["method"]]
+    ratio = bl["rollout_ratio_baseline_over_gradient"]
+    if bl["gradient_rollouts_to_reach_its_final"] == 0:
+        first = "no ratio: the gradient ended no better than its start"
+    else:
+        first = f"{name} / gradient rollouts to the gradient's final {bl['rollout_ratio_is']} {ratio:.3g}"
+        if bl["rollout_ratio_is"] == ">=":
+            first += f" ({name} never reached it)"
+    if bl["rollouts_to_reach_best"] == 0:
+        second = f"{name} found nothing better than the start"
+    elif bl["gradient_rollouts_to_reach_baseline_best"] is None:
+        second = (
+            f"the gradient never reached {name}'s best {bl['heldout_best_loss']:.5g} (found "
+            f"after {bl['rollouts_to_reach_best']:.0f} rollouts)"
+        )
+    else:
+        second = (
+            f"{name}'s best {bl['heldout_best_loss']:.5g} after {bl['rollouts_to_reach_best']:.0f}"
+            f" rollouts, the gradient after {bl['gradient_rollouts_to_reach_baseline_best']:.0f}"
+            f" (ratio {bl['rollout_ratio_at_baseline_best']:.3g})"
+        )
+    return (
+        f"{name}: held-out {bl['heldout_final_loss']:.5g} after {bl['rollouts']} rollouts "
+        f"({bl['wall_s']:.0f} s); {first}; {second}"
+    )
