@@ -264,6 +264,65 @@ def _best_row(curve) -> int:
     return int(np.argmin([r[2] for r in curve]))
 
 
+def _start_state(
+    c: TuneConfig, fwd, vg, theta0, heldout_losses, validation_losses, opt, mode, digest, k0
+):
+    """(a fresh run's checkpoint state, step 0's gradient): the held-out (and validation)
+    losses at θ0, fail_loss, and the gradient's cost timed against the forward pass on the
+    first training ensemble ``k0``."""
+    timer = _Timer()
+    m0 = np.asarray(heldout_losses(theta0, jnp.nan))
+    fail_loss = c.fail_loss or (10 * float(np.nanmax(m0)) if np.any(np.isfinite(m0)) else 1.0)
+    heldout0 = float(np.mean(np.where(np.isfinite(m0), m0, fail_loss)))
+    # measured cost of a gradient in forward passes (same ensemble, compiled, warm): the
+    # fastest of COST_REPEATS interleaved calls of each, as one call carries the shared
+    # machine's noise (single calls gave 4.0-5.7 forward passes for the same gradient)
+    jax.block_until_ready(fwd(theta0, k0, fail_loss))
+    first = jax.block_until_ready(vg(theta0, k0, fail_loss))  # also step 0's gradient
+    t_f = t_g = np.inf
+    for _ in range(COST_REPEATS):
+        timer.lap()
+        jax.block_until_ready(fwd(theta0, k0, fail_loss))
+        t_f = min(t_f, timer.lap())
+        jax.block_until_ready(vg(theta0, k0, fail_loss))
+        t_g = min(t_g, timer.lap())
+    opt_state = opt.init(theta0)
+    state = {
+        "step": np.asarray(0),
+        "theta": np.asarray(theta0),
+        "opt": np.asarray(jax.flatten_util.ravel_pytree(opt_state)[0]),
+        "hist": np.zeros((0, 6)),  # step, loss, grad_norm, lr, rollouts, stepped_back
+        "heldout": np.asarray([[0, 0.0, heldout0]]),  # step, rollouts, loss
+        # the same rows on the validation ensemble (select = "validation"), the start's
+        # evaluation charged to the first step
+        "validation": np.asarray(
+            [[0, 0.0, float(jnp.mean(validation_losses(theta0, fail_loss)))]]
+            if validation_losses is not None
+            else np.zeros((0, 3))
+        ),
+        "thetas": np.asarray(theta0)[None],
+        "wall": np.asarray(0.0),
+        "fail_loss": np.asarray(fail_loss),
+        "cost_ratio": np.asarray(t_g / t_f),  # timed; the count may be gradient_cost
+        "mode": np.asarray(mode),
+        "forward_s": np.asarray(t_f),
+        "initial_failed": np.asarray(np.mean(~np.isfinite(m0))),
+        "digest": np.asarray(digest),
+        "anchor": np.asarray(theta0),
+        "scale": np.asarray(1.0),
+        "stopped": np.asarray(0),  # the step after which patience stopped the run
+    }
+    if c.optimizer == "bfgs":
+        (loss0, _), g0 = first
+        state.update(
+            {f"bfgs_{k}": v for k, v in bfgs.init(int(theta0.size)).items()},
+            bfgs_f=np.asarray(float(loss0)),
+            bfgs_g=np.asarray(g0),
+            converged=np.asarray(0),
+        )
+    return state, first
+
+
 def tune(
     sc: scn.Scenario, out: Path, resume: bool = False, progress=True, _stop_after=None
 ) -> dict:
@@ -315,57 +374,18 @@ def tune(
         say(f"[tune] --resume: no checkpoint in {out}; starting from step 0")
 
     if state is None:
-        timer = _Timer()
-        m0 = np.asarray(heldout_losses(theta0, jnp.nan))
-        fail_loss = c.fail_loss or (10 * float(np.nanmax(m0)) if np.any(np.isfinite(m0)) else 1.0)
-        heldout0 = float(np.mean(np.where(np.isfinite(m0), m0, fail_loss)))
-        # measured cost of a gradient in forward passes (same ensemble, compiled, warm): the
-        # fastest of COST_REPEATS interleaved calls of each, as one call carries the shared
-        # machine's noise (single calls gave 4.0-5.7 forward passes for the same gradient)
-        k0 = jax.random.fold_in(train_key, 0)
-        jax.block_until_ready(fwd(theta0, k0, fail_loss))
-        first = jax.block_until_ready(vg(theta0, k0, fail_loss))  # also step 0's gradient
-        t_f = t_g = np.inf
-        for _ in range(COST_REPEATS):
-            timer.lap()
-            jax.block_until_ready(fwd(theta0, k0, fail_loss))
-            t_f = min(t_f, timer.lap())
-            jax.block_until_ready(vg(theta0, k0, fail_loss))
-            t_g = min(t_g, timer.lap())
-        opt_state = opt.init(theta0)
-        state = {
-            "step": np.asarray(0),
-            "theta": np.asarray(theta0),
-            "opt": np.asarray(jax.flatten_util.ravel_pytree(opt_state)[0]),
-            "hist": np.zeros((0, 6)),  # step, loss, grad_norm, lr, rollouts, stepped_back
-            "heldout": np.asarray([[0, 0.0, heldout0]]),  # step, rollouts, loss
-            # the same rows on the validation ensemble (select = "validation"), the start's
-            # evaluation charged to the first step
-            "validation": np.asarray(
-                [[0, 0.0, float(jnp.mean(validation_losses(theta0, fail_loss)))]]
-                if validating
-                else np.zeros((0, 3))
-            ),
-            "thetas": np.asarray(theta0)[None],
-            "wall": np.asarray(0.0),
-            "fail_loss": np.asarray(fail_loss),
-            "cost_ratio": np.asarray(t_g / t_f),  # timed; the count may be gradient_cost
-            "mode": np.asarray(mode),
-            "forward_s": np.asarray(t_f),
-            "initial_failed": np.asarray(np.mean(~np.isfinite(m0))),
-            "digest": np.asarray(digest),
-            "anchor": np.asarray(theta0),
-            "scale": np.asarray(1.0),
-            "stopped": np.asarray(0),  # the step after which patience stopped the run
-        }
-        if c.optimizer == "bfgs":
-            (loss0, _), g0 = first
-            state.update(
-                {f"bfgs_{k}": v for k, v in bfgs.init(n_theta).items()},
-                bfgs_f=np.asarray(float(loss0)),
-                bfgs_g=np.asarray(g0),
-                converged=np.asarray(0),
-            )
+        state, first = _start_state(
+            c,
+            fwd,
+            vg,
+            theta0,
+            heldout_losses,
+            validation_losses if validating else None,
+            opt,
+            mode,
+            digest,
+            jax.random.fold_in(train_key, 0),
+        )
     fail_loss = float(state["fail_loss"])
     timed = float(state["cost_ratio"])
     ratio = c.gradient_cost or timed  # what each gradient counts as, in forward passes
