@@ -3,9 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import sys
 from pathlib import Path
+
+#: each subcommand's module (imported when run: `ahc simulate` does not import the tuner)
+COMMANDS = {
+    "simulate": "ahc_jax.simulate_cmd",
+    "bench": "ahc_jax.bench",
+    "tune": "optimize.tune",
+    "sweep": "sweeps.sweep",
+    "sensitivity": "sweeps.sensitivity",
+    "reproduce": "ahc_jax.reproduce",
+}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -134,30 +145,7 @@ def main(argv=None) -> int:
         )
         return 2
     try:
-        if args.cmd == "simulate":
-            from . import simulate_cmd as simulate
-
-            return simulate.main(args)
-        if args.cmd == "bench":
-            from . import bench
-
-            return bench.main(args)
-        if args.cmd == "tune":
-            from optimize import tune
-
-            return tune.main(args)
-        if args.cmd == "sweep":
-            from sweeps import sweep
-
-            return sweep.main(args)
-        if args.cmd == "sensitivity":
-            from sweeps import sensitivity
-
-            return sensitivity.main(args)
-        if args.cmd == "reproduce":
-            from . import reproduce
-
-            return reproduce.main(args)
+        return importlib.import_module(COMMANDS[args.cmd]).main(args)
     except ScenarioError as e:
         print(f"ahc {args.cmd}: error: {e}", file=sys.stderr)
         return 2
@@ -168,7 +156,6 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"ahc {args.cmd}: interrupted", file=sys.stderr)
         return 130
-    return 1
 
 
 if __name__ == "__main__":
