@@ -65,6 +65,7 @@ import optax
 
 from ahc_jax import outputs as io
 from ahc_jax import scenario as scn
+from ahc_jax.bench import fastest_in_turn
 from ahc_jax.progress import Progress
 
 from . import baselines, bfgs, report
@@ -249,16 +250,6 @@ def _optimizer(c: TuneConfig):
     return optax.chain(optax.zero_nans(), optax.clip_by_global_norm(c.clip), optax.adam(lr)), lr
 
 
-class _Timer:
-    def __init__(self):
-        self.t = time.perf_counter()
-
-    def lap(self) -> float:
-        now = time.perf_counter()
-        dt, self.t = now - self.t, now
-        return dt
-
-
 def _best_row(curve) -> int:
     """Index of the first row with the lowest loss of a [step, rollouts, loss] curve."""
     return int(np.argmin([r[2] for r in curve]))
@@ -270,7 +261,6 @@ def _start_state(
     """(a fresh run's checkpoint state, step 0's gradient): the held-out (and validation)
     losses at θ0, fail_loss, and the gradient's cost timed against the forward pass on the
     first training ensemble ``k0``."""
-    timer = _Timer()
     m0 = np.asarray(heldout_losses(theta0, jnp.nan))
     fail_loss = c.fail_loss or (10 * float(np.nanmax(m0)) if np.any(np.isfinite(m0)) else 1.0)
     heldout0 = float(np.mean(np.where(np.isfinite(m0), m0, fail_loss)))
@@ -279,13 +269,14 @@ def _start_state(
     # machine's noise (single calls gave 4.0-5.7 forward passes for the same gradient)
     jax.block_until_ready(fwd(theta0, k0, fail_loss))
     first = jax.block_until_ready(vg(theta0, k0, fail_loss))  # also step 0's gradient
-    t_f = t_g = np.inf
-    for _ in range(COST_REPEATS):
-        timer.lap()
-        jax.block_until_ready(fwd(theta0, k0, fail_loss))
-        t_f = min(t_f, timer.lap())
-        jax.block_until_ready(vg(theta0, k0, fail_loss))
-        t_g = min(t_g, timer.lap())
+    best = fastest_in_turn(
+        {
+            "forward": lambda: jax.block_until_ready(fwd(theta0, k0, fail_loss)),
+            "gradient": lambda: jax.block_until_ready(vg(theta0, k0, fail_loss)),
+        },
+        COST_REPEATS,
+    )
+    t_f, t_g = best["forward"], best["gradient"]
     opt_state = opt.init(theta0)
     state = {
         "step": np.asarray(0),
