@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from . import oscillation as osc
 from . import outputs as io
 from . import scenario as scn
 from . import simulate_cmd as simc
@@ -90,6 +91,8 @@ EXTRA_ROWS = (
     "max_winch_speed",
     "chattering_index",
 )
+#: against the uncontrolled run on the same wave (oscillation.py)
+LOOP_ROWS = ("rope_extension_amplification", "loop_own_share")
 
 
 def tuned(name: str) -> tuple[dict, dict, str]:
@@ -219,8 +222,9 @@ def run(out: Path, progress=print) -> list[dict]:
                 "ours": eta_late,
             }
         )
-        for k in EXTRA_ROWS:
-            rows.append({**common, "metric": k, "thesis": None, "ours": m[k]})
+        for k in EXTRA_ROWS + LOOP_ROWS:
+            if k in m:  # LOOP_ROWS: controlled runs that did not fail
+                rows.append({**common, "metric": k, "thesis": None, "ours": m[k]})
         if bound is not None:
             rows.append({**common, "metric": "efficiency_bound", "thesis": None, "ours": bound})
         rows.append({**common, "metric": "status", "thesis": None, "ours": m["status"]})
@@ -231,6 +235,9 @@ def run(out: Path, progress=print) -> list[dict]:
             + f", η = {m['compensation_efficiency']:.3f}, status {m['status']}"
             + f"  [{time.perf_counter() - t0:.0f} s]"
         )
+        loop = osc.note(m, scn.delays(sc))
+        if loop is not None:
+            progress(f"  note: {loop}")
     write_table(out, rows)
     io.write_json(
         out / "meta.json",

@@ -599,14 +599,9 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         out = (jnp.stack(s, -1), u, rope_tension(s[2:6])) if spec.record else None
         return (inner, fstate, acc, fail, k_fail), (s, aux_rows, out)
 
-    def controller_reads(*r):
-        filtered = crane_filter(fstate0, r[slice(*dl.GROUP_COLUMNS["crane"])], 0)[0]
-        meas = Measurement(*r, aux=controller.aux(cstate0), filtered=filtered)
-        return controller.step(ctrl_params, cstate0, meas, model, zero, dt)
-
     # the delayed rows a block stores under reverse mode: those of the signals the controller
     # reads (PD: 2 of 9), and its own delayed signals
-    read = _reads(controller_reads, (zero,) * dl.N_SIGNALS)
+    read = read_signals(controller, model, ctrl_params, dt)
     n_read = sum(lay.delayed[g] and r for g, r in zip(dl.SIGNAL_GROUP, read, strict=True))
     n_read += len(aux0)
     plan = _checkpoint_plan(spec, nb, B, row_bytes * copies, n_read, max(H, Ha))
@@ -668,6 +663,33 @@ def _cache_block(
     divisors = [d for d in range(floor, block + 1) if block % d == 0 and d % multiple == 0]
     fits = [d for d in divisors if d <= target]
     return max(fits) if fits else min(divisors, default=block)
+
+
+def read_signals(controller, plant: pl.PlantParams, ctrl_params, dt: float) -> list[bool]:
+    """Which of the delayed signals (``delay.SIGNALS``) the controller's step reads, through
+    its crane-tip filter too: an upper bound, from the jaxpr of its first step."""
+    zero = jnp.zeros((), plant.equivalent_mass.dtype)
+
+    def step(*r):  # the states built inside: traced, not run op by op
+        cstate0 = controller.init(ctrl_params, plant, dt)
+        fstate0 = controller.crane_init(ctrl_params, plant, dt)
+        reading = CraneReading(*r[slice(*dl.GROUP_COLUMNS["crane"])])
+        filtered = controller.crane_filter(ctrl_params, fstate0, reading, zero, dt)[0]
+        meas = Measurement(*r, aux=controller.aux(cstate0), filtered=filtered)
+        return controller.step(ctrl_params, cstate0, meas, plant, zero, dt)
+
+    return _reads(step, (zero,) * dl.N_SIGNALS)
+
+
+def feedback_groups(controller, plant: pl.PlantParams, ctrl_params, dt: float) -> list[str]:
+    """The channel groups (``delay.GROUPS``) other than the crane tip whose readings the
+    controller uses: empty for a pure feedforward (or open-loop) law, which has no loop."""
+    read = read_signals(controller, plant, ctrl_params, dt)
+    return [
+        g
+        for gi, g in enumerate(dl.GROUPS)
+        if g != "crane" and any(r for r, sg in zip(read, dl.SIGNAL_GROUP, strict=True) if sg == gi)
+    ]
 
 
 def _reads(f, args) -> list[bool]:

@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from . import oscillation as osc
 from . import outputs as io
+from . import plant as pl
 from . import rollout as ro
 from . import scenario as scn
 from .controllers.base import ROPE_OUTPUT_DRIFT
@@ -17,6 +19,9 @@ from .controllers.base import ROPE_OUTPUT_DRIFT
 #: u, w[3], z, tension) about 3 times over (the engine's block record, its reordered copy and
 #: the host's); measured: peak RSS 351 MB at 100 s and 811 MB at 2000 s of W1, 242 B per step
 RECORD_FLOATS_PER_STEP = 3 * 11
+#: floats per step a finished run's trajectory holds while the next one runs (the uncontrolled
+#: reference of `ahc simulate`)
+HELD_FLOATS_PER_STEP = 11
 
 
 def physical_memory() -> int | None:
@@ -27,14 +32,16 @@ def physical_memory() -> int | None:
         return None
 
 
-def check_record_fits(sc: scn.Scenario, memory: int | None = None) -> None:
+def check_record_fits(sc: scn.Scenario, memory: int | None = None, held: int = 0) -> None:
     """Refuse, naming ``[sim] t_final``, a recorded run whose trajectory cannot fit in memory
-    (half of it, leaving room for the rest), instead of running until the allocation fails."""
+    (half of it, leaving room for the rest), instead of running until the allocation fails;
+    ``held``: finished runs' trajectories kept meanwhile."""
     memory = physical_memory() if memory is None else memory
     if memory is None:
         return
     n_steps = int(round(sc.t_final / sc.dt))
-    need = n_steps * RECORD_FLOATS_PER_STEP * np.dtype(sc.dtype).itemsize
+    floats = RECORD_FLOATS_PER_STEP + held * HELD_FLOATS_PER_STEP
+    need = n_steps * floats * np.dtype(sc.dtype).itemsize
     if need > memory // 2:
         raise scn.ScenarioError(
             f"[sim] t_final = {sc.t_final:g}: recording its {n_steps:.3g} steps needs about "
@@ -43,9 +50,10 @@ def check_record_fits(sc: scn.Scenario, memory: int | None = None) -> None:
         )
 
 
-def run_scenario(sc: scn.Scenario, controller: str | None = None):
-    """Simulate a scenario: (Built, Result) with the trajectory recorded."""
-    check_record_fits(sc)
+def run_scenario(sc: scn.Scenario, controller: str | None = None, held: int = 0):
+    """Simulate a scenario: (Built, Result) with the trajectory recorded (``held``: as for
+    :func:`check_record_fits`)."""
+    check_record_fits(sc, held=held)
     b = scn.build(sc, controller)
     return b, ro.simulate(*b.args())
 
@@ -82,7 +90,10 @@ def write_run(
     extra_metrics=None,
     title: str | None = None,
 ) -> dict:
-    """trajectory.npz, metrics.json and plot.png for one run; returns the metrics dict."""
+    """trajectory.npz, metrics.json and plot.png for one run; returns the metrics dict. With
+    ``reference`` (the uncontrolled run's :func:`trajectory_arrays` on the same wave) the plot
+    shows it too, and a controlled run that did not fail gets :func:`oscillation.compare`'s
+    metrics over the evaluation window."""
     out = Path(out)
     meta = io.meta(
         sc.raw,
@@ -92,6 +103,12 @@ def write_run(
     )
     arrays = trajectory_arrays(res)
     m = metrics_dict(res, extra_metrics)
+    if reference is not None and b.controller.name != "none" and m["status"] == "ok":
+        win = (float(b.window.t_start), float(b.window.t_end))
+        x, w = arrays["x"][:, 0], arrays["w"][:, 0]
+        m.update(osc.compare(arrays["t"], x, reference["x"][:, 0], w, *win))
+        m["rope_natural_frequency"] = float(pl.natural_frequency(b.plant))
+        m["feedback_groups"] = ro.feedback_groups(b.controller, b.plant, b.ctrl_params, sc.dt)
     io.write_npz(
         out / "trajectory.npz", **arrays, meta=np.asarray(json.dumps(io.to_jsonable(meta)))
     )
@@ -130,12 +147,17 @@ def plot_run(path, arrays, reference=None, title=""):
 def main(args) -> int:
     sc = scn.load(args.scenario)
     b, res = run_scenario(sc, args.controller)
+    # the uncontrolled plant on the same wave: the plot's reference, and what tells a loop's
+    # own oscillation from the wave's (oscillation.py)
+    reference = None
+    if b.controller.name != "none":
+        reference = trajectory_arrays(run_scenario(sc, "none", held=1)[1])
     extra = {}
     bound = efficiency_bound_for(sc)
     if bound is not None:
         extra["efficiency_bound"] = bound
     out = Path(args.out)
-    m = write_run(out, sc, b, res, extra_metrics=extra)
+    m = write_run(out, sc, b, res, reference=reference, extra_metrics=extra)
     print(f"[simulate] {sc.name} with {b.controller.name}: status {m['status']}")
     for k in (
         "max_abs_rope_extension",
@@ -146,9 +168,10 @@ def main(args) -> int:
         "slack_fraction",
         "max_abs_u",
     ):
-        print(f"  {k:>26}: {m[k]:.6g}")
-    if "efficiency_bound" in m:
-        print(f"  {'efficiency_bound':>26}: {m['efficiency_bound']:.6g}")
+        print(f"  {k:>28}: {m[k]:.6g}")
+    for k in ("efficiency_bound", "rope_extension_amplification"):
+        if k in m:
+            print(f"  {k:>28}: {m[k]:.6g}")
     for note in notes(sc, b.controller, m):
         print(f"  note: {note}")
     print(f"  wrote {out}/trajectory.npz, metrics.json, plot.png")
@@ -157,9 +180,12 @@ def main(args) -> int:
 
 def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
     """What a run's metrics ``m`` (:func:`metrics_dict`) show that a user must be told: slack
-    rope, saturation, a payload that heaves more than the crane tip, readings that never
-    arrive, a failed run. `ahc simulate` prints them; `ahc tune` for its tuned parameters."""
+    rope, saturation, a payload that heaves more than the crane tip, a rope extension larger
+    than the uncontrolled plant's (and whether the loop oscillates by itself), readings that
+    never arrive, a failed run. `ahc simulate` prints them; `ahc tune` for its tuned
+    parameters."""
     out = []
+    loop = osc.note(m, scn.delays(sc))
     if m["slack_fraction"] > 0:
         out.append(
             f"the rope goes slack (tension <= 0) {100 * m['slack_fraction']:.1f} % of the time"
@@ -178,6 +204,8 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             f"{m['rms_crane_heave']:.3g} m)"
             + (f"; {ROPE_OUTPUT_DRIFT}" if getattr(controller, "output", None) == "rope" else "")
         )
+    if loop is not None:
+        out.append(loop)
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
     if late and controller.name != "none":
         out.append(

@@ -306,3 +306,109 @@ def test_command_line_keeps_compiled_rollouts_in_its_cache(tmp_path):
     assert simulate(tmp_path / "c", tmp_path / "xdg-off", "off") == first
     assert not (tmp_path / "xdg-off" / "ahc-jax").exists()  # (matplotlib keeps its own there)
     assert os.environ["AHC_JAX_CACHE"] == "off"  # conftest: the suite writes no cache
+
+
+def test_oscillation_compare_on_sines():
+    """oscillation.compare against sines whose answer is known: the crane tip and the
+    uncontrolled reference a unit sine at 0.8 rad/s, the controlled run 0.1 of it plus 2 at
+    7.5 rad/s (whole periods of both in the window): amplification √((0.01 + 4) / 1), the
+    loop's own share 4 / 4.01 of the variance, at 7.5 rad/s, sustained; a decay time τ gives
+    the persistence exp(-(3/4) T / τ) of a window T long; the window's bounds are honoured; a
+    still reference gives nothing."""
+    from ahc_jax import oscillation as osc
+
+    t = np.arange(0.0, 200 * np.pi, 0.01)  # 80 periods at 0.8 rad/s, 750 at 7.5 rad/s
+    ref = np.sin(0.8 * t)
+    dl = 0.1 * ref + 2.0 * np.sin(7.5 * t)
+    m = osc.compare(t, dl, ref, ref)
+    assert m["rope_extension_amplification"] == pytest.approx(np.sqrt(4.01), rel=1e-3)
+    assert m["uncontrolled_rms_rope_extension"] == pytest.approx(np.sqrt(0.5), rel=1e-3)
+    assert m["loop_own_share"] == pytest.approx(4 / 4.01, rel=1e-3)
+    assert m["loop_own_omega"] == pytest.approx(7.5, abs=0.01)
+    assert m["loop_own_persistence"] == pytest.approx(1.0, abs=0.01)
+    tau = 400.0
+    decaying = osc.compare(t, 0.1 * ref + 2.0 * np.exp(-t / tau) * np.sin(7.5 * t), ref, ref)
+    assert decaying["loop_own_persistence"] == pytest.approx(np.exp(-0.75 * t[-1] / tau), rel=0.05)
+    # amplified at the wave's own frequency (a failing predictor): not the loop's own (but
+    # for the window's leakage, amplified with it)
+    at_wave = osc.compare(t, 20.0 * ref, ref, ref)
+    assert at_wave["rope_extension_amplification"] == pytest.approx(20.0, rel=1e-6)
+    assert at_wave["loop_own_share"] < 1e-6
+    assert osc.compare(t, 0.5 * ref, ref, ref)["loop_own_share"] == 0
+    # the window: the loop's part only after t = 300 s
+    late = np.where(t > 300, dl, 0.1 * ref)
+    assert osc.compare(t, late, ref, ref, t_end=290.0)["loop_own_share"] == 0
+    assert osc.compare(t, late, ref, ref, t_start=310.0)["loop_own_share"] > 0.99
+    assert osc.compare(t, dl, 0 * ref, ref) == {}
+
+
+def test_oscillation_note_says_what_was_measured():
+    """The note's branches: nothing at or under twice the uncontrolled rms; the share alone
+    under one half; a loop through the rope or payload readings oscillating by itself, named
+    with its delay; a law without such readings exciting the rope; sustained or decaying;
+    the rope-payload mode named within 10 % of ω_n."""
+    from ahc_jax import oscillation as osc
+
+    m = {
+        "uncontrolled_rms_rope_extension": 0.03,
+        "rope_extension_amplification": 50.0,
+        "loop_own_share": 0.99,
+        "loop_own_omega": 7.7,
+        "loop_own_persistence": 1.5,
+        "rope_natural_frequency": 7.2,
+        "feedback_groups": ["rope", "winch"],
+    }
+    delays = {"payload": 1.0, "rope": 0.5, "winch": 0.5, "crane": 1.0}
+    text = osc.note(m, delays)
+    assert text is not None and text.startswith("rms rope extension 50×")
+    assert "1.5 m against 0.03 m" in text and "99 %" in text and "ω_n = 7.2" in text
+    assert "sustained" in text and "the loop through the rope readings oscillates" in text
+    assert "0.5 s delay" in text
+    assert osc.note({**m, "rope_extension_amplification": 2.0}, delays) is None
+    assert osc.note({k: v for k, v in m.items() if k != "rope_extension_amplification"}, {}) is None
+    few = osc.note({**m, "loop_own_share": 0.3}, delays)
+    assert few is not None and few.endswith("barely moves") and "oscillates" not in few
+    ff = osc.note({**m, "feedback_groups": ["winch"], "loop_own_persistence": 0.1}, delays)
+    assert ff is not None and "decaying" in ff and "the command excites the rope" in ff
+    far = osc.note({**m, "loop_own_omega": 3.0, "feedback_groups": ["payload"]}, {})
+    assert far is not None and "ω_n" not in far and "payload readings" in far
+    assert "delay" not in far
+
+
+def test_a_loop_unstable_with_its_delay_is_reported(tmp_path, capsys):
+    """Physics first: SMC without prediction, 0.5 s delay, JONSWAP Hs 2 m / Tp 8 s, goes into a
+    bounded limit cycle (the tanh switching saturates), so status stays "ok"; `ahc simulate`
+    runs the uncontrolled plant on the same wave beside it and says the rope extension is many
+    times the uncontrolled one and lies where the wave drives little. Without the delay the
+    same controller holds Δl far below it, and nothing is said. The reference's rms is that of
+    `ahc simulate --controller none` on the same scenario."""
+    base = (
+        '[wave]\ntype = "jonswap"\nhs = 2.0\ntp = 8.0\nseed = 3\n'
+        '[sim]\nt_final = 20.0\n[controller]\ntype = "smc"\n'
+    )
+    runs = {}
+    for delay in (0.5, 0.0, "none"):
+        out = tmp_path / str(delay)
+        text = base + f"[sensors]\ndelay = {0.0 if delay == 'none' else delay}\n"
+        argv = ["simulate", _toml(tmp_path, text), "--out", str(out)]
+        assert cli.main(argv + (["--controller", "none"] if delay == "none" else [])) == 0
+        runs[delay] = json.loads((out / "metrics.json").read_text())
+        runs[delay]["notes"] = [
+            ln for ln in capsys.readouterr().out.splitlines() if "uncontrolled plant's" in ln
+        ]
+    unstable, held, none = runs[0.5], runs[0.0], runs["none"]
+    assert unstable["status"] == "ok" and unstable["rope_extension_amplification"] > 10
+    assert unstable["loop_own_share"] > 0.9 and 5 < unstable["loop_own_omega"] < 10
+    assert len(unstable["notes"]) == 1
+    note = unstable["notes"][0]
+    assert "oscillates by itself" in note and "0.5 s delay" in note and "sustained" in note
+    assert unstable["loop_own_persistence"] > 0.5 and unstable["feedback_groups"] == [
+        "rope",
+        "winch",
+    ]
+    assert held["rope_extension_amplification"] < 0.01 and held["notes"] == []
+    for m in (unstable, held):
+        assert m["uncontrolled_rms_rope_extension"] == pytest.approx(
+            none["rms_rope_extension"], rel=1e-3
+        )
+    assert "rope_extension_amplification" not in none and none["notes"] == []
