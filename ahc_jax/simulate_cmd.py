@@ -104,17 +104,28 @@ def write_run(
     arrays = trajectory_arrays(res)
     m = metrics_dict(res, extra_metrics)
     if reference is not None and b.controller.name != "none" and m["status"] == "ok":
-        win = (float(b.window.t_start), float(b.window.t_end))
-        x, w = arrays["x"][:, 0], arrays["w"][:, 0]
-        m.update(osc.compare(arrays["t"], x, reference["x"][:, 0], w, *win))
-        m["rope_natural_frequency"] = float(pl.natural_frequency(b.plant))
-        m["feedback_groups"] = ro.feedback_groups(b.controller, b.plant, b.ctrl_params, sc.dt)
+        m.update(loop_metrics(b, arrays, reference))
     io.write_npz(
         out / "trajectory.npz", **arrays, meta=np.asarray(json.dumps(io.to_jsonable(meta)))
     )
     io.write_json(out / "metrics.json", {**m, "meta": meta})
     plot_run(out / "plot.png", arrays, reference, title or f"{sc.name}: {b.controller.name}")
     return m
+
+
+def loop_metrics(b, arrays: dict, reference: dict, ctrl_params=None) -> dict:
+    """:func:`oscillation.compare`'s metrics of a controlled run (its :func:`trajectory_arrays`)
+    against the uncontrolled ``reference`` on the same wave, over ``b``'s evaluation window,
+    with what :func:`oscillation.note` needs besides: the rope-payload mode's ω_n and the
+    channels the law feeds back (``ctrl_params``: its parameters where not ``b``'s)."""
+    win = (float(b.window.t_start), float(b.window.t_end))
+    x, w = arrays["x"][:, 0], arrays["w"][:, 0]
+    out = osc.compare(arrays["t"], x, reference["x"][:, 0], w, *win)
+    if out:
+        params = b.ctrl_params if ctrl_params is None else ctrl_params
+        out["rope_natural_frequency"] = float(pl.natural_frequency(b.plant))
+        out["feedback_groups"] = ro.feedback_groups(b.controller, b.plant, params, b.spec.dt)
+    return out
 
 
 def plot_run(path, arrays, reference=None, title=""):

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ahc_jax import oscillation as osc
 from ahc_jax import outputs as io
 from ahc_jax import scenario as scn
 from ahc_jax import simulate_cmd as simc
@@ -27,7 +28,7 @@ TUNED_RUN_KEYS = (
     "slack_fraction",
     "saturation_fraction",
     "max_abs_u",
-)
+) + osc.KEYS
 
 #: the held-out loss ending this much above its best evaluation is reported (between
 #: evaluations on a plateau it moves by about ±2 %)
@@ -135,7 +136,8 @@ def tuned_scenario(sc: scn.Scenario, params: dict) -> dict:
 
 def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final):
     # before/after on the first held-out member, recorded; the tuned run's notes (slack rope,
-    # saturation, amplified heave, as `ahc simulate` prints them) go into result.json
+    # saturation, amplified heave, a loop oscillating by itself, as `ahc simulate` prints
+    # them) go into result.json
     b = scn.build(sc, record=True, n_members=None, key=jax.random.key(c.heldout_seed))
     wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
     wave = jax.tree.map(lambda a: a[0], wave)
@@ -146,6 +148,11 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
         for label, p in (("before", params_init), ("after", params_final))
     }
     m = simc.metrics_dict(runs["after"])
+    if m["status"] == "ok":  # against the uncontrolled plant on the same member (oscillation.py)
+        b0 = scn.build(sc, "none", record=True, n_members=None, key=jax.random.key(c.heldout_seed))
+        ref = simc.ro.simulate(*b0.args()[:4], wave, b0.sensors, b0.window, keys[0])
+        arrays = simc.trajectory_arrays(runs["after"])
+        m.update(simc.loop_metrics(b, arrays, simc.trajectory_arrays(ref), params_final))
     result["tuned_heldout_member0"] = {
         "metrics": {k: m[k] for k in TUNED_RUN_KEYS if k in m},
         "notes": simc.notes(sc, b.controller, m),

@@ -507,6 +507,9 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     # the tuned parameters' run on held-out member 0, with `ahc simulate`'s notes
     tuned = full["tuned_heldout_member0"]
     assert tuned["metrics"]["status"] == "ok" and isinstance(tuned["notes"], list)
+    # ... compared with the uncontrolled plant on the same member (oscillation.py)
+    assert tuned["metrics"]["uncontrolled_rms_rope_extension"] > 0
+    assert tuned["metrics"]["rope_extension_amplification"] >= 0
     assert full["heldout_best"]["loss"] == min(r[2] for r in full["heldout_curve"])
     r = json.loads((tmp_path / "full" / "result.json").read_text())
     for k in ("initial_loss", "final_loss", "heldout_initial_loss", "heldout_final_loss", "params"):
