@@ -214,8 +214,11 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
     accumulation to every backward step). The default checkpointing (SimSpec.checkpoint
     "auto": at this size the first blocks in super-blocks, the rest alone, within 256 MiB)
     and, for the gains, blocks alone (``gradient_gains_blocks``: memory growing with the
-    steps). Each time is the fastest of ``rounds`` calls, the forward pass and the gains'
-    gradients interleaved (the 14-parameter ones once)."""
+    steps). Both again with the float32 adjoint (``*_float32_adjoint``, SimSpec.adjoint: the
+    value at float64, the VJP of the rollout run at float32), with their largest relative
+    difference from the float64 adjoint's, parameter by parameter. Each time is the fastest of
+    ``rounds`` calls, the forward pass and the gains' gradients interleaved (the 14-parameter
+    ones once)."""
     ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, dtype)
 
     def loss(cp, plant, spec=spec):
@@ -223,6 +226,7 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
         return jnp.mean(r.metrics["rms_rope_extension"])
 
     blocks = dataclasses.replace(spec, checkpoint="blocks")
+    low = dataclasses.replace(spec, adjoint="float32")  # the float32 adjoint (adjoint.py)
 
     from optimize.objective import value_and_grad
 
@@ -230,6 +234,8 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
     grad_gains = jax.jit(jax.grad(loss))
     grad_gains_blocks = jax.jit(jax.grad(lambda cp, p: loss(cp, p, blocks)))
+    grad_gains_low = jax.jit(jax.grad(lambda cp, p: loss(cp, p, low)))
+    grad_low = jax.jit(jax.grad(lambda cp, p: loss(cp, p, low), argnums=(0, 1)))
     # forward mode: one batched JVP per parameter (2 gains + 12 plant parameters), the
     # rollout's arrays sized for the tangent lanes (SimSpec.lanes), as the tuner and the
     # sensitivities run it
@@ -248,7 +254,9 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
         ("forward", fwd),
         ("gradient_gains", grad_gains),
         ("gradient_gains_blocks", grad_gains_blocks),
+        ("gradient_gains_float32_adjoint", grad_gains_low),
         ("gradient", grad),
+        ("gradient_float32_adjoint", grad_low),
         ("gradient_forward_mode", grad_fwd),
         ("gradient_gains_forward_mode", grad_gains_fwd),
     )
@@ -281,6 +289,14 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
     out["gradient_gains_forward_mode_over_forward"] = (
         out["gradient_gains_forward_mode_s"] / out["forward_s"]
     )
+    for name in ("gradient_gains_float32_adjoint", "gradient_float32_adjoint"):
+        out[f"{name}_over_forward"] = out[f"{name}_s"] / out["forward_s"]
+        # against the float64 adjoint, per parameter: |g32 - g64| / |g64| (largest)
+        ref = jax.tree.leaves(compiled[name.replace("_float32_adjoint", "")](cp, plant))
+        low_g = jax.tree.leaves(compiled[name](cp, plant))
+        out[f"{name}_max_rel_diff"] = max(
+            float(abs(a - b) / abs(b)) for a, b in zip(low_g, ref, strict=True) if float(b) != 0
+        )
     out["n_gradient_params"] = len(jax.tree.leaves((cp, plant)))
     n_steps = spec.n_steps
     out["naive_storage_bytes"] = int(n_traj * n_steps * (4 * 4 + 9) * np.dtype(dtype).itemsize)

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 from jax.extend.core import Literal
 
+from . import adjoint as adj
 from . import delay as dl
 from . import metrics as mt
 from . import plant as pl
@@ -40,6 +41,8 @@ from . import waves as wv
 from .controllers.base import Controller, CraneReading, Measurement
 
 STATUS = {0: "ok", 1: "nonfinite", 2: "diverged"}
+#: SimSpec.adjoint's values
+ADJOINTS = ("same", "float32")
 
 #: scan a block period by period when the controller updates every m > 1 steps (False: step
 #: by step, the update held by a select; the same results, tested)
@@ -122,8 +125,15 @@ class SimSpec:
     # in two processes; w.r.t. 14 parameters, x 20 s, 12 % and 16 %). Results do not depend
     # on it
     lanes: int = 1
+    # the precision of reverse-mode derivatives: "same" (the plant's dtype) or "float32" (the
+    # value still at the plant's dtype, the VJP that of the rollout run at float32:
+    # adjoint.low_precision; PD, 256 members × 100 s: about 2.9 forward passes against 4.6,
+    # gains' gradient within 1e-6 relative); forward mode is not defined under "float32"
+    adjoint: str = "same"
 
     def __post_init__(self):
+        if self.adjoint not in ADJOINTS:
+            raise ValueError(f"adjoint = {self.adjoint!r}: use one of {', '.join(ADJOINTS)}")
         if self.checkpoint not in ("auto", "blocks", "nested"):
             raise ValueError(f"checkpoint = {self.checkpoint!r}: use 'auto', 'blocks' or 'nested'")
         if self.batch < 1:
@@ -270,6 +280,25 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     one costs about 30 % more per step for the single runs of ``ahc reproduce``, measured).
     ``copies``: how many such runs keep their reverse-mode residuals at once (the chunks of an
     ensemble), for the checkpoint budget."""
+    if spec.adjoint == "float32" and plant.equivalent_mass.dtype != jnp.float32:
+        inner = dataclasses.replace(spec, adjoint="same")
+
+        def run(plant, ctrl_params, waves, sensors, win, keys, model):
+            return _run(
+                controller,
+                inner,
+                plant,
+                ctrl_params,
+                waves,
+                sensors,
+                win,
+                keys,
+                model,
+                batched,
+                copies,
+            )
+
+        return adj.low_precision(run)(plant, ctrl_params, waves, sensors, win, keys, model)
     model = plant if model is None else model
     dtype = plant.equivalent_mass.dtype
     dt = spec.dt

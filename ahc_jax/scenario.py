@@ -69,6 +69,7 @@ SIM_KEYS = {
     "control_period",
     "softmax_temp",
     "block",
+    "adjoint",
 }
 #: the largest fraction of the crane tip's variance an irregular sea's synthesis may cut off
 #: above ``[wave] omega_max`` (2 %: Hs then 1 % low); the default 6 rad/s cuts 0.02 % at Tp 9 s,
@@ -247,6 +248,8 @@ def validate(sc: Scenario) -> None:
     _int("sim", "block", sim.get("block", 1000), 1)
     if sim.get("dtype", "float64") not in ("float64", "float32"):
         raise ScenarioError(f"[sim] dtype = {sim['dtype']!r}: use 'float64' or 'float32'")
+    if sim.get("adjoint", "same") not in ro.ADJOINTS:
+        raise ScenarioError(f"[sim] adjoint = {sim['adjoint']!r}: use one of {list(ro.ADJOINTS)}")
     plant_values(sc)  # validates [plant], including dt against T_w
     _check_keys("sensors", sc.section("sensors"), SENSOR_KEYS)
     delays(sc)
@@ -610,6 +613,7 @@ def build(
         dly,
         bool(sens.get("interpolate", True)),
         max_block=int(sim.get("block", 1000)),
+        adjoint=str(sim.get("adjoint", "same")),
         rope_model=rope_model(sc),
         noise=bool(np.any(noise_std > 0)),
         record=record,

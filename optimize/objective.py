@@ -186,6 +186,19 @@ class Objective:
     def __call__(self, theta, key, fail_loss, n=None):
         return self._mean(self._sums, theta, key, fail_loss, n)
 
+    def gradient_mode(self, mode: str = "auto") -> str:
+        """The mode ``mode`` stands for: ``auto`` by :func:`auto_mode`, but reverse under
+        ``[sim] adjoint = "float32"`` (a reverse-mode setting: JAX defines no forward mode
+        through it), where an explicit ``forward`` is refused."""
+        if self.built.spec.adjoint == "same":
+            return mode if mode != "auto" else auto_mode(self.param_map.size)
+        if mode == "forward":
+            raise scn.ScenarioError(
+                f"[sim] adjoint = {self.built.spec.adjoint!r}: a reverse-mode setting, and "
+                "[tune] gradient = 'forward' asks for forward mode (use 'reverse' or 'auto')"
+            )
+        return "reverse"
+
     def value_and_grad(self, mode: str = "auto"):
         """(θ, key, fail_loss) -> ((mean loss, aux), ∂/∂θ).
 
@@ -193,7 +206,7 @@ class Objective:
         module-level :func:`value_and_grad`) and the sums are added across the mesh, so the
         derivative is never taken through the sharding itself."""
 
-        use = mode if mode != "auto" else auto_mode(self.param_map.size)
+        use = self.gradient_mode(mode)
         # forward mode carries a tangent per θ entry beside the primal through the rollout
         lanes = 1 + self.param_map.size if use == "forward" else 1
 

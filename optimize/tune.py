@@ -69,7 +69,7 @@ from ahc_jax.bench import fastest_in_turn
 from ahc_jax.progress import Progress
 
 from . import baselines, bfgs, report
-from .objective import LossSpec, Objective, auto_mode, make_objective
+from .objective import LossSpec, Objective, make_objective
 from .report import tuned_scenario
 
 COST_REPEATS = 3  # timed calls of the forward pass and of the gradient at the start
@@ -338,10 +338,9 @@ def tune(
         )
 
     fwd = obj.jit(obj)  # jax.jit caches on the function: the same objective, no retrace
-    # "auto": a rule of the parameter count (objective.auto_mode), so that a run is repeatable;
-    # the mode used is timed at the start for the rollout count
-    n_theta = int(theta0.size)
-    mode = c.gradient if c.gradient != "auto" else auto_mode(n_theta)
+    # "auto": a rule of the parameter count (Objective.gradient_mode), so that a run is
+    # repeatable; the mode used is timed at the start for the rollout count
+    mode = obj.gradient_mode(c.gradient)
     vg = _memo(jitted, ("gradient", mode), lambda: obj.jit(obj.value_and_grad(mode)))
     heldout_losses = _ensemble_losses(obj, c.heldout_seed, c.heldout_members, jitted)
     validating = c.select == "validation"

@@ -72,8 +72,10 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     dtype = b.plant.equivalent_mass.dtype
     mask = np.zeros(4)
     mask[delayed] = 1.0
-    # f is only differentiated, in forward mode with a tangent per parameter (SimSpec)
-    spec = dataclasses.replace(b.spec, prefilter=True, lanes=1 + len(names))
+    # f is only differentiated: in forward mode with a tangent per parameter (SimSpec.lanes),
+    # or in reverse mode under [sim] adjoint = "float32" (JAX has no forward mode through it)
+    lanes = 1 + len(names) if gradient_mode(b) == "forward" else 1
+    spec = dataclasses.replace(b.spec, prefilter=True, lanes=lanes)
 
     def f(s):
         upd = {n: getattr(b.plant, n) * s[i] for i, n in enumerate(names) if n != DELAY}
@@ -93,10 +95,16 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     return f, names, nominal, b
 
 
+def gradient_mode(b) -> str:
+    """Forward mode, but reverse under ``[sim] adjoint = "float32"`` (SimSpec.adjoint)."""
+    return "forward" if b.spec.adjoint == "same" else "reverse"
+
+
 def sensitivity(sc, metric, params=None, n_members=8, seed=0, model="fixed") -> dict:
     f, names, nominal, b = make_function(sc, metric, params, n_members, seed, model)
     s0 = jnp.ones(len(names), b.plant.equivalent_mass.dtype)
-    (val, aux), ds = jax.jit(value_and_grad(f, "forward", max_forward=len(names)))(s0)
+    mode = gradient_mode(b)
+    (val, aux), ds = jax.jit(value_and_grad(f, mode, max_forward=len(names)))(s0)
     val, ds = float(val), np.asarray(ds)
     out = {}
     for i, n in enumerate(names):
@@ -112,6 +120,8 @@ def sensitivity(sc, metric, params=None, n_members=8, seed=0, model="fixed") -> 
         "n_members": n_members,
         "seed": seed,
         "controller_model": model,
+        "gradient_mode": mode,
+        "adjoint": b.spec.adjoint,
         "sensitivity": out,
     }
 
