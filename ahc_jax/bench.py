@@ -215,8 +215,9 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
     "auto": at this size the first blocks in super-blocks, the rest alone, within 256 MiB)
     and, for the gains, blocks alone (``gradient_gains_blocks``: memory growing with the
     steps). Both again with the float32 adjoint (``*_float32_adjoint``, SimSpec.adjoint: the
-    value at float64, the VJP of the rollout run at float32), with their largest relative
-    difference from the float64 adjoint's, parameter by parameter. Each time is the fastest of
+    value at float64, the VJP of the rollout run at float32; timed with the value, which the
+    float64 adjoint's gradient computes anyway), with their largest relative difference from
+    the float64 adjoint's, parameter by parameter. Each time is the fastest of
     ``rounds`` calls, the forward pass and the gains' gradients interleaved (the 14-parameter
     ones once)."""
     ctrl, spec, plant, cp, waves, sens, win, keys = _jax_setup(n_traj, t_final, delay, dtype)
@@ -234,8 +235,10 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
     grad_gains = jax.jit(jax.grad(loss))
     grad_gains_blocks = jax.jit(jax.grad(lambda cp, p: loss(cp, p, blocks)))
-    grad_gains_low = jax.jit(jax.grad(lambda cp, p: loss(cp, p, low)))
-    grad_low = jax.jit(jax.grad(lambda cp, p: loss(cp, p, low), argnums=(0, 1)))
+    # with the value: under jax.grad alone XLA drops the float64 forward pass (its output
+    # unused) and what is left is the float32 rollout's gradient; measured 1.86x and 1.93x
+    grad_gains_low = jax.jit(jax.value_and_grad(lambda cp, p: loss(cp, p, low)))
+    grad_low = jax.jit(jax.value_and_grad(lambda cp, p: loss(cp, p, low), argnums=(0, 1)))
     # forward mode: one batched JVP per parameter (2 gains + 12 plant parameters), the
     # rollout's arrays sized for the tangent lanes (SimSpec.lanes), as the tuner and the
     # sensitivities run it
@@ -293,7 +296,7 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
         out[f"{name}_over_forward"] = out[f"{name}_s"] / out["forward_s"]
         # against the float64 adjoint, per parameter: |g32 - g64| / |g64| (largest)
         ref = jax.tree.leaves(compiled[name.replace("_float32_adjoint", "")](cp, plant))
-        low_g = jax.tree.leaves(compiled[name](cp, plant))
+        low_g = jax.tree.leaves(compiled[name](cp, plant)[1])
         out[f"{name}_max_rel_diff"] = max(
             float(abs(a - b) / abs(b)) for a, b in zip(low_g, ref, strict=True) if float(b) != 0
         )
