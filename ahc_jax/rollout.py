@@ -127,8 +127,8 @@ class SimSpec:
     lanes: int = 1
     # the precision of reverse-mode derivatives: "same" (the plant's dtype) or "float32" (the
     # value still at the plant's dtype, the VJP that of the rollout run at float32:
-    # adjoint.low_precision; PD, 256 members × 100 s: about 2.9 forward passes against 4.6,
-    # gains' gradient within 1e-6 relative); forward mode is not defined under "float32"
+    # adjoint.low_precision; the bench's PD gains, 256 members × 100 s: 2.8–2.9 forward
+    # passes against 4.7–4.8, within 7e-7 relative); forward mode is not defined under it
     adjoint: str = "same"
 
     def __post_init__(self):

@@ -196,7 +196,6 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
     never arrive, a failed run. `ahc simulate` prints them; `ahc tune` for its tuned
     parameters."""
     out = []
-    loop = osc.note(m, scn.delays(sc))
     if m["slack_fraction"] > 0:
         out.append(
             f"the rope goes slack (tension <= 0) {100 * m['slack_fraction']:.1f} % of the time"
@@ -215,6 +214,7 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             f"{m['rms_crane_heave']:.3g} m)"
             + (f"; {ROPE_OUTPUT_DRIFT}" if getattr(controller, "output", None) == "rope" else "")
         )
+    loop = osc.note(m, scn.delays(sc))
     if loop is not None:
         out.append(loop)
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
