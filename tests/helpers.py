@@ -34,3 +34,23 @@ def run(
         jax.random.key(0),
     )
     return res
+
+
+def w1_metric(ctrl, spec, frac, key="rms_rope_extension"):
+    """f(ctrl_params, plant): one W1 rollout's metric ``key``, or ``key(metrics)`` where ``key``
+    is a function of the metrics dict (several metrics of the same rollout)."""
+
+    def f(cp, plant):
+        r = A.rollout._rollout(
+            ctrl,
+            spec,
+            plant,
+            cp,
+            wv.thesis_w1(),
+            A.sensor_params(frac),
+            mt.window(),
+            jax.random.key(0),
+        )
+        return key(r.metrics) if callable(key) else r.metrics[key]
+
+    return f

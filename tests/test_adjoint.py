@@ -8,13 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import w1_metric
 
 from ahc_jax import delay as dl
-from ahc_jax import metrics as mt
 from ahc_jax import plant as pl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
-from ahc_jax import waves as wv
 from ahc_jax.controllers.basic import PD
 
 #: float32 rounding carried through a few thousand steps: measured up to 1.8e-5 relative
@@ -24,22 +23,9 @@ REL = 1e-4
 
 def _pd_loss(spec, frac):
     ctrl = PD()
-
-    def f(cp, plant):
-        r = ro._rollout(
-            ctrl,
-            spec,
-            plant,
-            cp,
-            wv.thesis_w1(),
-            ro.sensor_params(frac),
-            mt.window(),
-            jax.random.key(0),
-        )
-        # two metrics: the output cotangents that are not zero are the ones carried back
-        return r.metrics["rms_rope_extension"] + 0.1 * r.metrics["rms_payload_heave"]
-
-    return ctrl, f
+    # two metrics of one rollout: the output cotangents that are not zero are those carried back
+    both = lambda m: m["rms_rope_extension"] + 0.1 * m["rms_payload_heave"]  # noqa: E731
+    return ctrl, w1_metric(ctrl, spec, frac, both)
 
 
 def test_float32_adjoint_value_exact_gradient_close():

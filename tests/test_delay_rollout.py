@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import run
+from helpers import run, w1_metric
 
 import ahc_jax as A
 from ahc_jax import bench
@@ -221,30 +221,13 @@ def test_float32_close_to_float64():
         assert float(r32.metrics[k]) == pytest.approx(float(r64.metrics[k]), rel=1e-3), k
 
 
-def _metric(ctrl, spec, frac, key="rms_rope_extension"):
-    def f(cp, plant):
-        r = ro._rollout(
-            ctrl,
-            spec,
-            plant,
-            cp,
-            wv.thesis_w1(),
-            A.sensor_params(frac),
-            A.metrics.window(),
-            jax.random.key(0),
-        )
-        return r.metrics[key]
-
-    return f
-
-
 @pytest.mark.parametrize("key", ["rms_rope_extension", "rms_payload_heave"])
 def test_gradient_against_finite_differences(key):
     ctrl = PD()
     spec, frac = A.make_spec(1e-3, 4.0, {g: 0.25 for g in dl.GROUPS}, record=False)
     plant = pl.make_params()
     cp = ctrl.default_params(plant, 1e-3)
-    f = _metric(ctrl, spec, frac, key)
+    f = w1_metric(ctrl, spec, frac, key)
     g_cp, g_pl = jax.jit(jax.grad(f, argnums=(0, 1)))(cp, plant)
     fj = jax.jit(f)
     checks = [("kp", cp, g_cp.kp), ("kd", cp, g_cp.kd)]
