@@ -263,12 +263,12 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
         ("gradient_forward_mode", grad_fwd),
         ("gradient_gains_forward_mode", grad_gains_fwd),
     )
-    compiled = {}
+    compiled, first = {}, {}
     for name, fn in runs:
         t0 = time.perf_counter()
         compiled[name] = fn.lower(cp, plant).compile()
         out[f"{name}_compile_s"] = time.perf_counter() - t0
-        jax.block_until_ready(compiled[name](cp, plant))  # warm-up
+        first[name] = jax.block_until_ready(compiled[name](cp, plant))  # warm-up
         mem = compiled[name].memory_analysis()
         if mem is not None:
             out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0))
@@ -295,8 +295,8 @@ def time_gradient(n_traj=256, t_final=100.0, delay=1.0, dtype=jnp.float64, round
     for name in ("gradient_gains_float32_adjoint", "gradient_float32_adjoint"):
         out[f"{name}_over_forward"] = out[f"{name}_s"] / out["forward_s"]
         # against the float64 adjoint, per parameter: |g32 - g64| / |g64| (largest)
-        ref = jax.tree.leaves(compiled[name.replace("_float32_adjoint", "")](cp, plant))
-        low_g = jax.tree.leaves(compiled[name](cp, plant)[1])
+        ref = jax.tree.leaves(first[name.replace("_float32_adjoint", "")])
+        low_g = jax.tree.leaves(first[name][1])  # (value, gradient)
         out[f"{name}_max_rel_diff"] = max(
             float(abs(a - b) / abs(b)) for a, b in zip(low_g, ref, strict=True) if float(b) != 0
         )
