@@ -321,11 +321,12 @@ def test_a_control_period_scans_period_by_period(monkeypatch):
             return ro._ensemble(b.controller, b.spec, *args)
 
         def loss(cp, run=run):
-            return jnp.mean(run(cp).metrics["rms_payload_heave"])
+            res = run(cp)
+            return jnp.mean(res.metrics["rms_payload_heave"]), res
 
-        # fresh functions per variant: the engine reads _BY_PERIOD when it traces
-        res = jax.jit(run)(b.ctrl_params)
-        grad = jax.jit(jax.grad(loss))(b.ctrl_params)
+        # fresh functions per variant: the engine reads _BY_PERIOD when it traces; the run
+        # and its gradient in one compilation (the run is the gradient's primal)
+        (_, res), grad = jax.jit(jax.value_and_grad(loss, has_aux=True))(b.ctrl_params)
         runs[by_period] = (res, grad)
     (a, ga), (c, gc) = runs[True], runs[False]
     assert np.array_equal(np.asarray(a.status), np.asarray(c.status))
