@@ -59,3 +59,14 @@ def update(state: dict, s: np.ndarray, y: np.ndarray) -> dict:
     rho = 1.0 / sy
     v = np.eye(n) - rho * np.outer(s, y)
     return {"H": v @ H @ v.T + rho * np.outer(s, s), "ready": np.asarray(1)}
+
+
+def step(evaluate, state: dict, theta, f, g, max_step: float):
+    """One iteration from θ (f, g its loss and gradient): the direction, the line search and
+    the update. Returns (θ, state, f, g, a, evaluations, moved), the inputs unchanged (and
+    moved False) when no trial was accepted."""
+    d = direction(state, g, max_step)
+    th_new, f_new, g_new, a, evals = search(evaluate, theta, f, g, d)
+    if th_new is None:
+        return theta, state, f, g, a, evals, False
+    return th_new, update(state, th_new - theta, g_new - g), f_new, g_new, a, evals, True

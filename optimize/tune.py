@@ -250,6 +250,16 @@ def _optimizer(c: TuneConfig):
     return optax.chain(optax.zero_nans(), optax.clip_by_global_norm(c.clip), optax.adam(lr)), lr
 
 
+def _exploded(gnorm: float, loss: float, hist, explode: float) -> bool:
+    """Whether an Adam step's gradient is not to be taken: not finite, or (``explode`` > 0)
+    over ``explode`` times the median norm of the last 20 steps' taken gradients, at least 5
+    of them (the history's rows: step, loss, grad_norm, lr, rollouts, stepped_back)."""
+    if not (np.isfinite(gnorm) and np.isfinite(loss)):
+        return True
+    recent = [r[2] for r in hist[-20:] if not r[5]]
+    return explode > 0 and len(recent) >= 5 and gnorm > explode * float(np.median(recent))
+
+
 def _best_row(curve) -> int:
     """Index of the first row with the lowest loss of a [step, rollouts, loss] curve."""
     return int(np.argmin([r[2] for r in curve]))
@@ -428,25 +438,21 @@ def tune(
             # one fixed training ensemble; the first point's evaluation is step 0's `first`
             if int(state["converged"]):
                 break
-            loss, gnorm, th = bf_f, float(np.linalg.norm(bf_g)), np.asarray(theta)
-            d = bfgs.direction(bf, bf_g, c.max_step)
-            th_new, f_new, g_new, a, evals = bfgs.search(evaluate, th, bf_f, bf_g, d)
-            if th_new is None:  # no decrease along d: converged to rounding (or a kink)
+            loss, gnorm = bf_f, float(np.linalg.norm(bf_g))
+            th, bf, bf_f, bf_g, a, evals, moved = bfgs.step(
+                evaluate, bf, np.asarray(theta), bf_f, bf_g, c.max_step
+            )
+            if moved:
+                theta = jnp.asarray(th, sc.dtype)
+            else:  # no decrease along the direction: converged to rounding (or a kink)
                 state["converged"] = np.asarray(step + 1)
-            else:
-                bf = bfgs.update(bf, th_new - th, g_new - bf_g)
-                theta, bf_f, bf_g = jnp.asarray(th_new, sc.dtype), f_new, g_new
             rollouts += c.n_members * ratio * (evals + (step == 0))
-            rejected = evals - (th_new is not None)
-            hist.append([step, loss, gnorm, a, rollouts, float(rejected)])
+            hist.append([step, loss, gnorm, a, rollouts, float(evals - moved)])
         else:
             key = jax.random.fold_in(train_key, step)
             (loss, aux), g = first if step == 0 and first is not None else vg(theta, key, fail_loss)
             gnorm = float(optax.tree.norm(g))
-            recent = [r[2] for r in hist[-20:] if not r[5]]
-            bad = not (np.isfinite(gnorm) and np.isfinite(float(loss))) or (
-                c.explode > 0 and len(recent) >= 5 and gnorm > c.explode * float(np.median(recent))
-            )
+            bad = _exploded(gnorm, float(loss), hist, c.explode)
             if bad:
                 # The sensitivities blew up: θ crossed a stability edge of the closed loop (the
                 # gradient there is dominated by e^{σt} growth and says little). Step back
