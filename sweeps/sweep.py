@@ -14,11 +14,21 @@ CONFIG is a scenario (SPEC §9) plus::
     seed = 0
     chunk = 256                   # members per vmapped call (memory is flat in n_members)
     criterion = { metric = "max_abs_payload_heave", limit = 0.2, probability = 0.95 }
+    reference = true              # the uncontrolled plant on each sea state (default true)
 
 A controller given by name alone uses the [controller] table when the type matches, else that
 controller's defaults. Writes ``DIR/cells.csv``, ``DIR/cells/cell_NNNN.npz`` (every member's
 metrics; a finished cell is never recomputed, so a killed sweep resumes where it stopped),
 ``DIR/operability_<controller>.png`` and ``DIR/meta.json``.
+
+With ``reference = true`` the uncontrolled plant (no control, no delay) also runs on each sea
+state and plant set, on the same members (``DIR/cells/reference_NNNN.npz``, kept on resume as
+the cells are), and each cell gets ``dl_amp_p95``, the 95th percentile over its members of the
+rms rope extension against the uncontrolled plant's on the same member, and ``amplified_frac``,
+the fraction of members above :data:`ahc_jax.oscillation.NOTE_AMPLIFICATION` (2) times it or
+failed. A loop that is unstable with its delay but held bounded (tanh switching, the winch
+limit), or a command that rings the rope mode, shows there while the payload's figures may
+not; the closing lines name such controllers, as ``ahc simulate``'s note does for one run.
 """
 
 from __future__ import annotations
@@ -33,6 +43,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from ahc_jax import oscillation as osc
 from ahc_jax import outputs as io
 from ahc_jax import scenario as scn
 from ahc_jax.controllers import REGISTRY
@@ -52,6 +63,7 @@ SWEEP_KEYS = {
     "seed",
     "chunk",
     "criterion",
+    "reference",
 }
 COLUMNS = [
     "hs",
@@ -69,6 +81,8 @@ COLUMNS = [
     "plant_set",
     "p_criterion",
     "failed_frac",
+    "dl_amp_p95",
+    "amplified_frac",
     "wall_s",
 ]
 HIGHER_IS_BETTER = {"compensation_efficiency", "min_tension"}
@@ -100,6 +114,10 @@ def parse(sc: scn.Scenario) -> dict:
         "gamma": _list(sw, "gamma", [wave.get("gamma", "dnv")]),
         "delay": _list(sw, "delay", [sc.section("sensors").get("delay", 0.0)], positive=False),
     }
+    ref = sw.get("reference", True)
+    if not isinstance(ref, bool):
+        raise scn.ScenarioError(f"[sweep] reference = {ref!r}: must be true or false")
+    cfg["reference"] = ref
     for k in ("n_members", "seed", "chunk"):
         v = sw.get(k, {"n_members": 64, "seed": 0, "chunk": 256}[k])
         cfg[k] = scn._int("sweep", k, v, 0 if k == "seed" else 1)
@@ -208,7 +226,9 @@ def _runner_key(cell_sc: scn.Scenario, controller=None) -> tuple:
     return controller, sections
 
 
-def summarise(m: dict[str, np.ndarray], crit: dict) -> dict:
+def summarise(m: dict[str, np.ndarray], crit: dict, reference=None) -> dict:
+    """A cell's row from its members' metrics; ``reference``: the uncontrolled plant's rms
+    rope extension on the same members (None: no reference run, the amplification is NaN)."""
     ok = m["status"] == 0
     n = ok.size
     eff = np.where(ok, m["compensation_efficiency"], -np.inf)
@@ -227,7 +247,33 @@ def summarise(m: dict[str, np.ndarray], crit: dict) -> dict:
         "p_criterion": p,
         "pass": bool(p >= crit["probability"]),
         "failed_frac": float(np.mean(~ok)),
+        **amplification(m, ok, reference),
     }
+
+
+def amplification(m, ok, reference) -> dict:
+    """``dl_amp_p95`` and ``amplified_frac`` (see the module's text): a failed member counts
+    as amplified (its metrics are over the steps before the failure)."""
+    if reference is None:
+        return {"dl_amp_p95": float("nan"), "amplified_frac": float("nan")}
+    ref = np.asarray(reference, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        amp = np.where(ok, m["rms_rope_extension"] / ref, np.inf)
+    amp = np.where(np.isnan(amp), np.inf, amp)
+    return {
+        "dl_amp_p95": float(np.percentile(amp, 95, method="higher")),
+        "amplified_frac": float(np.mean(amp > osc.NOTE_AMPLIFICATION)),
+    }
+
+
+def reference_scenario(sc, cfg, cell) -> scn.Scenario:
+    """The cell's sea state and plant set with no control and no delay: the uncontrolled plant
+    the cell's rope extension is compared with (one run per sea state and plant set)."""
+    ref = dict(cell, delay_s=0.0)
+    out = cell_scenario(sc, cfg, ref)
+    out.raw["controller"] = {"type": "none"}
+    scn.validate(out)
+    return out
 
 
 def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
@@ -255,28 +301,33 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
     rows = []
     say = print if progress else (lambda *a, **k: None)
     t0 = time.perf_counter()
-    for i, cell in enumerate(all_cells):
-        path = out / "cells" / f"cell_{i:04d}.npz"
-        desc = json.dumps(cell, sort_keys=True)
-        label = cfg["controllers"][cell["controller"]][0]
+    # the uncontrolled plant's members by sea state and plant set: file index, rms Δl
+    refs: dict[str, tuple[int, np.ndarray | None]] = {}
+
+    def members(csc, path, desc, name):
+        """(every member's metrics, wall s, kept) of the scenario: from its file when that holds
+        the same run of this config (kept), else run (the member axis over the devices) and
+        written."""
         if path.exists():
             z = np.load(path)
             if str(z["cell"]) == desc and str(z["digest"]) == digest:
-                m = {k: z[k] for k in (*KEEP, "status")}
-                rows.append(_row(cell, cfg, label, m, float(z["wall_s"])))
-                say(f"[sweep] cell {i + 1}/{len(all_cells)} kept from {path}")
-                continue
-        csc = cell_scenario(sc, cfg, cell)
+                say(f"[sweep] {name} kept from {path}")
+                return {k: z[k] for k in (*KEEP, "status")}, float(z["wall_s"]), True
         b = scn.build(csc, record=False)
         rk = _runner_key(csc, b.controller)
         if rk not in runners:
             runners[rk] = make_runner(csc)
-        runner = runners[rk]
         sea = scn.sea_state(csc)
         tc = time.perf_counter()
-        bar = Progress(cfg["n_members"], f"sweep {i + 1}/{len(all_cells)}") if progress else None
+        bar = Progress(cfg["n_members"], f"sweep {name}") if progress else None
         m = run_members(
-            runner, b.plant, b.ctrl_params, sea, keys, cfg["chunk"], bar.update if bar else None
+            runners[rk],
+            b.plant,
+            b.ctrl_params,
+            sea,
+            keys,
+            cfg["chunk"],
+            bar.update if bar else None,
         )
         wall = time.perf_counter() - tc
         io.write_npz(
@@ -287,8 +338,35 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
             wall_s=np.asarray(wall),
             meta=np.asarray(json.dumps(io.to_jsonable(meta))),
         )
-        row = _row(cell, cfg, label, m, wall)
+        return m, wall, False
+
+    for i, cell in enumerate(all_cells):
+        ref = None
+        if cfg["reference"]:
+            sea_desc = json.dumps(
+                {k: cell[k] for k in ("hs", "tp", "gamma", "plant_set")}, sort_keys=True
+            )
+            if sea_desc not in refs:
+                j = len(refs)
+                r, _, _ = members(
+                    reference_scenario(sc, cfg, cell),
+                    out / "cells" / f"reference_{j:04d}.npz",
+                    sea_desc,
+                    f"reference {j + 1} (uncontrolled)",
+                )
+                refs[sea_desc] = (j, r["rms_rope_extension"])
+            ref = refs[sea_desc][1]
+        label = cfg["controllers"][cell["controller"]][0]
+        m, wall, kept = members(
+            cell_scenario(sc, cfg, cell),
+            out / "cells" / f"cell_{i:04d}.npz",
+            json.dumps(cell, sort_keys=True),
+            f"cell {i + 1}/{len(all_cells)}",
+        )
+        row = _row(cell, cfg, label, m, wall, ref)
         rows.append(row)
+        if kept:
+            continue
         say(
             f"[sweep] cell {i + 1}/{len(all_cells)} Hs {cell['hs']} Tp {cell['tp']} delay "
             f"{cell['delay_s']} {label}: eta mean {row['eff_mean']:.3f}, P(criterion) "
@@ -302,7 +380,7 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
     return rows
 
 
-def _row(cell, cfg, label, m, wall) -> dict:
+def _row(cell, cfg, label, m, wall, reference=None) -> dict:
     return {
         "hs": cell["hs"],
         "tp": cell["tp"],
@@ -310,7 +388,7 @@ def _row(cell, cfg, label, m, wall) -> dict:
         "controller": label,
         "gamma": cell["gamma"],
         "plant_set": cfg["plant_sets"][cell["plant_set"]][0],
-        **summarise(m, cfg["criterion"]),
+        **summarise(m, cfg["criterion"], reference),
         "wall_s": wall,
     }
 
@@ -389,7 +467,35 @@ def main(args) -> int:
             f"tip) in some cells of {', '.join(worse)}; on a law's output = 'rope' (the "
             f"model-based laws' default): {ROPE_OUTPUT_DRIFT}"
         )
+    amplified = amplified_note(rows)
+    if amplified:
+        print(amplified)
     return 0
+
+
+def amplified_note(rows) -> str | None:
+    """The closing line naming the controllers under which some member's rope extension was
+    more than NOTE_AMPLIFICATION times the uncontrolled plant's (or failed), with the worst
+    cell of each; None when there are none (or no reference was run)."""
+    hit: dict[str, dict] = {}
+    for r in rows:
+        a = r["amplified_frac"]
+        if r["controller"] != "none" and np.isfinite(a) and a > 0:
+            if r["controller"] not in hit or a > hit[r["controller"]]["amplified_frac"]:
+                hit[r["controller"]] = r
+    if not hit:
+        return None
+    worst = "; ".join(
+        f"{c}: {r['amplified_frac']:.0%} of the members at Hs {r['hs']:g} Tp {r['tp']:g} delay "
+        f"{r['delay_s']:g} s"
+        for c, r in sorted(hit.items())
+    )
+    return (
+        f"  note: rms rope extension over {osc.NOTE_AMPLIFICATION:g}x the uncontrolled "
+        f"plant's on the same sea (or the run failed) in some members ({worst}): a loop "
+        "oscillating with its delay or a command ringing the rope mode; `ahc simulate` on "
+        "such a cell says which (cells.csv: amplified_frac, dl_amp_p95)"
+    )
 
 
 __all__ = ["cells", "main", "parse", "run", "summarise"]

@@ -55,6 +55,15 @@ def test_sweep_cells_csv_and_resume(tmp_path, capsys):
         "hs,tp,delay_s,controller,n_members,eff_mean,eff_p05,max_dl_p95,max_z_p95,slack_prob,pass"
     )
     assert list(rows[0])[:11] == cols.split(",")
+    # the uncontrolled plant ran once per sea state, on the same members as the cells
+    refs = sorted((out / "cells").glob("reference_*.npz"))
+    assert len(refs) == 2
+    for r in rows:
+        ref = np.load(refs[[2.0, 3.0].index(float(r["hs"]))])
+        cell = np.load(out / "cells" / f"cell_{rows.index(r):04d}.npz")
+        amp = cell["rms_rope_extension"] / ref["rms_rope_extension"]
+        assert float(r["dl_amp_p95"]) == pytest.approx(np.max(amp), rel=1e-5)
+        assert float(r["amplified_frac"]) == pytest.approx(np.mean(amp > 2.0))
     assert {r["controller"] for r in rows} == {"feedforward", "pd-payload"}
     assert all(r["n_members"] == "5" for r in rows)
     for r in rows:  # the 5th percentile of η is at most its mean
@@ -73,7 +82,8 @@ def test_sweep_cells_csv_and_resume(tmp_path, capsys):
     capsys.readouterr()
     assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
     log = capsys.readouterr().out
-    assert log.count("kept from") == 2
+    assert log.count("kept from") == 4  # the two cells and the two sea states' references
+    assert sum(ln.startswith("[sweep] cell ") and "kept from" in ln for ln in log.splitlines()) == 2
     again = list(csv.DictReader((out / "cells.csv").open()))
     strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
     assert strip(again) == strip(rows)
@@ -90,14 +100,34 @@ def test_a_controller_that_amplifies_the_heave_is_noted(tmp_path, capsys):
     """SMC+NGPC on its default rope output lets the payload drift (η < 0 here, as in
     `ahc simulate`); the sweep's closing lines name it."""
     sweep = {**SWEEP, "hs": [3.0], "delay": [0.0], "controllers": ["smc+ngpc"], "n_members": 2}
+    sweep["reference"] = False  # and without the uncontrolled reference: no amplification
     assert (
         cli.main(["sweep", str(_write(tmp_path, sweep, t_final=5.0)), "--out", str(tmp_path / "o")])
         == 0
     )
     rows = list(csv.DictReader((tmp_path / "o" / "cells.csv").open()))
     assert float(rows[0]["eff_mean"]) < 0
-    note = [ln for ln in capsys.readouterr().out.splitlines() if "efficiency < 0" in ln]
+    log = capsys.readouterr().out
+    note = [ln for ln in log.splitlines() if "efficiency < 0" in ln]
     assert len(note) == 1 and "smc+ngpc" in note[0] and "output = 'rope'" in note[0]
+    assert rows[0]["dl_amp_p95"] == rows[0]["amplified_frac"] == "nan"
+    assert not list((tmp_path / "o" / "cells").glob("reference_*")) and "uncontrolled" not in log
+
+
+def test_a_loop_unstable_with_its_delay_is_noted_in_a_sweep(tmp_path, capsys):
+    """The case of test_cli's unstable loop (SMC without prediction, JONSWAP Hs 2 m / Tp 8 s,
+    bounded by tanh switching, status ok) in a sweep over the delay: with 0.5 s every member's
+    rms rope extension is many times the uncontrolled plant's, without delay far below it, and
+    the closing note names the controller and the worst cell."""
+    sweep = {**SWEEP, "hs": [2.0], "delay": [0.0, 0.5], "controllers": ["smc"], "n_members": 2}
+    out = tmp_path / "o"
+    assert cli.main(["sweep", str(_write(tmp_path, sweep, t_final=20.0)), "--out", str(out)]) == 0
+    rows = {float(r["delay_s"]): r for r in csv.DictReader((out / "cells.csv").open())}
+    assert rows[0.5]["failed_frac"] == "0" and float(rows[0.5]["amplified_frac"]) == 1.0
+    assert float(rows[0.5]["dl_amp_p95"]) > 10
+    assert float(rows[0.0]["amplified_frac"]) == 0.0 and float(rows[0.0]["dl_amp_p95"]) < 0.1
+    note = [ln for ln in capsys.readouterr().out.splitlines() if "uncontrolled" in ln]
+    assert len(note) == 1 and "smc: 100% of the members at Hs 2 Tp 8 delay 0.5 s" in note[0]
 
 
 def test_summarise_counts_failures_as_failing():
@@ -111,6 +141,13 @@ def test_summarise_counts_failures_as_failing():
     assert s["pass"] and s["failed_frac"] == 0.25 and s["slack_prob"] == 0.5
     assert s["eff_mean"] == pytest.approx(0.8) and s["eff_p05"] == -np.inf
     assert s["max_z_p95"] == np.inf
+    assert np.isnan(s["dl_amp_p95"]) and np.isnan(s["amplified_frac"])  # no reference run
+    # against the uncontrolled plant's rms Δl: 0.5x, 3x, 1x; the failed member counts amplified
+    m["rms_rope_extension"] = np.array([0.1, 0.3, 0.2, 0.0])
+    s = sw.summarise(m, crit, reference=np.array([0.2, 0.1, 0.2, 0.1]))
+    assert s["amplified_frac"] == 0.5 and s["dl_amp_p95"] == np.inf
+    s = sw.summarise({**m, "status": np.zeros(4)}, crit, reference=np.array([0.2, 0.1, 0.2, 0.1]))
+    assert s["amplified_frac"] == 0.25 and s["dl_amp_p95"] == pytest.approx(3.0)
 
 
 @pytest.mark.parametrize(
@@ -128,6 +165,7 @@ def test_summarise_counts_failures_as_failing():
             "[sweep] criterion.metric = 'foo'",
         ),
         ({**SWEEP, "hs": [-1.0]}, JS, "[sweep] hs = -1.0: must be > 0"),
+        ({**SWEEP, "reference": "yes"}, JS, "[sweep] reference = 'yes': must be true or false"),
         ({**SWEEP, "controllers": ["smx"]}, JS, "[sweep] controllers: 'smx'"),
         ({**SWEEP, "gamma": [0.5]}, JS, "[sweep] gamma = 0.5: must be >= 1"),
         (
