@@ -301,8 +301,9 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
     rows = []
     say = print if progress else (lambda *a, **k: None)
     t0 = time.perf_counter()
-    # the uncontrolled plant's members by sea state and plant set: file index, rms Δl
-    refs: dict[str, tuple[int, np.ndarray | None]] = {}
+    # the uncontrolled plant's rms Δl per member, by sea state and plant set (in the order
+    # first met, which numbers their files)
+    refs: dict[str, np.ndarray] = {}
 
     def members(csc, path, desc, name):
         """(every member's metrics, wall s, kept) of the scenario: from its file when that holds
@@ -354,8 +355,8 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
                     sea_desc,
                     f"reference {j + 1} (uncontrolled)",
                 )
-                refs[sea_desc] = (j, r["rms_rope_extension"])
-            ref = refs[sea_desc][1]
+                refs[sea_desc] = r["rms_rope_extension"]
+            ref = refs[sea_desc]
         label = cfg["controllers"][cell["controller"]][0]
         m, wall, kept = members(
             cell_scenario(sc, cfg, cell),
