@@ -494,8 +494,9 @@ def amplified_note(rows) -> str | None:
     return (
         f"  note: rms rope extension over {osc.NOTE_AMPLIFICATION:g}x the uncontrolled "
         f"plant's on the same sea (or the run failed) in some members ({worst}): a loop "
-        "oscillating with its delay or a command ringing the rope mode; `ahc simulate` on "
-        "such a cell says which (cells.csv: amplified_frac, dl_amp_p95)"
+        "oscillating with its delay or a command ringing the rope mode (cells.csv: "
+        "amplified_frac, dl_amp_p95); `ahc simulate` on the cell's scenario checks one "
+        "realisation (its [wave] seed) and says which"
     )
 
 
