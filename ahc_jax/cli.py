@@ -98,6 +98,13 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument(
         "--one-device", action="store_true", help="do not split the CPU into one device per core"
     )
+    w.add_argument(
+        "--member",
+        default=None,
+        metavar="CELL,MEMBER",
+        help="run only that member of that cell (cells.csv's row, from 0) with its trajectory "
+        "recorded, beside the uncontrolled plant, into DIR/member_CELL_MEMBER/ (as ahc simulate)",
+    )
 
     e = sub.add_parser("sensitivity", help="d metric / d plant parameter by autodiff")
     e.add_argument("scenario", help=f"a scenario TOML file or a built-in name {_builtin()}")

@@ -41,11 +41,15 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ahc_jax import oscillation as osc
 from ahc_jax import outputs as io
+from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
+from ahc_jax import simulate_cmd as sim
+from ahc_jax import waves as wv
 from ahc_jax.controllers import REGISTRY
 from ahc_jax.controllers.base import ROPE_OUTPUT_DRIFT
 from ahc_jax.progress import Progress
@@ -83,6 +87,7 @@ COLUMNS = [
     "failed_frac",
     "dl_amp_p95",
     "amplified_frac",
+    "dl_amp_worst_member",
     "wall_s",
 ]
 HIGHER_IS_BETTER = {"compensation_efficiency", "min_tension"}
@@ -255,7 +260,11 @@ def amplification(m, ok, reference) -> dict:
     """``dl_amp_p95`` and ``amplified_frac`` (see the module's text): a failed member counts
     as amplified (its metrics are over the steps before the failure)."""
     if reference is None:
-        return {"dl_amp_p95": float("nan"), "amplified_frac": float("nan")}
+        return {
+            "dl_amp_p95": float("nan"),
+            "amplified_frac": float("nan"),
+            "dl_amp_worst_member": -1,
+        }
     ref = np.asarray(reference, float)
     with np.errstate(divide="ignore", invalid="ignore"):
         amp = np.where(ok, m["rms_rope_extension"] / ref, np.inf)
@@ -263,6 +272,8 @@ def amplification(m, ok, reference) -> dict:
     return {
         "dl_amp_p95": float(np.percentile(amp, 95, method="higher")),
         "amplified_frac": float(np.mean(amp > osc.NOTE_AMPLIFICATION)),
+        # the member to look at (`ahc sweep CONFIG --member CELL,MEMBER`)
+        "dl_amp_worst_member": int(np.argmax(amp)),
     }
 
 
@@ -452,8 +463,65 @@ def plot_operability(out: Path, cfg, rows) -> None:
             plt.close(fig)
 
 
+def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
+    """One member of one cell (``which``: "CELL,MEMBER", cells.csv's row and the member, from
+    0) run again with its trajectory recorded, beside the uncontrolled plant on the same
+    member, written as ``ahc simulate`` writes a run (trajectory.npz, metrics.json with the
+    loop metrics, plot.png) into ``out/member_CELL_MEMBER``; returns the metrics, with the
+    notes ``ahc simulate`` would print under "notes" and the folder under "dir"."""
+    cfg = parse(sc)
+    all_cells = cells(cfg)
+    try:
+        ci, mi = (int(v) for v in which.split(","))
+    except ValueError:
+        raise scn.ScenarioError(f"--member {which!r}: give CELL,MEMBER (two integers)") from None
+    if not (0 <= ci < len(all_cells) and 0 <= mi < cfg["n_members"]):
+        raise scn.ScenarioError(
+            f"--member {which!r}: this sweep has cells 0-{len(all_cells) - 1} and members "
+            f"0-{cfg['n_members'] - 1}"
+        )
+    cell = all_cells[ci]
+    key = jax.random.wrap_key_data(jnp.asarray(member_keys(cfg["seed"], cfg["n_members"])[mi]))
+
+    def run_one(csc, held):
+        # the member's sea and noise keys, as the sweep's engine draws them
+        sim.check_record_fits(csc, held=held)
+        b = scn.build(csc)
+        _, grid, amp = scn.synthesis(csc)
+        wave = wv.synthesize(key, scn.sea_state(csc), grid, amp)
+        args = (b.controller, b.spec, b.plant, b.ctrl_params, wave, b.sensors, b.window)
+        return b, ro.simulate(*args, jax.random.fold_in(key, 1))
+
+    csc = cell_scenario(sc, cfg, cell)
+    b, res = run_one(csc, 0)
+    reference = sim.trajectory_arrays(run_one(reference_scenario(sc, cfg, cell), 1)[1])
+    label = cfg["controllers"][cell["controller"]][0]
+    where = out / f"member_{ci:04d}_{mi:04d}"
+    m = sim.write_run(
+        where,
+        csc,
+        b,
+        res,
+        reference=reference,
+        extra_metrics={"sweep_cell": ci, "sweep_member": mi, "sweep_seed": cfg["seed"]},
+        title=f"{label}, Hs {cell['hs']:g} Tp {cell['tp']:g} delay {cell['delay_s']:g} s, "
+        f"member {mi}",
+    )
+    return {**m, "notes": sim.notes(csc, b.controller, m), "dir": str(where)}
+
+
 def main(args) -> int:
     sc = scn.load(args.config)
+    if args.member is not None:
+        m = show_member(sc, Path(args.out), args.member)
+        print(f"[sweep] member {args.member}: status {m['status']}")
+        for k in ("rms_rope_extension", "rope_extension_amplification", "compensation_efficiency"):
+            if k in m:
+                print(f"  {k:>28}: {m[k]:.6g}")
+        for note in m["notes"]:
+            print(f"  note: {note}")
+        print(f"  wrote {m['dir']}/trajectory.npz, metrics.json, plot.png")
+        return 0
     rows = run(sc, Path(args.out))
     n_pass = sum(r["pass"] for r in rows)
     print(
@@ -488,15 +556,15 @@ def amplified_note(rows) -> str | None:
         return None
     worst = "; ".join(
         f"{c}: {r['amplified_frac']:.0%} of the members at Hs {r['hs']:g} Tp {r['tp']:g} delay "
-        f"{r['delay_s']:g} s"
+        f"{r['delay_s']:g} s, the worst `--member {rows.index(r)},{r['dl_amp_worst_member']}`"
         for c, r in sorted(hit.items())
     )
     return (
         f"  note: rms rope extension over {osc.NOTE_AMPLIFICATION:g}x the uncontrolled "
         f"plant's on the same sea (or the run failed) in some members ({worst}): a loop "
         "oscillating with its delay or a command ringing the rope mode (cells.csv: "
-        "amplified_frac, dl_amp_p95); `ahc simulate` on the cell's scenario checks one "
-        "realisation (its [wave] seed) and says which"
+        "amplified_frac, dl_amp_p95); `ahc sweep CONFIG --out DIR --member CELL,MEMBER` runs "
+        "that member again with its trajectory and says which"
     )
 
 

@@ -128,6 +128,22 @@ def test_a_loop_unstable_with_its_delay_is_noted_in_a_sweep(tmp_path, capsys):
     assert float(rows[0.0]["amplified_frac"]) == 0.0 and float(rows[0.0]["dl_amp_p95"]) < 0.1
     note = [ln for ln in capsys.readouterr().out.splitlines() if "uncontrolled" in ln]
     assert len(note) == 1 and "smc: 100% of the members at Hs 2 Tp 8 delay 0.5 s" in note[0]
+    # the member it names, run again with its trajectory (as `ahc simulate` would): the same rms
+    # Δl as in the sweep, and simulate's note on a loop oscillating by itself
+    worst = int(rows[0.5]["dl_amp_worst_member"])
+    assert f"--member 1,{worst}" in note[0]
+    argv = ["sweep", str(tmp_path / "sweep.toml"), "--out", str(out)]
+    assert cli.main([*argv, "--member", f"1,{worst}"]) == 0
+    log = capsys.readouterr().out
+    m = json.loads((out / f"member_0001_{worst:04d}" / "metrics.json").read_text())
+    cell = np.load(out / "cells" / "cell_0001.npz")["rms_rope_extension"][worst]
+    ref = np.load(out / "cells" / "reference_0000.npz")["rms_rope_extension"][worst]
+    assert m["rms_rope_extension"] == pytest.approx(float(cell), rel=1e-9)
+    assert m["rope_extension_amplification"] == pytest.approx(float(cell / ref), rel=1e-6)
+    assert m["sweep_member"] == worst and "oscillates by itself" in log
+    for bad, needle in (("1", "give CELL,MEMBER"), ("2,0", "cells 0-1 and members 0-1")):
+        assert cli.main([*argv, "--member", bad]) == 2
+        assert needle in capsys.readouterr().err
 
 
 def test_summarise_counts_failures_as_failing():
