@@ -282,22 +282,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     ensemble), for the checkpoint budget."""
     if spec.adjoint == "float32" and plant.equivalent_mass.dtype != jnp.float32:
         inner = dataclasses.replace(spec, adjoint="same")
-
-        def run(plant, ctrl_params, waves, sensors, win, keys, model):
-            return _run(
-                controller,
-                inner,
-                plant,
-                ctrl_params,
-                waves,
-                sensors,
-                win,
-                keys,
-                model,
-                batched,
-                copies,
-            )
-
+        run = lambda *arrays: _run(controller, inner, *arrays, batched, copies)  # noqa: E731
         return adj.low_precision(run)(plant, ctrl_params, waves, sensors, win, keys, model)
     model = plant if model is None else model
     dtype = plant.equivalent_mass.dtype

@@ -34,6 +34,13 @@ def member_keys(seed: int, n: int) -> np.ndarray:
     return np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed), n)))
 
 
+def member_inputs(key, sea, grid: wv.SynthesisGrid, amplitudes: str):
+    """(crane-tip wave, noise key) of the member with PRNG key ``key``: how every sweep and
+    sensitivity member is drawn (its sea phases from the key, its sensor noise from
+    ``fold_in(key, 1)``)."""
+    return wv.synthesize(key, sea, grid, amplitudes), jax.random.fold_in(key, 1)
+
+
 @dataclass
 class Runner:
     fn: Any  # jitted (plant, ctrl_params, sea, key_data [n, 2]) -> dict of [n] arrays
@@ -57,8 +64,7 @@ def make_runner(sc: scn.Scenario, devices=None) -> Runner:
 
     def local(plant, cp, sea, key_data):
         keys = jax.vmap(jax.random.wrap_key_data)(key_data)
-        waves = jax.vmap(lambda k: wv.synthesize(k, sea, grid, amp))(keys)
-        noise = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+        waves, noise = jax.vmap(lambda k: member_inputs(k, sea, grid, amp))(keys)
         res = ro._ensemble(b.controller, b.spec, plant, cp, waves, b.sensors, b.window, noise)
         out = {k: res.metrics[k] for k in KEEP}
         out["status"] = res.status

@@ -49,12 +49,11 @@ from ahc_jax import outputs as io
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax import simulate_cmd as sim
-from ahc_jax import waves as wv
 from ahc_jax.controllers import REGISTRY
 from ahc_jax.controllers.base import ROPE_OUTPUT_DRIFT
 from ahc_jax.progress import Progress
 
-from .engine import KEEP, Runner, make_runner, member_keys, run_members
+from .engine import KEEP, Runner, make_runner, member_inputs, member_keys, run_members
 
 SWEEP_KEYS = {
     "hs",
@@ -206,11 +205,12 @@ def cells(cfg) -> list[dict]:
     return out
 
 
-def cell_scenario(sc, cfg, cell) -> scn.Scenario:
+def cell_scenario(sc, cfg, cell, controller: dict | None = None) -> scn.Scenario:
+    """The cell as a scenario, validated; ``controller``: that table instead of the cell's."""
     raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict) and k != "sweep"}
     raw["wave"].update(hs=cell["hs"], tp=cell["tp"], gamma=cell["gamma"])
     raw.setdefault("sensors", {})["delay"] = cell["delay_s"]
-    raw["controller"] = dict(cfg["controllers"][cell["controller"]][1])
+    raw["controller"] = dict(controller or cfg["controllers"][cell["controller"]][1])
     raw.setdefault("plant", {}).update(cfg["plant_sets"][cell["plant_set"]][1])
     out = scn.Scenario(sc.name, raw, sc.base_dir)
     scn.validate(out)
@@ -280,11 +280,7 @@ def amplification(m, ok, reference) -> dict:
 def reference_scenario(sc, cfg, cell) -> scn.Scenario:
     """The cell's sea state and plant set with no control and no delay: the uncontrolled plant
     the cell's rope extension is compared with (one run per sea state and plant set)."""
-    ref = dict(cell, delay_s=0.0)
-    out = cell_scenario(sc, cfg, ref)
-    out.raw["controller"] = {"type": "none"}
-    scn.validate(out)
-    return out
+    return cell_scenario(sc, cfg, dict(cell, delay_s=0.0), controller={"type": "none"})
 
 
 def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
@@ -488,9 +484,10 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
         sim.check_record_fits(csc, held=held)
         b = scn.build(csc)
         _, grid, amp = scn.synthesis(csc)
-        wave = wv.synthesize(key, scn.sea_state(csc), grid, amp)
-        args = (b.controller, b.spec, b.plant, b.ctrl_params, wave, b.sensors, b.window)
-        return b, ro.simulate(*args, jax.random.fold_in(key, 1))
+        wave, noise = member_inputs(key, scn.sea_state(csc), grid, amp)
+        return b, ro.simulate(
+            b.controller, b.spec, b.plant, b.ctrl_params, wave, b.sensors, b.window, noise
+        )
 
     csc = cell_scenario(sc, cfg, cell)
     b, res = run_one(csc, 0)
@@ -546,18 +543,18 @@ def amplified_note(rows) -> str | None:
     """The closing line naming the controllers under which some member's rope extension was
     more than NOTE_AMPLIFICATION times the uncontrolled plant's (or failed), with the worst
     cell of each; None when there are none (or no reference was run)."""
-    hit: dict[str, dict] = {}
-    for r in rows:
-        a = r["amplified_frac"]
-        if r["controller"] != "none" and np.isfinite(a) and a > 0:
-            if r["controller"] not in hit or a > hit[r["controller"]]["amplified_frac"]:
-                hit[r["controller"]] = r
+    hit: dict[str, tuple[int, dict]] = {}  # controller: (cell, row) of its worst cell
+    for i, r in enumerate(rows):
+        a, c = r["amplified_frac"], r["controller"]
+        if c != "none" and np.isfinite(a) and a > 0:
+            if c not in hit or a > hit[c][1]["amplified_frac"]:
+                hit[c] = (i, r)
     if not hit:
         return None
     worst = "; ".join(
         f"{c}: {r['amplified_frac']:.0%} of the members at Hs {r['hs']:g} Tp {r['tp']:g} delay "
-        f"{r['delay_s']:g} s, the worst `--member {rows.index(r)},{r['dl_amp_worst_member']}`"
-        for c, r in sorted(hit.items())
+        f"{r['delay_s']:g} s, the worst `--member {i},{r['dl_amp_worst_member']}`"
+        for c, (i, r) in sorted(hit.items())
     )
     return (
         f"  note: rms rope extension over {osc.NOTE_AMPLIFICATION:g}x the uncontrolled "
