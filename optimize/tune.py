@@ -56,6 +56,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.flatten_util
@@ -324,6 +325,176 @@ def _start_state(
     return state, first
 
 
+class _Fixed(NamedTuple):
+    """What a run's steps share and do not change: the config, the objective and its jitted
+    functions, the start, the optimiser and the gradient's count."""
+
+    c: TuneConfig
+    obj: Objective
+    fwd: Any
+    vg: Any
+    heldout_losses: Any
+    validation_losses: Any  # None unless select = "validation"
+    theta0: jax.Array
+    opt: Any
+    train_key: jax.Array
+    fail_loss: float
+    ratio: float  # what each gradient counts as, in forward passes
+    lr_fn: Any  # Adam's schedule
+
+
+@dataclass
+class _Loop:
+    """What a run's steps change, as a checkpoint saves it (:meth:`saved`)."""
+
+    theta: jax.Array
+    opt_state: Any
+    hist: list  # step, loss, grad_norm, lr, rollouts, stepped_back
+    heldout: list  # step, rollouts, loss
+    validation: list  # the same rows on the validation ensemble
+    thetas: list
+    anchor: jax.Array  # Adam: the last θ whose gradient was sane, and the step scale
+    scale: float
+    rollouts: float
+    bf: dict  # BFGS: its state, and the loss and gradient at θ ({} and unused for Adam)
+    bf_f: float
+    bf_g: np.ndarray
+
+    @classmethod
+    def from_state(cls, state: dict, f: _Fixed) -> _Loop:
+        dtype = f.theta0.dtype
+        _, unravel_opt = jax.flatten_util.ravel_pytree(f.opt.init(f.theta0))
+        hist = [list(r) for r in state["hist"]]
+        bfgs_run = f.c.optimizer == "bfgs"
+        return cls(
+            theta=jnp.asarray(state["theta"], dtype),
+            opt_state=unravel_opt(jnp.asarray(state["opt"])),
+            hist=hist,
+            heldout=[list(r) for r in state["heldout"]],
+            validation=[list(r) for r in state.get("validation", np.zeros((0, 3)))],
+            thetas=list(state["thetas"]),
+            anchor=jnp.asarray(state["anchor"], dtype),
+            scale=float(state["scale"]),
+            rollouts=hist[-1][4] if hist else 0.0,
+            bf={k: state[f"bfgs_{k}"] for k in bfgs.init(0)} if bfgs_run else {},
+            bf_f=float(state["bfgs_f"]) if bfgs_run else float("nan"),
+            bf_g=np.asarray(state["bfgs_g"]) if bfgs_run else np.zeros(0),
+        )
+
+    def saved(self, step: int, wall: float) -> dict:
+        """The checkpoint's entries after ``step`` steps and ``wall`` seconds of tuning."""
+        out = {
+            "step": np.asarray(step),
+            "theta": np.asarray(self.theta),
+            "opt": np.asarray(jax.flatten_util.ravel_pytree(self.opt_state)[0]),
+            "hist": np.asarray(self.hist),
+            "heldout": np.asarray(self.heldout),
+            "validation": np.asarray(self.validation).reshape(-1, 3),
+            "thetas": np.asarray(self.thetas),
+            "wall": np.asarray(wall),
+            "anchor": np.asarray(self.anchor),
+            "scale": np.asarray(self.scale),
+        }
+        if self.bf:
+            out.update({f"bfgs_{k}": v for k, v in self.bf.items()})
+            out.update(bfgs_f=np.asarray(self.bf_f), bfgs_g=self.bf_g)
+        return out
+
+
+def _checkpoint(out: Path, resume: bool, digest: str, say) -> dict | None:
+    """A resumed run's checkpoint state (None: a fresh run); refuses to clobber or to mix
+    configurations."""
+    ck_path = out / "checkpoint.npz"
+    if not ck_path.exists():
+        if resume:
+            say(f"[tune] --resume: no checkpoint in {out}; starting from step 0")
+        return None
+    if not resume:
+        raise scn.ScenarioError(
+            f"--out {out}: holds a checkpoint of an earlier run; pass --resume to continue it "
+            "or choose another --out"
+        )
+    ck = dict(np.load(ck_path, allow_pickle=False))
+    if str(ck["digest"]) != digest:
+        raise scn.ScenarioError(
+            f"--resume: {ck_path} was written for a different CONFIG; use another --out"
+        )
+    say(f"[tune] resuming from step {int(ck['step'])} ({ck_path})")
+    return ck
+
+
+def _adam_step(f: _Fixed, loop: _Loop, step: int, first, update) -> float:
+    """One Adam step on step ``step``'s fresh training ensemble (step 0: the gradient timed at
+    the start, ``first``), or a step back where the gradient exploded; returns its loss."""
+    c = f.c
+    key = jax.random.fold_in(f.train_key, step)
+    (loss, _), g = first if step == 0 and first is not None else f.vg(loop.theta, key, f.fail_loss)
+    gnorm = float(optax.tree.norm(g))
+    bad = _exploded(gnorm, float(loss), loop.hist, c.explode)
+    if bad:
+        # The sensitivities blew up: θ crossed a stability edge of the closed loop (the
+        # gradient there is dominated by e^{σt} growth and says little). Step back halfway
+        # to the last θ whose gradient was sane, and shrink the steps.
+        loop.theta = loop.anchor + 0.5 * (loop.theta - loop.anchor)
+        loop.scale *= 0.5
+    else:
+        loop.anchor = loop.theta
+        loop.theta, loop.opt_state = update(loop.theta, loop.opt_state, g, loop.scale)
+        loop.scale = min(1.0, loop.scale * 1.1)
+    loop.rollouts += c.n_members * f.ratio
+    loop.hist.append([step, float(loss), gnorm, float(f.lr_fn(step)), loop.rollouts, float(bad)])
+    return float(loss)
+
+
+def _bfgs_step(f: _Fixed, loop: _Loop, step: int, evaluate, state: dict) -> float:
+    """One BFGS step on the fixed training ensemble (step 0's evaluation is the start's);
+    marks ``state["converged"]`` when the line search finds no decrease; returns the loss at
+    the step's start."""
+    c = f.c
+    loss, gnorm = loop.bf_f, float(np.linalg.norm(loop.bf_g))
+    th, loop.bf, loop.bf_f, loop.bf_g, a, evals, moved = bfgs.step(
+        evaluate, loop.bf, np.asarray(loop.theta), loop.bf_f, loop.bf_g, c.max_step
+    )
+    if moved:
+        loop.theta = jnp.asarray(th, f.theta0.dtype)
+    else:  # no decrease along the direction: converged to rounding (or a kink)
+        state["converged"] = np.asarray(step + 1)
+    loop.rollouts += c.n_members * f.ratio * (evals + (step == 0))
+    loop.hist.append([step, loss, gnorm, a, loop.rollouts, float(evals - moved)])
+    return loss
+
+
+def _evaluate(f: _Fixed, loop: _Loop, step: int, last: bool, state: dict, say) -> bool:
+    """The held-out (and validation) evaluation after step ``step`` where one is due, and the
+    early stop of ``patience``; returns whether this step is the run's last."""
+    c = f.c
+    validating = f.validation_losses is not None
+    evaluated = (step + 1) % c.eval_every == 0 or last
+    if validating and (evaluated or step == 0):
+        # the selection's evaluations are part of the method: charged (a forward pass per
+        # member; the start's with the first step), in the step's own row too, so that a
+        # resumed run counts from there
+        loop.rollouts += c.validation_members * (int(evaluated) + int(step == 0))
+        loop.hist[-1][4] = loop.rollouts
+    if not evaluated:
+        return last
+    h = float(jnp.mean(f.heldout_losses(loop.theta, f.fail_loss)))
+    loop.heldout.append([step + 1, loop.rollouts, h])
+    if validating:
+        v = float(jnp.mean(f.validation_losses(loop.theta, f.fail_loss)))
+        loop.validation.append([step + 1, loop.rollouts, v])
+        since = len(loop.validation) - 1 - _best_row(loop.validation)
+        if c.patience and since >= c.patience and not last:
+            # early stopping: this step is the run's last, evaluated and checkpointed
+            state["stopped"] = np.asarray(step + 1)
+            say(
+                f"[tune] stopped after step {step + 1}: {since} evaluations without a "
+                f"lower validation loss (patience = {c.patience})"
+            )
+            return True
+    return last
+
+
 def tune(
     sc: scn.Scenario, out: Path, resume: bool = False, progress=True, _stop_after=None
 ) -> dict:
@@ -341,11 +512,8 @@ def tune(
         raise scn.ScenarioError(str(e)) from None
     ck_path = out / "checkpoint.npz"
     digest = scn.digest(sc)
-    if ck_path.exists() and not resume:
-        raise scn.ScenarioError(
-            f"--out {out}: holds a checkpoint of an earlier run; pass --resume to continue it "
-            "or choose another --out"
-        )
+    say = print if progress else (lambda *a, **k: None)
+    resumed = _checkpoint(out, resume, digest, say)
 
     fwd = obj.jit(obj)  # jax.jit caches on the function: the same objective, no retrace
     # "auto": a rule of the parameter count (Objective.gradient_mode), so that a run is
@@ -353,26 +521,14 @@ def tune(
     mode = obj.gradient_mode(c.gradient)
     vg = _memo(jitted, ("gradient", mode), lambda: obj.jit(obj.value_and_grad(mode)))
     heldout_losses = _ensemble_losses(obj, c.heldout_seed, c.heldout_members, jitted)
-    validating = c.select == "validation"
-    if validating:
+    validation_losses = None
+    if c.select == "validation":
         assert c.validation_seed is not None
         validation_losses = _ensemble_losses(obj, c.validation_seed, c.validation_members, jitted)
     train_key = jax.random.key(c.seed)
     opt, lr_fn = _optimizer(c)
-    say = print if progress else (lambda *a, **k: None)
 
-    state, first = None, None
-    if resume and ck_path.exists():
-        ck = dict(np.load(ck_path, allow_pickle=False))
-        if str(ck["digest"]) != digest:
-            raise scn.ScenarioError(
-                f"--resume: {ck_path} was written for a different CONFIG; use another --out"
-            )
-        state = ck
-        say(f"[tune] resuming from step {int(ck['step'])} ({ck_path})")
-    elif resume:
-        say(f"[tune] --resume: no checkpoint in {out}; starting from step 0")
-
+    state, first = resumed, None
     if state is None:
         state, first = _start_state(
             c,
@@ -380,34 +536,40 @@ def tune(
             vg,
             theta0,
             heldout_losses,
-            validation_losses if validating else None,
+            validation_losses,
             opt,
             mode,
             digest,
             jax.random.fold_in(train_key, 0),
         )
-    fail_loss = float(state["fail_loss"])
-    timed = float(state["cost_ratio"])
-    ratio = c.gradient_cost or timed  # what each gradient counts as, in forward passes
     if str(state["mode"]) != mode:
         raise scn.ScenarioError(
             f"--resume: the checkpoint used gradient = {str(state['mode'])!r}, [tune] gradient = "
             f"{c.gradient!r} means {mode!r} here"
         )
-    theta = jnp.asarray(state["theta"], sc.dtype)
-    _, unravel_opt = jax.flatten_util.ravel_pytree(opt.init(theta0))
-    opt_state = unravel_opt(jnp.asarray(state["opt"]))
-    hist = [list(r) for r in state["hist"]]
-    heldout = [list(r) for r in state["heldout"]]
-    validation = [list(r) for r in state.get("validation", np.zeros((0, 3)))]
-    thetas = list(state["thetas"])
+    timed = float(state["cost_ratio"])
+    f = _Fixed(
+        c,
+        obj,
+        fwd,
+        vg,
+        heldout_losses,
+        validation_losses,
+        theta0,
+        opt,
+        train_key,
+        float(state["fail_loss"]),
+        c.gradient_cost or timed,
+        lr_fn,
+    )
+    loop = _Loop.from_state(state, f)
     wall0 = float(state["wall"])
     start = int(state["step"])
     say(
         f"[tune] {obj.built.controller.name}: tuning {', '.join(obj.param_map.names)} "
-        f"on '{c.loss}'; gradient ({mode} mode) = {ratio:.2f} forward passes"
+        f"on '{c.loss}'; gradient ({mode} mode) = {f.ratio:.2f} forward passes"
         f"{f' ([tune] gradient_cost; timed {timed:.2f})' if c.gradient_cost else ''}; "
-        f"held-out loss at start {heldout[0][2]:.5g}"
+        f"held-out loss at start {loop.heldout[0][2]:.5g}"
     )
 
     @jax.jit
@@ -415,121 +577,84 @@ def tune(
         upd, opt_state = opt.update(g, opt_state, theta)
         return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, upd)), opt_state
 
-    anchor = jnp.asarray(state["anchor"], sc.dtype)
-    scale = float(state["scale"])
+    k_fixed = jax.random.fold_in(train_key, 0)  # BFGS: its one fixed training ensemble
+
+    def evaluate(th):
+        (v, _), gr = vg(jnp.asarray(th, sc.dtype), k_fixed, f.fail_loss)
+        return float(v), np.asarray(gr)
 
     t_run = time.perf_counter()
     bar = Progress(c.steps, "tune", start) if progress else None
-    rollouts = hist[-1][4] if hist else 0.0
     done_here = 0
-    if c.optimizer == "bfgs":
-        k_fixed = jax.random.fold_in(train_key, 0)
-        bf = {k: state[f"bfgs_{k}"] for k in bfgs.init(0)}  # the optimiser's state, as saved
-        bf_f, bf_g = float(state["bfgs_f"]), np.asarray(state["bfgs_g"])
-
-        def evaluate(th):
-            (v, _), gr = vg(jnp.asarray(th, sc.dtype), k_fixed, fail_loss)
-            return float(v), np.asarray(gr)
-
     for step in range(start, c.steps):
         if int(state.get("stopped", 0)):  # stopped early (patience), in the checkpoint resumed
             break
         if c.optimizer == "bfgs":
-            # one fixed training ensemble; the first point's evaluation is step 0's `first`
             if int(state["converged"]):
                 break
-            loss, gnorm = bf_f, float(np.linalg.norm(bf_g))
-            th, bf, bf_f, bf_g, a, evals, moved = bfgs.step(
-                evaluate, bf, np.asarray(theta), bf_f, bf_g, c.max_step
-            )
-            if moved:
-                theta = jnp.asarray(th, sc.dtype)
-            else:  # no decrease along the direction: converged to rounding (or a kink)
-                state["converged"] = np.asarray(step + 1)
-            rollouts += c.n_members * ratio * (evals + (step == 0))
-            hist.append([step, loss, gnorm, a, rollouts, float(evals - moved)])
+            loss = _bfgs_step(f, loop, step, evaluate, state)
         else:
-            key = jax.random.fold_in(train_key, step)
-            (loss, aux), g = first if step == 0 and first is not None else vg(theta, key, fail_loss)
-            gnorm = float(optax.tree.norm(g))
-            bad = _exploded(gnorm, float(loss), hist, c.explode)
-            if bad:
-                # The sensitivities blew up: θ crossed a stability edge of the closed loop (the
-                # gradient there is dominated by e^{σt} growth and says little). Step back
-                # halfway to the last θ whose gradient was sane, and shrink the steps.
-                theta = anchor + 0.5 * (theta - anchor)
-                scale *= 0.5
-            else:
-                anchor = theta
-                theta, opt_state = update(theta, opt_state, g, scale)
-                scale = min(1.0, scale * 1.1)
-            rollouts += c.n_members * ratio
-            hist.append([step, float(loss), gnorm, float(lr_fn(step)), rollouts, float(bad)])
-        thetas.append(np.asarray(theta))
+            loss = _adam_step(f, loop, step, first, update)
+        loop.thetas.append(np.asarray(loop.theta))
         # a converged BFGS run ends here: its last step is evaluated and checkpointed
         last = step + 1 == c.steps or bool(c.optimizer == "bfgs" and int(state["converged"]))
-        evaluated = (step + 1) % c.eval_every == 0 or last
-        if validating and (evaluated or step == 0):
-            # the selection's evaluations are part of the method: charged (a forward pass per
-            # member; the start's with the first step), in the step's own row too, so that a
-            # resumed run counts from there
-            rollouts += c.validation_members * (int(evaluated) + int(step == 0))
-            hist[-1][4] = rollouts
-        if evaluated:
-            h = float(jnp.mean(heldout_losses(theta, fail_loss)))
-            heldout.append([step + 1, rollouts, h])
-            if validating:
-                v = float(jnp.mean(validation_losses(theta, fail_loss)))
-                validation.append([step + 1, rollouts, v])
-                since = len(validation) - 1 - _best_row(validation)
-                if c.patience and since >= c.patience and not last:
-                    # early stopping: this step is the run's last, evaluated and checkpointed
-                    state["stopped"] = np.asarray(step + 1)
-                    last = True
-                    say(
-                        f"[tune] stopped after step {step + 1}: {since} evaluations without a "
-                        f"lower validation loss (patience = {c.patience})"
-                    )
+        last = _evaluate(f, loop, step, last, state, say)
         if bar:
-            val = f" validation {validation[-1][2]:.5g}" if validating else ""
-            bar.update(step + 1, f"loss {float(loss):.5g} held-out {heldout[-1][2]:.5g}{val}")
+            val = f" validation {loop.validation[-1][2]:.5g}" if loop.validation else ""
+            bar.update(step + 1, f"loss {loss:.5g} held-out {loop.heldout[-1][2]:.5g}{val}")
         done_here += 1
-        if (
-            (step + 1) % c.checkpoint_every == 0
-            or last
-            or (_stop_after and done_here >= _stop_after)
-        ):
-            state.update(
-                step=np.asarray(step + 1),
-                theta=np.asarray(theta),
-                opt=np.asarray(jax.flatten_util.ravel_pytree(opt_state)[0]),
-                hist=np.asarray(hist),
-                heldout=np.asarray(heldout),
-                validation=np.asarray(validation).reshape(-1, 3),
-                thetas=np.asarray(thetas),
-                wall=np.asarray(wall0 + time.perf_counter() - t_run),
-                anchor=np.asarray(anchor),
-                scale=np.asarray(scale),
-            )
-            if c.optimizer == "bfgs":
-                state.update(
-                    {f"bfgs_{k}": v for k, v in bf.items()},
-                    bfgs_f=np.asarray(bf_f),
-                    bfgs_g=bf_g,
-                )
+        stop_here = bool(_stop_after and done_here >= _stop_after)
+        if (step + 1) % c.checkpoint_every == 0 or last or stop_here:
+            state.update(loop.saved(step + 1, wall0 + time.perf_counter() - t_run))
             io.write_npz(ck_path, **state)
-        if _stop_after and done_here >= _stop_after and not last:
+        if stop_here and not last:
             raise KeyboardInterrupt
     wall_grad = wall0 + time.perf_counter() - t_run
+    result = _result(sc, f, loop, state, mode, timed, wall_grad)
+    if c.baseline:
+        result["baseline"] = baselines.run(
+            c,
+            obj,
+            theta0,
+            f.fail_loss,
+            loop.rollouts,
+            loop.heldout,
+            result["heldout_final_loss"],
+            heldout_losses,
+            out,
+            say,
+            progress,
+        )
+        result["baseline"]["toml"] = report.BASELINE_TOML
+        result["warnings"] += report.short_budget_warning(
+            c, result
+        ) + report.baseline_lower_warning(result)
+    result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
+    params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
+    params_final = obj.param_map.to_params(result.pop("_theta"), obj.built.ctrl_params)
+    report.write_outputs(
+        out, sc, c, obj, result, loop.hist, loop.heldout, params_init, params_final
+    )
+    return result
+
+
+def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wall: float):
+    """result.json's dict (less the baseline and meta) for the parameters handed over: the last
+    step's, or those of the evaluated step with the lowest validation loss (the first such; the
+    held-out curve has a row at the same step). Its ``_theta`` is theirs, to be popped."""
+    c, obj = f.c, f.obj
+    validating = f.validation_losses is not None
+    hist, heldout, validation = loop.hist, loop.heldout, loop.validation
     # the last step's training ensemble (BFGS: its one fixed ensemble)
-    final_key = jax.random.fold_in(train_key, 0 if c.optimizer == "bfgs" else max(len(hist) - 1, 0))
-    # the parameters handed over: the last step's, or those of the evaluated step with the
-    # lowest validation loss (the first such; the held-out curve has a row at the same step)
+    final_key = jax.random.fold_in(
+        f.train_key, 0 if c.optimizer == "bfgs" else max(len(hist) - 1, 0)
+    )
+    theta = loop.theta
     selected = {}
     if validating:
         iv = _best_row(validation)
         sel = int(validation[iv][0])
-        theta = jnp.asarray(thetas[sel], sc.dtype)
+        theta = jnp.asarray(loop.thetas[sel], sc.dtype)
         selected = {
             "step": sel,
             "validation_loss": validation[iv][2],
@@ -538,23 +663,21 @@ def tune(
     heldout_out = (
         next(r[2] for r in heldout if r[0] == selected["step"]) if selected else heldout[-1][2]
     )
-    final_loss = float(fwd(theta, final_key, fail_loss)[0])
-    initial_loss = hist[0][1] if hist else float("nan")
+    final_loss = float(f.fwd(theta, final_key, f.fail_loss)[0])
     params_final = obj.param_map.to_params(theta, obj.built.ctrl_params)
-    params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
-
-    package = package_default_heldout(obj, heldout_losses, fail_loss, c)
+    params_init = obj.param_map.to_params(f.theta0, obj.built.ctrl_params)
+    package = package_default_heldout(obj, f.heldout_losses, f.fail_loss, c)
     best, warnings = report.heldout_report(
         obj,
         heldout,
-        thetas,
-        heldout_losses(theta, jnp.nan),
+        loop.thetas,
+        f.heldout_losses(theta, jnp.nan),
         heldout_out,
         selected.get("step"),
         validation if validating else None,
     )
     result = {
-        "initial_loss": initial_loss,
+        "initial_loss": hist[0][1] if hist else float("nan"),
         "final_loss": final_loss,
         "heldout_initial_loss": heldout[0][2],
         # the held-out loss of the parameters handed over (tuned.toml's), and of the last step's
@@ -564,8 +687,8 @@ def tune(
         "initial_params": obj.param_map.describe(params_init),
         "steps": c.steps,
         "steps_done": len(hist),
-        "rollouts": rollouts,
-        "wall_s": wall_grad,
+        "rollouts": loop.rollouts,
+        "wall_s": wall,
         "controller": obj.built.controller.name,
         "loss": c.loss,
         "weights": c.weights,
@@ -575,10 +698,10 @@ def tune(
         # the mode used, timed at the start, in forward passes (the other: None, not timed)
         "gradient_mode_costs": {m: (timed if m == mode else None) for m in ("forward", "reverse")},
         # what the rollouts count: [tune] gradient_cost ("config") or the timed cost ("timed")
-        "gradient_cost_in_forward_passes": ratio,
+        "gradient_cost_in_forward_passes": f.ratio,
         "gradient_cost_from": "config" if c.gradient_cost else "timed",
         "forward_s": float(state["forward_s"]),
-        "fail_loss": fail_loss,
+        "fail_loss": f.fail_loss,
         "initial_heldout_failed_fraction": float(state["initial_failed"]),
         "heldout_package_default_loss": package,
         "optimizer": c.optimizer,
@@ -591,6 +714,7 @@ def tune(
         "seeds": {"train": c.seed, "heldout": c.heldout_seed},
         **best,
         "warnings": warnings,
+        "_theta": theta,
     }
     if validating:
         result["selected"] = selected
@@ -599,26 +723,6 @@ def tune(
         result["patience"] = c.patience or None
         result["stopped_early_at_step"] = int(state.get("stopped", 0)) or None
         result["seeds"]["validation"] = c.validation_seed
-    if c.baseline:
-        result["baseline"] = baselines.run(
-            c,
-            obj,
-            theta0,
-            fail_loss,
-            rollouts,
-            heldout,
-            heldout_out,
-            heldout_losses,
-            out,
-            say,
-            progress,
-        )
-        result["baseline"]["toml"] = report.BASELINE_TOML
-        result["warnings"] += report.short_budget_warning(
-            c, result
-        ) + report.baseline_lower_warning(result)
-    result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
-    report.write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final)
     return result
 
 
