@@ -101,8 +101,10 @@ def tuned(name: str) -> tuple[dict, dict, str]:
     from .defaults import gain_sets
 
     d = gain_sets()[name]
+    terms = [d["loss"]] + [f"{w:g}·{k}" for k, w in d.get("weights", {}).items()]
     src = (
-        f"tuned by `ahc tune {d['config']}` ({d['steps']} steps; held-out loss "
+        f"tuned by `ahc tune {d['config']}` ({d['steps']} steps; loss {' + '.join(terms)}; "
+        "held-out loss "
         f"{d['heldout_initial_loss']:.4g} from poor gains, {d['heldout_package_default_loss']:.4g} "
         f"with the package defaults, {d['heldout_final_loss']:.4g} tuned)"
     )

@@ -32,6 +32,7 @@ def entry(result_dir: Path) -> dict:
         "seed": r["seeds"]["train"],
         "heldout_seed": r["seeds"]["heldout"],
         "loss": r["loss"],
+        "weights": dict(r.get("weights") or {}),
         "heldout_initial_loss": r["heldout_initial_loss"],
         "heldout_package_default_loss": r["heldout_package_default_loss"],
         "heldout_final_loss": r["heldout_final_loss"],
@@ -49,15 +50,21 @@ def main(argv=None) -> int:
     current = tomllib.loads(path.read_text()) if path.exists() else {}
     for name, d in pairs:
         current[name] = entry(Path(d))
+    write(path, current)
+    return 0
+
+
+def write(path: Path, current: dict) -> None:
+    """Writes the gain sets ``current`` (by name, as :func:`entry` gives them) to ``path``."""
     text = "# Gain sets found by `ahc tune` (see optimize/export_defaults.py); used by ahc reproduce.\n"
     for name, e in current.items():
         flat = {k: v for k, v in e.items() if not isinstance(v, dict)}
         text += io.toml_dumps({name: flat})
-        for sub in ("controller", "plant"):
-            text += io.toml_dumps({f"{name}.{sub}": e[sub]})
+        for sub in ("controller", "plant", "weights"):
+            if sub in e:  # (weights: recorded since 2026-12-23)
+                text += io.toml_dumps({f"{name}.{sub}": e[sub]})
     io.write_text(path, text)
     print(f"wrote {path}")
-    return 0
 
 
 if __name__ == "__main__":

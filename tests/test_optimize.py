@@ -4,6 +4,7 @@ a tune that must lower the held-out loss, bad [tune] input."""
 import dataclasses
 import json
 import shutil
+import tomllib
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +15,15 @@ from ahc_jax import cli
 from ahc_jax import delay as dl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
-from optimize import LossSpec, bfgs, cmaes, make_objective, neldermead, value_and_grad
+from optimize import (
+    LossSpec,
+    bfgs,
+    cmaes,
+    export_defaults,
+    make_objective,
+    neldermead,
+    value_and_grad,
+)
 from optimize import objective as obj_mod
 from optimize import report as rp
 from optimize import tune as tn
@@ -490,7 +499,8 @@ PD_POOR = {"type": "pd", "output": "payload", "kp": 0.05, "kd": 0.01}
 
 def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     # reverse mode here: "auto" would take forward mode for two gains, tested below
-    sc = _sc(PD_POOR, t_final=4.0, delay=0.0, tune={**TUNE, "gradient": "reverse"})
+    tune = {**TUNE, "gradient": "reverse", "weights": {"rms_u": 1e-3}}
+    sc = _sc(PD_POOR, t_final=4.0, delay=0.0, tune=tune)
     full = tn.tune(sc, tmp_path / "full", progress=False)
     assert full["heldout_final_loss"] < 0.9 * full["heldout_initial_loss"]
     # a run killed after 3 steps, resumed, ends exactly where the uninterrupted run ended
@@ -519,6 +529,12 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     tuned = scn.load(tmp_path / "full" / "tuned.toml")
     assert tuned.section("controller")["kp"] == pytest.approx(r["params"]["kp"])
     assert r["gradient_mode_used"] == "reverse" and r["gradient_mode_costs"]["forward"] is None
+    # the gain set as `python -m optimize.export_defaults` ships it, the loss's weights with it
+    shipped = tmp_path / "tuned-sets.toml"
+    export_defaults.write(shipped, {"pd-test": export_defaults.entry(tmp_path / "full")})
+    entry = tomllib.loads(shipped.read_text())["pd-test"]
+    assert entry["controller"]["kp"] == r["params"]["kp"] and entry["seed"] == r["seeds"]["train"]
+    assert entry["weights"] == {"rms_u": 1e-3} and entry["loss"] == "rms_payload_heave"
 
 
 def test_validation_selects_the_step_it_hands_over_and_resumes_exactly(tmp_path):

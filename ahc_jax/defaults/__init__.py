@@ -1,6 +1,7 @@
 """Gain sets found by ``ahc tune``, shipped in ``tuned.toml`` (written by
 ``python -m optimize.export_defaults``): each entry records the config, seeds and held-out
-losses it came from, its ``controller`` table and the ``plant`` settings it was tuned under.
+losses it came from, its ``controller`` table, the ``plant`` settings it was tuned under and
+the ``weights`` of the loss's other terms (``loss`` is its main metric).
 A scenario's controller table takes one by name (``tuned = NAME``, see
 :func:`ahc_jax.scenario.expand_tuned`); ``ahc reproduce`` runs them.
 """
