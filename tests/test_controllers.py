@@ -408,6 +408,47 @@ def test_fir_taps_are_exact_delays_of_linear_signals():
         )
 
 
+def test_fir_starts_from_the_plain_feedforward_while_its_history_fills():
+    """Start-up (controllers/fir.py): whatever the taps, v̂ and â are the plain feedforward's
+    readings at t = 0 and the filter's once the history is full (t ≥ pΔ); in between the blend
+    β·(filter of the history, zeros before t = 0) + (1 − β)·reading, β = t/(pΔ)."""
+    from ahc_jax.controllers import FIRFeedforward
+
+    d, p = 0.02, 5
+    ctrl = FIRFeedforward(n_taps=p, sample_s=d)
+    plant = pl.make_params()
+    dt = 1e-3
+    taps = np.asarray([2.0, -3.0, 0.5, 1.5, -0.7])  # far from the plain feedforward (1, 0, …)
+    cp = ctrl.default_params(plant, dt)._replace(taps=jnp.asarray(taps))
+    t = np.arange(300) * dt
+
+    def run(f):
+        def body(fs, x):
+            ti, a, b = x
+            out, fs = ctrl.crane_filter(cp, fs, ro.CraneReading(a * 0.0, a, b), ti, dt)
+            return fs, out
+
+        fs = ctrl.crane_init(None, plant, dt)
+        xs = (jnp.asarray(t), jnp.asarray(f(0.3, 0.7)), jnp.asarray(f(-1.0, 2.0)))
+        return [np.asarray(o) for o in jax.lax.scan(body, fs, xs)[1]]
+
+    def expected(c0, c1):
+        """The blend for the reading c0 + c1·t, sampled every Δ from t = 0 (zeros before,
+        linear between samples)."""
+
+        def hist(s):
+            return np.where(s >= 0, c0 + c1 * s, np.where(s >= -d, (1 + s / d) * c0, 0.0))
+
+        fir = sum(h * (c0 + c1 * t if j == 0 else hist(t - j * d)) for j, h in enumerate(taps))
+        beta = np.minimum(t / (p * d), 1.0)
+        return beta * fir + (1 - beta) * (c0 + c1 * t)
+
+    v, a = run(lambda c0, c1: c0 + c1 * t)
+    assert v[0] == 0.3 and a[0] == -1.0  # the plain feedforward's readings
+    np.testing.assert_allclose(v, expected(0.3, 0.7), atol=1e-12)
+    np.testing.assert_allclose(a, expected(-1.0, 2.0), atol=1e-12)
+
+
 @pytest.mark.parametrize(
     "bad,needle",
     [

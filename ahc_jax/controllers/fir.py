@@ -15,6 +15,14 @@ over Δ. h = (1, 0, …) is the plain feedforward; the predictor that cancels th
 tuner to find (h enters u linearly, so for the linear plant without actuator limits the
 mean-square payload heave is quadratic in h: a smooth, many-parameter problem, where a
 gradient pays off).
+
+Start-up: the history starts empty (zeros), and until it holds p samples of readings
+(t < pΔ, 8 s for the defaults) the filter weighs zeros as if they were motion. A tuned filter
+has large taps of both signs, so those zeros kicked the winch. So v̂ and â blend from the plain
+feedforward's (ẇ_m, ẅ_m) to the filter's over that time, in proportion to the history filled,
+β = min(t/(pΔ), 1): a soft start. Measured on `ahc reproduce`'s Tp 9 s realisation, each tap
+set tuned for its own start: without the blend the rope stretched to 0.77 m and was slack in
+20 % of the first 10 s; with it 0.34 m and 12 %, and the rms Δl after 10 s is 13 % lower.
 """
 
 from __future__ import annotations
@@ -120,7 +128,8 @@ class FIRFeedforward(Controller):
         return FIRState(z, z)
 
     def crane_filter(self, params, state: FIRState, meas: CraneReading, t, dt):
-        """((v̂, â), the updated histories) from this step's crane-tip readings."""
+        """((v̂, â), the updated histories) from this step's crane-tip readings; blended from
+        the plain feedforward's until the history is full (the module doc's start-up)."""
         m = sample_steps(self.sample_s, dt, self.control_every)
         i = sample_phase(t, dt, m)
         alpha = i.astype(meas.wd.dtype) / m  # fraction of Δ since the last sample
@@ -133,7 +142,10 @@ class FIRFeedforward(Controller):
 
         wd_hist, wd_at = line(state.wd, meas.wd)
         wdd_hist, wdd_at = line(state.wdd, meas.wdd)
-        return (params.taps @ wd_at, params.taps @ wdd_at), FIRState(wd_hist, wdd_hist)
+        beta = jnp.minimum(t / (self.n_taps * self.sample_s), 1.0)  # the history filled
+        v = beta * (params.taps @ wd_at) + (1.0 - beta) * meas.wd
+        a = beta * (params.taps @ wdd_at) + (1.0 - beta) * meas.wdd
+        return (v, a), FIRState(wd_hist, wdd_hist)
 
     def step(self, params, state, meas: Measurement, plant, t, dt):
         v, a = meas.filtered
