@@ -401,10 +401,10 @@ class _Loop:
         return out
 
 
-def _checkpoint(out: Path, resume: bool, digest: str, say) -> dict | None:
+def _checkpoint(ck_path: Path, resume: bool, digest: str, say) -> dict | None:
     """A resumed run's checkpoint state (None: a fresh run); refuses to clobber or to mix
     configurations."""
-    ck_path = out / "checkpoint.npz"
+    out = ck_path.parent
     if not ck_path.exists():
         if resume:
             say(f"[tune] --resume: no checkpoint in {out}; starting from step 0")
@@ -446,11 +446,17 @@ def _adam_step(f: _Fixed, loop: _Loop, step: int, first, update) -> float:
     return float(loss)
 
 
-def _bfgs_step(f: _Fixed, loop: _Loop, step: int, evaluate, state: dict) -> float:
-    """One BFGS step on the fixed training ensemble (step 0's evaluation is the start's);
-    marks ``state["converged"]`` when the line search finds no decrease; returns the loss at
-    the step's start."""
+def _bfgs_step(f: _Fixed, loop: _Loop, step: int, state: dict) -> float:
+    """One BFGS step on the fixed training ensemble, step 0's (whose first evaluation is the
+    start's); marks ``state["converged"]`` when the line search finds no decrease; returns the
+    loss at the step's start."""
     c = f.c
+    k_fixed = jax.random.fold_in(f.train_key, 0)
+
+    def evaluate(th):
+        (v, _), gr = f.vg(jnp.asarray(th, f.theta0.dtype), k_fixed, f.fail_loss)
+        return float(v), np.asarray(gr)
+
     loss, gnorm = loop.bf_f, float(np.linalg.norm(loop.bf_g))
     th, loop.bf, loop.bf_f, loop.bf_g, a, evals, moved = bfgs.step(
         evaluate, loop.bf, np.asarray(loop.theta), loop.bf_f, loop.bf_g, c.max_step
@@ -513,7 +519,7 @@ def tune(
     ck_path = out / "checkpoint.npz"
     digest = scn.digest(sc)
     say = print if progress else (lambda *a, **k: None)
-    resumed = _checkpoint(out, resume, digest, say)
+    resumed = _checkpoint(ck_path, resume, digest, say)
 
     fwd = obj.jit(obj)  # jax.jit caches on the function: the same objective, no retrace
     # "auto": a rule of the parameter count (Objective.gradient_mode), so that a run is
@@ -577,12 +583,6 @@ def tune(
         upd, opt_state = opt.update(g, opt_state, theta)
         return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, upd)), opt_state
 
-    k_fixed = jax.random.fold_in(train_key, 0)  # BFGS: its one fixed training ensemble
-
-    def evaluate(th):
-        (v, _), gr = vg(jnp.asarray(th, sc.dtype), k_fixed, f.fail_loss)
-        return float(v), np.asarray(gr)
-
     t_run = time.perf_counter()
     bar = Progress(c.steps, "tune", start) if progress else None
     done_here = 0
@@ -592,7 +592,7 @@ def tune(
         if c.optimizer == "bfgs":
             if int(state["converged"]):
                 break
-            loss = _bfgs_step(f, loop, step, evaluate, state)
+            loss = _bfgs_step(f, loop, step, state)
         else:
             loss = _adam_step(f, loop, step, first, update)
         loop.thetas.append(np.asarray(loop.theta))
@@ -610,7 +610,7 @@ def tune(
         if stop_here and not last:
             raise KeyboardInterrupt
     wall_grad = wall0 + time.perf_counter() - t_run
-    result = _result(sc, f, loop, state, mode, timed, wall_grad)
+    result, params_init, params_final = _result(sc, f, loop, state, mode, timed, wall_grad)
     if c.baseline:
         result["baseline"] = baselines.run(
             c,
@@ -630,8 +630,6 @@ def tune(
             c, result
         ) + report.baseline_lower_warning(result)
     result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
-    params_init = obj.param_map.to_params(theta0, obj.built.ctrl_params)
-    params_final = obj.param_map.to_params(result.pop("_theta"), obj.built.ctrl_params)
     report.write_outputs(
         out, sc, c, obj, result, loop.hist, loop.heldout, params_init, params_final
     )
@@ -641,7 +639,7 @@ def tune(
 def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wall: float):
     """result.json's dict (less the baseline and meta) for the parameters handed over: the last
     step's, or those of the evaluated step with the lowest validation loss (the first such; the
-    held-out curve has a row at the same step). Its ``_theta`` is theirs, to be popped."""
+    held-out curve has a row at the same step); with the start's and those parameters."""
     c, obj = f.c, f.obj
     validating = f.validation_losses is not None
     hist, heldout, validation = loop.hist, loop.heldout, loop.validation
@@ -714,7 +712,6 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         "seeds": {"train": c.seed, "heldout": c.heldout_seed},
         **best,
         "warnings": warnings,
-        "_theta": theta,
     }
     if validating:
         result["selected"] = selected
@@ -723,7 +720,7 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         result["patience"] = c.patience or None
         result["stopped_early_at_step"] = int(state.get("stopped", 0)) or None
         result["seeds"]["validation"] = c.validation_seed
-    return result
+    return result, params_init, params_final
 
 
 #: the objectives of this process's recent runs and their jitted functions, by what builds

@@ -378,6 +378,19 @@ def test_fir_with_a_unit_newest_tap_is_the_plain_feedforward():
         assert np.all(out[0]["rms_u"] > 0.1)
 
 
+def _fir_filtered(ctrl, cp, plant, t, wd, wdd, dt):
+    """The FIR's (v̂, â) at times ``t`` from the crane-tip readings ``wd``, ``wdd``."""
+
+    def body(fs, x):
+        ti, a, b = x
+        out, fs = ctrl.crane_filter(cp, fs, ro.CraneReading(a * 0.0, a, b), ti, dt)
+        return fs, out
+
+    fs = ctrl.crane_init(None, plant, dt)
+    xs = (jnp.asarray(t), jnp.asarray(wd), jnp.asarray(wdd))
+    return [np.asarray(o) for o in jax.lax.scan(body, fs, xs)[1]]
+
+
 def test_fir_taps_are_exact_delays_of_linear_signals():
     """Tap j of the FIR history reads the crane-tip rate jΔ ago exactly for a signal linear in
     time (interpolated between samples), once the history has filled; â reads ẅ the same way."""
@@ -386,26 +399,15 @@ def test_fir_taps_are_exact_delays_of_linear_signals():
     ctrl = FIRFeedforward(n_taps=5, sample_s=0.02)
     plant = pl.make_params()
     dt = 1e-3
-    fs = ctrl.crane_init(None, plant, dt)
     k = np.arange(400)
     t = k * dt
     wd, wdd = 0.3 + 0.7 * t, -1.0 + 2.0 * t
     for j in range(5):
         cp = ctrl.default_params(plant, dt)._replace(taps=jnp.zeros(5).at[j].set(1.0))
-
-        def body(fs, x, cp=cp):
-            ti, a, b = x
-            out, fs = ctrl.crane_filter(cp, fs, ro.CraneReading(a * 0.0, a, b), ti, dt)
-            return fs, out
-
-        _, (v, a) = jax.lax.scan(body, fs, (jnp.asarray(t), jnp.asarray(wd), jnp.asarray(wdd)))
+        v, a = _fir_filtered(ctrl, cp, plant, t, wd, wdd, dt)
         full = t >= 5 * 0.02
-        np.testing.assert_allclose(
-            np.asarray(v)[full], (0.3 + 0.7 * (t - 0.02 * j))[full], atol=1e-12
-        )
-        np.testing.assert_allclose(
-            np.asarray(a)[full], (-1.0 + 2.0 * (t - 0.02 * j))[full], atol=1e-12
-        )
+        np.testing.assert_allclose(v[full], (0.3 + 0.7 * (t - 0.02 * j))[full], atol=1e-12)
+        np.testing.assert_allclose(a[full], (-1.0 + 2.0 * (t - 0.02 * j))[full], atol=1e-12)
 
 
 def test_fir_starts_from_the_plain_feedforward_while_its_history_fills():
@@ -422,16 +424,6 @@ def test_fir_starts_from_the_plain_feedforward_while_its_history_fills():
     cp = ctrl.default_params(plant, dt)._replace(taps=jnp.asarray(taps))
     t = np.arange(300) * dt
 
-    def run(f):
-        def body(fs, x):
-            ti, a, b = x
-            out, fs = ctrl.crane_filter(cp, fs, ro.CraneReading(a * 0.0, a, b), ti, dt)
-            return fs, out
-
-        fs = ctrl.crane_init(None, plant, dt)
-        xs = (jnp.asarray(t), jnp.asarray(f(0.3, 0.7)), jnp.asarray(f(-1.0, 2.0)))
-        return [np.asarray(o) for o in jax.lax.scan(body, fs, xs)[1]]
-
     def expected(c0, c1):
         """The blend for the reading c0 + c1·t, sampled every Δ from t = 0 (zeros before,
         linear between samples)."""
@@ -443,7 +435,7 @@ def test_fir_starts_from_the_plain_feedforward_while_its_history_fills():
         beta = np.minimum(t / (p * d), 1.0)
         return beta * fir + (1 - beta) * (c0 + c1 * t)
 
-    v, a = run(lambda c0, c1: c0 + c1 * t)
+    v, a = _fir_filtered(ctrl, cp, plant, t, 0.3 + 0.7 * t, -1.0 + 2.0 * t, dt)
     assert v[0] == 0.3 and a[0] == -1.0  # the plain feedforward's readings
     np.testing.assert_allclose(v, expected(0.3, 0.7), atol=1e-12)
     np.testing.assert_allclose(a, expected(-1.0, 2.0), atol=1e-12)
