@@ -397,6 +397,50 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
     return wv.synthesize(key, sea, grid, amp)
 
 
+#: the [wave] keys a sea state of a mixture may set (the synthesis grid stays the scenario's)
+SEA_STATE_KEYS = {"hs", "tp", "gamma", "rao"}
+
+
+def sea_mixture(sc: Scenario, states, where: str) -> wv.SeaState:
+    """The sea states ``states`` (a list of tables, each overriding [wave]'s hs, tp, gamma or
+    rao) stacked on a leading axis: an ensemble drawn from a mix of seas (:func:`mixture_wave`).
+    ``where`` names the setting in the errors (e.g. "[tune] sea_states")."""
+    typ = sc.section("wave").get("type", "regular")
+    if typ not in ("jonswap", "pm"):
+        raise ScenarioError(f"{where}: needs an irregular [wave] (jonswap or pm), not {typ!r}")
+    if not isinstance(states, list) or not states:
+        raise ScenarioError(f"{where} = {states!r}: must be a non-empty list of tables")
+    seas = []
+    for i, st in enumerate(states):
+        if not isinstance(st, dict):
+            raise ScenarioError(f"{where}[{i}] = {st!r}: must be a table, e.g. {{tp = 6.0}}")
+        bad = sorted(set(st) - SEA_STATE_KEYS)
+        if bad:
+            raise ScenarioError(
+                f"{where}[{i}]: unknown key {bad[0]!r} (a sea state sets {sorted(SEA_STATE_KEYS)})"
+            )
+        raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict)}
+        raw["wave"].update(st)
+        one = Scenario(sc.name, raw, sc.base_dir)
+        try:
+            _check_cutoff(one)
+            seas.append(sea_state(one))
+        except ScenarioError as e:
+            raise ScenarioError(f"{where}[{i}]: {e}") from None
+    return jax.tree.map(lambda *a: jnp.stack(a), *seas)
+
+
+def mixture_wave(sc: Scenario, seas: wv.SeaState, key, n_members: int):
+    """``n_members`` crane-tip waves from one key, member m in sea state m mod S of ``seas``
+    (:func:`sea_mixture`) with the phases member m has in an ensemble of one sea state: with
+    S = 1 the ensemble :func:`make_wave` draws (traceable)."""
+    _, grid, amp = synthesis(sc)
+    which = jnp.arange(n_members) % seas.hs.shape[0]
+    per_member = jax.tree.map(lambda a: a[which], seas)
+    keys = jax.random.split(key, n_members)
+    return jax.vmap(lambda k, s: wv.synthesize(k, s, grid, amp))(keys, per_member)
+
+
 def synthesis(sc: Scenario) -> tuple[wv.SeaState, wv.SynthesisGrid, str]:
     """(sea state, synthesis grid, amplitude model) of an irregular [wave]."""
     w = sc.section("wave")

@@ -29,6 +29,7 @@ from ahc_jax import metrics as mt
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax import sharding as sh
+from ahc_jax import waves as wv
 
 from .transforms import ParamMap
 
@@ -102,6 +103,9 @@ class Objective:
     loss: LossSpec
     n_members: int
     mesh: jax.sharding.Mesh | None = None
+    # a mix of sea states (scn.sea_mixture, stacked): member m is drawn in state m mod S;
+    # None: the scenario's [wave]
+    seas: wv.SeaState | None = None
 
     def batched(self, k: int) -> Objective:
         """This objective for use under a vmap of ``k`` θ (SimSpec.batch): the same values,
@@ -111,7 +115,10 @@ class Objective:
 
     def members(self, key, n):
         """(waves, noise keys) for n members from one key (traceable)."""
-        wave = scn.make_wave(self.sc, key, n_members=n)
+        if self.seas is None:
+            wave = scn.make_wave(self.sc, key, n_members=n)
+        else:
+            wave = scn.mixture_wave(self.sc, self.seas, key, n)
         return wave, jax.random.split(jax.random.fold_in(key, 1), n)
 
     def place(self, theta):
@@ -227,7 +234,10 @@ def make_objective(
     bounds=None,
     truncate_s: float = 0.0,
     devices=None,
+    sea_states=None,
 ) -> Objective:
+    """The objective of scenario ``sc``; ``sea_states``: a list of [wave] overrides (hs, tp,
+    gamma, rao) whose mix the members are drawn from, in turn (``[tune] sea_states``)."""
     from .transforms import make_param_map
 
     loss = loss or LossSpec.make("rms_rope_extension")
@@ -237,7 +247,8 @@ def make_objective(
         b.spec = dataclasses.replace(b.spec, truncate_blocks=blocks)
     pm = make_param_map(b.controller, b.ctrl_params, param_names, bounds)
     mesh = sh.member_mesh(devices) if devices is not None and len(devices) > 1 else None
-    return Objective(sc, b, pm, loss, int(n_members), mesh)
+    seas = scn.sea_mixture(sc, sea_states, "[tune] sea_states") if sea_states is not None else None
+    return Objective(sc, b, pm, loss, int(n_members), mesh, seas)
 
 
 #: ``gradient = "auto"``: forward mode for at most this many parameters, reverse beyond. A rule

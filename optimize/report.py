@@ -84,6 +84,32 @@ def heldout_report(
     return report, warnings
 
 
+def by_sea_state(states: list, losses: dict, fail_loss: float) -> list[dict]:
+    """Each sea state of a mix (``[tune] sea_states``; member m in state m mod S) with the
+    mean held-out loss of its members for each entry of ``losses`` (name -> per-member losses,
+    NaN for a failed member, which counts ``fail_loss`` as in the held-out figure)."""
+    rows = []
+    for s, state in enumerate(states):
+        row: dict = {"sea_state": dict(state)}
+        for name, member_losses in losses.items():
+            mine = np.asarray(member_losses)[s :: len(states)]
+            row[f"heldout_{name}_loss"] = float(
+                np.mean(np.where(np.isfinite(mine), mine, fail_loss))
+            )
+            row["members"] = int(mine.size)
+        rows.append(row)
+    return rows
+
+
+def sea_state_summary(row: dict) -> str:
+    """One line for a row of :func:`by_sea_state`."""
+    state = ", ".join(f"{k} {v}" for k, v in row["sea_state"].items())
+    return (
+        f"sea state {state}: held-out loss {row['heldout_initial_loss']:.5g} -> "
+        f"{row['heldout_final_loss']:.5g} ({row['members']} members)"
+    )
+
+
 def short_budget_warning(c, result: dict) -> list[str]:
     """A warning when the gradient run stopped before its ``steps`` (BFGS converged, or
     patience stopped it) and the baseline, whose budget is that run's rollouts, ended above

@@ -104,6 +104,7 @@ TUNE_KEYS = {
     "validation_seed",
     "patience",
     "gradient_cost",
+    "sea_states",
 }
 
 
@@ -143,6 +144,9 @@ class TuneConfig:
     # forward passes a gradient counts as in the rollouts (and so in a baseline's budget);
     # None: the cost timed at the start, which moves with the machine's speed from run to run
     gradient_cost: float | None = None
+    # a mix of sea states, each a table of [wave] overrides (hs, tp, gamma, rao): every
+    # ensemble (training, held-out, validation, the baseline's) draws member m in state m mod S
+    sea_states: list | None = None
 
     @staticmethod
     def from_scenario(sc: scn.Scenario) -> TuneConfig:
@@ -216,6 +220,16 @@ class TuneConfig:
                 f"[tune] optimizer = 'bfgs' needs the loss's own gradient, and truncate_s = "
                 f"{c.truncate_s:g} cuts it: set truncate_s = 0 or use optimizer = 'adam'"
             )
+        if "sea_states" in t:
+            c.sea_states = t["sea_states"]  # its tables are checked by scn.sea_mixture
+            n = len(c.sea_states) if isinstance(c.sea_states, list) else 0
+            for k in ("n_members", "heldout_members", "validation_members"):
+                v = getattr(c, k)
+                if n and v % n:
+                    # every state gets the same share of each ensemble, or the mix tilts
+                    raise scn.ScenarioError(
+                        f"[tune] {k} = {v}: must be a multiple of the {n} sea_states"
+                    )
         if not c.eval_every:
             c.eval_every = max(1, c.steps // 10)
         if c.select == "validation":
@@ -665,11 +679,12 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
     params_final = obj.param_map.to_params(theta, obj.built.ctrl_params)
     params_init = obj.param_map.to_params(f.theta0, obj.built.ctrl_params)
     package = package_default_heldout(obj, f.heldout_losses, f.fail_loss, c)
+    final_members = f.heldout_losses(theta, jnp.nan)
     best, warnings = report.heldout_report(
         obj,
         heldout,
         loop.thetas,
-        f.heldout_losses(theta, jnp.nan),
+        final_members,
         heldout_out,
         selected.get("step"),
         validation if validating else None,
@@ -713,6 +728,13 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         **best,
         "warnings": warnings,
     }
+    if c.sea_states:
+        result["sea_states"] = c.sea_states
+        result["heldout_by_sea_state"] = report.by_sea_state(
+            c.sea_states,
+            {"initial": f.heldout_losses(f.theta0, jnp.nan), "final": final_members},
+            f.fail_loss,
+        )
     if validating:
         result["selected"] = selected
         result["validation_members"] = c.validation_members
@@ -739,11 +761,13 @@ def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
     rest = scn.Scenario(sc.name, {k: v for k, v in sc.raw.items() if k != "tune"}, sc.base_dir)
     key = repr(
         (scn.digest(rest), str(sc.base_dir), c.params, c.loss, c.weights, c.n_members)
-        + (c.bounds, c.truncate_s, jax.devices())
+        + (c.bounds, c.truncate_s, jax.devices(), c.sea_states)
     )
     if key not in _RECENT:
         loss = LossSpec.make(c.loss, c.weights)
-        obj = make_objective(sc, c.params, loss, c.n_members, c.bounds, c.truncate_s, jax.devices())
+        obj = make_objective(
+            sc, c.params, loss, c.n_members, c.bounds, c.truncate_s, jax.devices(), c.sea_states
+        )
         _RECENT[key] = (obj, {})
         while len(_RECENT) > RECENT_KEPT:
             _RECENT.popitem(last=False)
@@ -796,6 +820,8 @@ def main(args) -> int:
     if "baseline" in res:
         bl = res["baseline"]
         print(f"[tune] {report.baseline_summary(bl)}")
+    for row in res.get("heldout_by_sea_state", ()):
+        print(f"[tune] {report.sea_state_summary(row)}")
     for w in res["warnings"]:
         print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:

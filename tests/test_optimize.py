@@ -134,6 +134,32 @@ def test_a_run_of_the_same_problem_reuses_the_objective_and_its_jitted_functions
     assert len(tn._RECENT) <= tn.RECENT_KEPT
 
 
+def test_a_mix_of_sea_states_draws_each_member_in_its_own_state():
+    """Member m of a mixed ensemble is member m of the ensemble of sea state m mod S alone
+    (the same phases), and a mix of one state is the scenario's own ensemble."""
+    states = [{"tp": 6.0}, {"tp": 9.0, "hs": 2.0, "gamma": 1.0}]
+    sc = _sc(FIR4, t_final=2.0)
+    key = jax.random.key(3)
+    mixed, _ = make_objective(sc, None, None, 4, sea_states=states).members(key, 4)
+    for s, over in enumerate(states):
+        alone = scn.make_wave(_sc(FIR4, t_final=2.0, wave={**JS, **over}), key, n_members=4)
+        for m in range(s, 4, len(states)):
+            for a, b in zip(jax.tree.leaves(mixed), jax.tree.leaves(alone), strict=True):
+                np.testing.assert_allclose(a[m], b[m], rtol=1e-12, atol=1e-12)
+    own, _ = make_objective(sc, None, None, 4, sea_states=[{}]).members(key, 4)
+    for a, b in zip(
+        jax.tree.leaves(own), jax.tree.leaves(scn.make_wave(sc, key, n_members=4)), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    for bad, needle in (
+        ([{"tp": 6.0, "omega": 1.0}], r"\[tune\] sea_states\[0\]: unknown key 'omega'"),
+        ([{"tp": -6.0}], r"\[tune\] sea_states\[0\]: \[wave\] tp = -6.0"),
+        ([], r"\[tune\] sea_states = \[\]: must be a non-empty list"),
+    ):
+        with pytest.raises(scn.ScenarioError, match=needle):
+            make_objective(sc, None, None, 4, sea_states=bad)
+
+
 def test_array_leaf_of_the_wrong_shape_is_rejected():
     with pytest.raises(scn.ScenarioError, match=r"\[controller\] poles: must be an array of shape"):
         _sc({"type": "fl_pd", "output": "payload", "poles": [5.0, 6.0]})  # ρ = 3 poles
@@ -835,7 +861,15 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
     as an array that `ahc simulate` accepts."""
     fir = {"type": "fir", "n_taps": 6, "sample_s": 0.2}
     tune = {**TUNE, "params": ["taps"], "learning_rate": 0.05, "baseline": "cma"}
+    # every ensemble (the baseline's too) drawn from a mix of two seas
+    tune["sea_states"] = [{"tp": 6.0}, {"tp": 9.0}]
     res = tn.tune(_sc(fir, t_final=3.0, delay=0.3, tune=tune), tmp_path, progress=False)
+    rows = res["heldout_by_sea_state"]
+    assert [r["sea_state"] for r in rows] == tune["sea_states"] and rows[0]["members"] == 1
+    for when in ("initial", "final"):  # equal shares: the held-out figure is the rows' mean
+        mean = np.mean([r[f"heldout_{when}_loss"] for r in rows])
+        assert mean == pytest.approx(res[f"heldout_{when}_loss"], rel=1e-12)
+    assert rows[0]["heldout_final_loss"] != pytest.approx(rows[1]["heldout_final_loss"])
     bl = res["baseline"]
     assert (tmp_path / "baseline_checkpoint.npz").exists() and bl["popsize"] == cmaes.popsize(6)
     curve = np.asarray(bl["curve"])
@@ -895,6 +929,11 @@ def test_a_baseline_ending_lower_is_warned_of():
         ({"select": "validation", "patience": 0}, "[tune] patience = 0: must be >= 1"),
         ({"gradient_cost": 0.5}, "[tune] gradient_cost = 0.5: must be >= 1"),
         ({"gradient_cost": "fast"}, "[tune] gradient_cost = 'fast': must be a number"),
+        ({"sea_states": [{"tp": 6.0}]}, "[tune] sea_states: needs an irregular [wave]"),
+        (
+            {"sea_states": [{"tp": 6.0}, {"tp": 9.0}], "n_members": 3},
+            "[tune] n_members = 3: must be a multiple of the 2 sea_states",
+        ),
     ],
 )
 def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
