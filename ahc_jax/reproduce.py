@@ -78,10 +78,13 @@ CASES: list[tuple[str, dict, Any, Any, float | None, str]] = [
     ("smc-tuned-wiener-js9-delay", _js(9.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     ("smc-tuned-wiener-js6-delay", _js(6.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     # crane-tip feedforward through a 32-tap FIR predictor: the spectrum's optimal predictor
-    # (designed for each sea), and the taps tuned on Tp 9 s (jonswap-tp9-delay-fir.toml)
+    # (designed for each sea), the taps tuned on Tp 9 s (jonswap-tp9-delay-fir.toml), and
+    # those tuned on a mix of Tp 6 s and 9 s (jonswap-mixed-delay-fir.toml)
     ("fir-wiener-js9-delay", _js(9.0), 1.0, {"type": "fir", "taps": "wiener"}, None, "-"),
     ("fir-tuned-js9-delay", _js(9.0), 1.0, "fir-js9-delay", None, "-"),
     ("fir-tuned-js6-delay", _js(6.0), 1.0, "fir-js9-delay", None, "-"),
+    ("fir-mixed-js9-delay", _js(9.0), 1.0, "fir-mixed-delay", None, "-"),
+    ("fir-mixed-js6-delay", _js(6.0), 1.0, "fir-mixed-delay", None, "-"),
 ]
 EXTRA_ROWS = (
     "max_abs_payload_heave",
@@ -102,9 +105,11 @@ def tuned(name: str) -> tuple[dict, dict, str]:
 
     d = gain_sets()[name]
     terms = [d["loss"]] + [f"{w:g}·{k}" for k, w in d.get("weights", {}).items()]
+    seas = "; ".join(", ".join(f"{k} {v}" for k, v in s.items()) for s in d.get("sea_states", []))
     src = (
         f"tuned by `ahc tune {d['config']}` ({d['steps']} steps; loss {' + '.join(terms)}; "
-        "held-out loss "
+        + (f"over a mix of the sea states {seas}; " if seas else "")
+        + "held-out loss "
         f"{d['heldout_initial_loss']:.4g} from poor gains, {d['heldout_package_default_loss']:.4g} "
         f"with the package defaults, {d['heldout_final_loss']:.4g} tuned)"
     )

@@ -26,8 +26,10 @@ def entry(result_dir: Path) -> dict:
     ctrl = {k: v for k, v in sc.section("controller").items()}
     ctrl.update(r["params"])
     plant = {k: v for k, v in sc.section("plant").items() if k != "preset"}
+    mix = {"sea_states": r["sea_states"]} if r.get("sea_states") else {}
     return {
         "config": r["meta"]["command"].split("tune", 1)[-1].split("--out")[0].strip(),
+        **mix,  # the seas its ensembles were drawn from (else the config's [wave])
         "steps": r["steps"],
         "seed": r["seeds"]["train"],
         "heldout_seed": r["seeds"]["heldout"],

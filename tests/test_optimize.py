@@ -955,6 +955,8 @@ def test_shipped_tuned_gains_are_valid_scenarios():
     assert names
     for n in names:
         ctrl, plant, source = rp.tuned(n)
+        if n == "fir-mixed-delay":  # tuned over two seas, and its provenance says which
+            assert "over a mix of the sea states tp 6.0; tp 9.0;" in source
         sc = rp._scenario(rp.W1, 1.0, ctrl, plant)
         b = scn.build(sc, record=False)
         assert plant["max_winch_speed"] == 4.0 and "ahc tune" in source
