@@ -180,6 +180,20 @@ def _smooth(lse, n, tau):
     return jnp.where(unset, jnp.nan, tau * (jnp.where(unset, 0.0, lse) - jnp.log(n)))
 
 
+#: the metrics over the start-up, the run before the evaluation window (``SimSpec.startup``),
+#: carry this prefix: ``startup_max_abs_rope_extension`` etc.
+STARTUP = "startup_"
+
+
+def finalize_all(accs: tuple[Acc, ...], dt: float, tau) -> dict[str, jax.Array]:
+    """The window's metrics, and with a second set of accumulators (the start-up's) those
+    too, each key prefixed :data:`STARTUP`."""
+    m = finalize(accs[0], dt, tau)
+    for acc in accs[1:]:
+        m |= {STARTUP + k: v for k, v in finalize(acc, dt, tau).items()}
+    return m
+
+
 def finalize(acc: Acc, dt: float, tau) -> dict[str, jax.Array]:
     """Accumulators -> the metrics of SPEC §7 (dict of scalars)."""
     n = jnp.maximum(acc.n, 1.0)

@@ -80,6 +80,9 @@ class SimSpec:
     rate_limited: bool = False  # the rate limit among them (a finite rate_max)
     needs_prev: bool = False  # a group has a fractional delay below one step
     smooth_max: bool = False  # accumulate the smooth maxima (two exp per step) for tuning
+    # a second set of metric accumulators over the start-up, the steps before the window's
+    # t_start: the "startup_*" metrics (a loss can price the start-up apart from the window)
+    startup: bool = False
     # Truncated gradients: every `truncate_blocks` blocks the carried state is cut from the
     # derivative (stop_gradient), so d(metric)/d(params) only follows the state over a window
     # (bounded when the closed loop amplifies sensitivities over time); 0: exact gradients.
@@ -345,13 +348,14 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     # (and the crane filter's state when it runs in the step)
     inner0 = jax.tree.map(members, (x0, cstate0, zero)) + (s0 if keep_prev else (),)
     inner0 = inner0 + (() if prefilter else jax.tree.map(members, fstate0),)
-    # outer carry adds: the filter's state (per block), history, metric accumulators,
-    # failure code, first failed step
+    # outer carry adds: the filter's state (per block), history, metric accumulators (a set
+    # per window), failure code, first failed step
+    n_windows = 2 if spec.startup else 1
     carry0 = (
         inner0,
         jax.tree.map(members, fstate0) if prefilter else (),
         (hist0, aux0),
-        jax.tree.map(members, mt.init(dtype)),
+        tuple(jax.tree.map(members, mt.init(dtype)) for _ in range(n_windows)),
         jnp.zeros(mshape, jnp.int32),
         members(never),
     )
@@ -367,9 +371,12 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         consts = ()
 
     def counted(k):
-        """Whether step k counts in the metrics: inside the run and the evaluation window."""
+        """Whether step k counts in each set of metrics: inside the run and the evaluation
+        window (and, with ``spec.startup``, inside the run and before the window)."""
         t = k.astype(dtype) * dt
-        return (k < spec.n_steps) & (t >= win.t_start) & (t <= win.t_end)
+        run = k < spec.n_steps
+        window = run & (t >= win.t_start) & (t <= win.t_end)
+        return (window, run & (t < win.t_start)) if spec.startup else (window,)
 
     def rope_tension(x):
         tens = pl.tension(plant, x)
@@ -435,7 +442,8 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         ph, (w0, wave3) = crane
         s_now = signals(plant, x, w0, *wave3[0])
         x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)
-        acc = mt.accumulate(acc, metric_row(x, s_now, w0, u, u_prev, u_cmd), counted(k))
+        row = metric_row(x, s_now, w0, u, u_prev, u_cmd)
+        acc = tuple(mt.accumulate(a, row, c) for a, c in zip(acc, counted(k), strict=True))
         # the step's readings (9 signals at t_k) are its outputs for the history: only those
         # of delayed groups that something reads survive dead-code elimination (PD: 2 of 9)
         return (x_new, u, s_now if keep_prev else (), ph, acc), (s_now, u)
@@ -584,7 +592,8 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             fstate_new, filtered = jax.lax.scan(filter_step, fstate, (*crane_r, k))
         else:
             fstate_new, filtered = fstate, ()
-        acc0 = jax.tree.map(members, mt.init(dtype))  # the block's own metric accumulators
+        # the block's own metric accumulators (one set per window)
+        acc0 = tuple(jax.tree.map(members, mt.init(dtype)) for _ in range(n_windows))
         inner_new, out = scan_steps(
             inner + (ph0, acc0), (wave_xs, delayed, aux_in, noise, filtered, k)
         )
@@ -605,11 +614,14 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             (inner, fstate),
         )
         # the block's metrics count for the members whose block did not fail
-        in_block = counted(k)  # [B]
-        acc_block = acc_block._replace(n=acc_block.n + jnp.sum(in_block.astype(dtype)))
-        acc = mt.merge(acc, acc_block, fail == 0)
-        if spec.smooth_max:
-            acc = mt.update_smooth(acc, s[2], s[0], in_block, fail == 0, win.softmax_temp)
+        merged = []
+        for a, a_block, in_block in zip(acc, acc_block, counted(k), strict=True):  # [B] each
+            a_block = a_block._replace(n=a_block.n + jnp.sum(in_block.astype(dtype)))
+            a = mt.merge(a, a_block, fail == 0)
+            if spec.smooth_max:
+                a = mt.update_smooth(a, s[2], s[0], in_block, fail == 0, win.softmax_temp)
+            merged.append(a)
+        acc = tuple(merged)
         out = (jnp.stack(s, -1), u, rope_tension(s[2:6])) if spec.record else None
         return (inner, fstate, acc, fail, k_fail), (s, aux_rows, out)
 
@@ -622,7 +634,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     carry, out = _scan_checkpointed(block, carry0, nb, *plan)
     _, _, _, acc, status, k_fail = carry
     t_fail = jnp.where(status > 0, k_fail.astype(dtype) * dt, jnp.inf)
-    m = mt.finalize(acc, dt, win.softmax_temp)
+    m = mt.finalize_all(acc, dt, win.softmax_temp)
     traj = None
     if spec.record:
         # [blocks, B, (n,) ...] -> [(n,) steps, ...]

@@ -636,6 +636,7 @@ def build(
     n_members=None,
     key=None,
     smooth_max: bool = False,
+    startup: bool = False,
 ) -> Built:
     dtype = sc.dtype
     sim = sc.section("sim")
@@ -665,6 +666,7 @@ def build(
         limits=bool(math.isfinite(u_max) or math.isfinite(rate)),
         rate_limited=bool(math.isfinite(rate)),
         smooth_max=smooth_max,
+        startup=startup,
     )
     sensors = ro.sensor_params(frac, noise_std, u_max, rate, dtype)
     win = mt.window(

@@ -5,6 +5,9 @@ ensemble of crane-tip histories drawn from a key, as a function of the unconstra
   ``[sim] softmax_temp``): the hard max has the gradient of a single sample.
 - Counts (slack fraction, saturation fraction) have zero gradient; use their differentiable
   stand-ins ``rms_slack_tension`` and ``rms_saturation_excess`` as penalties.
+- ``startup_METRIC`` is METRIC over the start-up, the run before the evaluation window
+  (t < ``[sim] t_eval_start``): a second set of accumulators in the rollout
+  (``SimSpec.startup``), carried only when a term asks for it.
 - A member whose run failed (diverged, non-finite) counts ``fail_loss``, a constant: its
   metrics are over the steps before failure and would otherwise reward instability.
 
@@ -54,20 +57,30 @@ class LossSpec:
 
     @property
     def needs_smooth_max(self) -> bool:
-        return any(k.startswith("smooth_max") for k, _ in self.terms)
+        return any(k.removeprefix(mt.STARTUP).startswith("smooth_max") for k, _ in self.terms)
+
+    @property
+    def needs_startup(self) -> bool:
+        """Whether a term prices the start-up (a ``startup_*`` metric, over the run before the
+        evaluation window)."""
+        return any(k.startswith(mt.STARTUP) for k, _ in self.terms)
 
     @staticmethod
     def make(loss: str, weights: dict | None = None) -> LossSpec:
         terms: dict[str, float] = {}
         for name, w in [(loss, 1.0), *(weights or {}).items()]:
             where = "loss" if name == loss and w == 1.0 and name not in terms else f"weights.{name}"
-            if name in NOT_A_LOSS:
-                raise ValueError(f"[tune] {where} = '{name}': {NOT_A_LOSS[name]}")
-            key = SMOOTH.get(name, name)
-            if key not in mt.ALL_KEYS:
+            # startup_METRIC: the metric over the run before the window (t < t_eval_start)
+            base = name.removeprefix(mt.STARTUP)
+            prefix = name[: len(name) - len(base)]
+            if base in NOT_A_LOSS:
+                raise ValueError(f"[tune] {where} = '{name}': {NOT_A_LOSS[base]}")
+            key = prefix + SMOOTH.get(base, base)
+            if SMOOTH.get(base, base) not in mt.ALL_KEYS:
                 raise ValueError(
                     f"[tune] {where} = '{name}': not a metric (use one of {', '.join(mt.METRIC_KEYS)}, "
-                    "rms_slack_tension, rms_saturation_excess, max_winch_speed)"
+                    "rms_slack_tension, rms_saturation_excess, max_winch_speed; prefixed "
+                    "startup_ for the run before [sim] t_eval_start)"
                 )
             if isinstance(w, bool) or not isinstance(w, int | float):
                 raise ValueError(f"[tune] weights.{name} = {w!r}: must be a number")
@@ -241,7 +254,13 @@ def make_objective(
     from .transforms import make_param_map
 
     loss = loss or LossSpec.make("rms_rope_extension")
-    b = scn.build(sc, record=False, smooth_max=loss.needs_smooth_max)
+    b = scn.build(sc, record=False, smooth_max=loss.needs_smooth_max, startup=loss.needs_startup)
+    if loss.needs_startup and not float(b.window.t_start) > 0:
+        first = next(k for k, _ in loss.terms if k.startswith(mt.STARTUP))
+        raise ValueError(
+            f"[tune] '{first}': prices the start-up, the run before [sim] t_eval_start, and "
+            f"t_eval_start = {float(b.window.t_start):g} leaves none"
+        )
     if truncate_s > 0:
         blocks = max(1, int(round(truncate_s / (sc.dt * b.spec.layout.block))))
         b.spec = dataclasses.replace(b.spec, truncate_blocks=blocks)

@@ -13,6 +13,7 @@ import pytest
 
 from ahc_jax import cli
 from ahc_jax import delay as dl
+from ahc_jax import metrics as mt
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from optimize import (
@@ -93,6 +94,51 @@ def test_fir_taps_gradient_matches_finite_differences():
     np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-9, atol=1e-14)
     assert np.all(np.abs(g_rev[:4]) > 1e-6)  # the newest taps matter over a 3 s run
     np.testing.assert_allclose(g_rev, fd, rtol=1e-5, atol=1e-10)
+
+
+def test_startup_metrics_are_those_of_the_run_before_the_window():
+    """``startup_*`` metrics (SimSpec.startup, a second set of accumulators) equal those of a
+    run whose window is [0, t_eval_start), and leave the window's own unchanged; a loss that
+    prices them has the gradient central differences give."""
+    base = _sc(FIR4, t_final=3.0)
+    sc = scn.Scenario("test", {**base.raw, "sim": {"t_final": 3.0, "t_eval_start": 1.0}})
+    runs = {}
+    for name, startup, window in (
+        ("both", True, None),
+        ("window", False, None),
+        ("before", False, (0.0, 1.0 - 0.5 * sc.dt)),
+    ):
+        b = scn.build(sc, record=False, n_members=2, smooth_max=True, startup=startup)
+        win = (
+            b.window
+            if window is None
+            else b.window._replace(t_start=jnp.asarray(window[0]), t_end=jnp.asarray(window[1]))
+        )
+        runs[name] = ro._ensemble(
+            b.controller, b.spec, b.plant, b.ctrl_params, b.wave, b.sensors, win, b.key
+        ).metrics
+    for k in mt.ALL_KEYS:
+        np.testing.assert_allclose(runs["both"][k], runs["window"][k], rtol=1e-13)
+        np.testing.assert_allclose(runs["both"][mt.STARTUP + k], runs["before"][k], rtol=1e-12)
+    assert not np.allclose(
+        runs["both"]["startup_max_abs_rope_extension"], runs["both"]["max_abs_rope_extension"]
+    )
+    loss = LossSpec.make(
+        "rms_payload_heave", {"startup_max_abs_rope_extension": 0.5, "startup_rms_u": 0.1}
+    )
+    assert loss.needs_startup and loss.needs_smooth_max
+    obj = make_objective(sc, None, loss, 2)
+    g_fwd, g_rev, fd = _gradients_three_ways(obj, jax.random.key(5), 1e-5)
+    np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(g_rev, fd, rtol=1e-5, atol=1e-10)
+    plain = make_objective(sc, None, LossSpec.make("rms_payload_heave"), 2)  # the window alone
+    theta = jnp.asarray(plain.param_map.to_theta(plain.built.ctrl_params))
+    g_plain = jax.jit(value_and_grad(plain, "reverse"))(theta, jax.random.key(5), 10.0)[1]
+    assert not np.allclose(g_rev, g_plain, rtol=1e-3)
+    with pytest.raises(ValueError, match="t_eval_start = 0 leaves none"):
+        make_objective(base, None, loss, 2)
+    with pytest.raises(ValueError, match="'startup_slack_fraction': a count has zero gradient"):
+        LossSpec.make("rms_u", {"startup_slack_fraction": 1.0})
 
 
 def test_objectives_of_different_scenarios_do_not_share_compiled_code():
