@@ -6,6 +6,9 @@ step this costs a few operations per member; reducing [block, member] rows once 
 before, had cost about 30 % of a PD rollout at 1024 members (XLA CPU reduces over the leading
 axis element by element): the PD forward pass became 1.3-1.4x faster.
 
+With ``SimSpec.startup`` a second set of accumulators takes the steps before the window (the
+start-up): :func:`finalize_all` returns their metrics too, prefixed ``startup_``.
+
 Smooth maxima for tuning (accumulated only when ``SimSpec.smooth_max``, as they cost two exp
 per step; otherwise NaN): ``smooth_max_abs_*`` is a streaming log-mean-exp with temperature τ
 [m] (``Window.softmax_temp``): τ·log mean exp(|x|/τ), which approaches the max from below as τ→0

@@ -976,6 +976,7 @@ def test_a_baseline_ending_lower_is_warned_of():
         ({"gradient_cost": 0.5}, "[tune] gradient_cost = 0.5: must be >= 1"),
         ({"gradient_cost": "fast"}, "[tune] gradient_cost = 'fast': must be a number"),
         ({"sea_states": [{"tp": 6.0}]}, "[tune] sea_states: needs an irregular [wave]"),
+        ({"weights": {"startup_rms_u": 1.0}}, "[tune] 'startup_rms_u': prices the start-up"),
         (
             {"sea_states": [{"tp": 6.0}, {"tp": 9.0}], "n_members": 3},
             "[tune] n_members = 3: must be a multiple of the 2 sea_states",
