@@ -101,11 +101,12 @@ def by_sea_state(states: list, losses: dict, fail_loss: float) -> list[dict]:
     return rows
 
 
-def sea_state_summary(row: dict) -> str:
-    """One line for a row of :func:`by_sea_state`."""
+def sea_state_summary(row: dict, who: str = "") -> str:
+    """One line for a row of :func:`by_sea_state` (``who``: whose parameters, e.g. CMA-ES)."""
     state = ", ".join(f"{k} {v}" for k, v in row["sea_state"].items())
+    start = f"{row['heldout_initial_loss']:.5g} -> " if "heldout_initial_loss" in row else ""
     return (
-        f"sea state {state}: held-out loss {row['heldout_initial_loss']:.5g} -> "
+        f"{who + ', ' if who else ''}sea state {state}: held-out loss {start}"
         f"{row['heldout_final_loss']:.5g} ({row['members']} members)"
     )
 

@@ -626,6 +626,13 @@ def tune(
     wall_grad = wall0 + time.perf_counter() - t_run
     result, params_init, params_final = _result(sc, f, loop, state, mode, timed, wall_grad)
     if c.baseline:
+        per_state = None
+        if c.sea_states:
+
+            def per_state(th):
+                losses = {"final": heldout_losses(th, jnp.nan)}
+                return report.by_sea_state(c.sea_states, losses, f.fail_loss)
+
         result["baseline"] = baselines.run(
             c,
             obj,
@@ -638,6 +645,7 @@ def tune(
             out,
             say,
             progress,
+            per_state,
         )
         result["baseline"]["toml"] = report.BASELINE_TOML
         result["warnings"] += report.short_budget_warning(
@@ -822,6 +830,10 @@ def main(args) -> int:
         print(f"[tune] {report.baseline_summary(bl)}")
     for row in res.get("heldout_by_sea_state", ()):
         print(f"[tune] {report.sea_state_summary(row)}")
+    for row in res.get("baseline", {}).get("heldout_by_sea_state", ()):
+        print(
+            f"[tune] {report.sea_state_summary(row, report.METHOD_LABELS[res['baseline']['method']])}"
+        )
     for w in res["warnings"]:
         print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:

@@ -917,6 +917,10 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
         assert mean == pytest.approx(res[f"heldout_{when}_loss"], rel=1e-12)
     assert rows[0]["heldout_final_loss"] != pytest.approx(rows[1]["heldout_final_loss"])
     bl = res["baseline"]
+    bl_rows = bl["heldout_by_sea_state"]  # the baseline's final parameters, split the same way
+    mean = np.mean([r["heldout_final_loss"] for r in bl_rows])
+    assert mean == pytest.approx(bl["heldout_final_loss"], rel=1e-12)
+    assert "CMA-ES, sea state tp 6.0: held-out loss " in rp.sea_state_summary(bl_rows[0], "CMA-ES")
     assert (tmp_path / "baseline_checkpoint.npz").exists() and bl["popsize"] == cmaes.popsize(6)
     curve = np.asarray(bl["curve"])
     assert bl["heldout_best_loss"] == pytest.approx(curve[:, 2].min())
