@@ -419,9 +419,7 @@ def sea_mixture(sc: Scenario, states, where: str) -> wv.SeaState:
             raise ScenarioError(
                 f"{where}[{i}]: unknown key {bad[0]!r} (a sea state sets {sorted(SEA_STATE_KEYS)})"
             )
-        raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict)}
-        raw["wave"].update(st)
-        one = Scenario(sc.name, raw, sc.base_dir)
+        one = sc.with_overrides(wave=st)
         try:
             _check_cutoff(one)
             seas.append(sea_state(one))

@@ -72,11 +72,10 @@ class LossSpec:
             where = "loss" if name == loss and w == 1.0 and name not in terms else f"weights.{name}"
             # startup_METRIC: the metric over the run before the window (t < t_eval_start)
             base = name.removeprefix(mt.STARTUP)
-            prefix = name[: len(name) - len(base)]
             if base in NOT_A_LOSS:
                 raise ValueError(f"[tune] {where} = '{name}': {NOT_A_LOSS[base]}")
-            key = prefix + SMOOTH.get(base, base)
-            if SMOOTH.get(base, base) not in mt.ALL_KEYS:
+            metric = SMOOTH.get(base, base)
+            if metric not in mt.ALL_KEYS:
                 raise ValueError(
                     f"[tune] {where} = '{name}': not a metric (use one of {', '.join(mt.METRIC_KEYS)}, "
                     "rms_slack_tension, rms_saturation_excess, max_winch_speed; prefixed "
@@ -88,6 +87,7 @@ class LossSpec:
                 # every metric allowed here is lower-is-better: a negative weight would reward it
                 # and leave the loss unbounded below
                 raise ValueError(f"[tune] weights.{name} = {w!r}: must be finite and >= 0")
+            key = (mt.STARTUP if name != base else "") + metric
             terms[key] = terms.get(key, 0.0) + float(w)
         return LossSpec(tuple(terms.items()))
 

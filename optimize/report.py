@@ -96,7 +96,7 @@ def by_sea_state(states: list, losses: dict, fail_loss: float) -> list[dict]:
             row[f"heldout_{name}_loss"] = float(
                 np.mean(np.where(np.isfinite(mine), mine, fail_loss))
             )
-            row["members"] = int(mine.size)
+        row["members"] = int(mine.size)
         rows.append(row)
     return rows
 

@@ -323,6 +323,7 @@ def _start_state(
         "mode": np.asarray(mode),
         "forward_s": np.asarray(t_f),
         "initial_failed": np.asarray(np.mean(~np.isfinite(m0))),
+        "heldout0_members": m0,  # per member (NaN: failed), for the figures by sea state
         "digest": np.asarray(digest),
         "anchor": np.asarray(theta0),
         "scale": np.asarray(1.0),
@@ -628,11 +629,7 @@ def tune(
     if c.baseline:
         per_state = None
         if c.sea_states:
-
-            def per_state(th):
-                losses = {"final": heldout_losses(th, jnp.nan)}
-                return report.by_sea_state(c.sea_states, losses, f.fail_loss)
-
+            per_state = lambda th: _by_sea_state(f, final=f.heldout_losses(th, jnp.nan))  # noqa: E731
         result["baseline"] = baselines.run(
             c,
             obj,
@@ -738,10 +735,8 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
     }
     if c.sea_states:
         result["sea_states"] = c.sea_states
-        result["heldout_by_sea_state"] = report.by_sea_state(
-            c.sea_states,
-            {"initial": f.heldout_losses(f.theta0, jnp.nan), "final": final_members},
-            f.fail_loss,
+        result["heldout_by_sea_state"] = _by_sea_state(
+            f, initial=state["heldout0_members"], final=final_members
         )
     if validating:
         result["selected"] = selected
@@ -760,6 +755,12 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
 #: compiling five functions again
 _RECENT: OrderedDict[str, tuple[Objective, dict]] = OrderedDict()
 RECENT_KEPT = 4
+
+
+def _by_sea_state(f: _Fixed, **member_losses) -> list[dict]:
+    """result.json's ``heldout_by_sea_state``: the held-out losses per member (by name, e.g.
+    initial=, final=) averaged over each of ``[tune] sea_states``."""
+    return report.by_sea_state(f.c.sea_states or [], member_losses, f.fail_loss)
 
 
 def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
