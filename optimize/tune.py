@@ -535,6 +535,13 @@ def tune(
     digest = scn.digest(sc)
     say = print if progress else (lambda *a, **k: None)
     resumed = _checkpoint(ck_path, resume, digest, say)
+    if resumed is not None and not np.array_equal(resumed["thetas"][0], np.asarray(theta0)):
+        # the same CONFIG, another start in θ: the tuner's coordinates (e.g. the FIR taps'
+        # whitened basis) are not those the checkpoint's θ and optimiser state are in
+        raise scn.ScenarioError(
+            f"--resume: {ck_path} starts from another θ than CONFIG does now (the tuning "
+            "coordinates changed, e.g. the FIR taps' whitened basis); use another --out"
+        )
 
     fwd = obj.jit(obj)  # jax.jit caches on the function: the same objective, no retrace
     # "auto": a rule of the parameter count (Objective.gradient_mode), so that a run is

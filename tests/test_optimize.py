@@ -580,6 +580,14 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
         tn.tune(sc, tmp_path / "killed", progress=False, _stop_after=3)
     with pytest.raises(scn.ScenarioError, match="--resume"):
         tn.tune(sc, tmp_path / "killed", progress=False)  # would clobber the checkpoint
+    # a checkpoint whose θ is in other coordinates than CONFIG's now is refused, not resumed
+    ck = tmp_path / "killed" / "checkpoint.npz"
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    state = dict(np.load(ck))
+    np.savez(moved / "checkpoint.npz", **{**state, "thetas": state["thetas"] + 1.0})
+    with pytest.raises(scn.ScenarioError, match="starts from another θ"):
+        tn.tune(sc, moved, resume=True, progress=False)
     resumed = tn.tune(sc, tmp_path / "killed", resume=True, progress=False)
     assert resumed["params"] == full["params"]
     assert resumed["heldout_final_loss"] == full["heldout_final_loss"]
