@@ -9,6 +9,7 @@ import tomllib
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from ahc_jax import cli
@@ -510,6 +511,56 @@ def test_whitened_fir_basis_roundtrips_and_conditions_the_taps():
     plain = scn.build(_sc({"type": "fir"}), record=False)
     assert plain.controller.basis is None
     assert make_param_map(plain.controller, plain.ctrl_params).kinds[0] == "identity"
+
+
+def _cliff_run(explode=100.0, steps=60, lr=0.5):
+    """Adam steps (tune._adam_step) on a toy loss (θ − 3)² whose minimum lies beyond a cliff
+    at θ = 2.2: there the loop "fails" (loss about 50) and its gradient has blown up, pointing
+    on, as beyond the delay's stability edge (tune's docstring: the gradient norm from 0.01
+    to 1e5…1e14). Returns (θ after each step, the rows stepped back)."""
+
+    def vg(theta, key, fail_loss):
+        th = theta[0]
+        over = th >= 2.2
+        loss = jnp.where(over, 50.0 - th, (th - 3.0) ** 2)
+        grad = jnp.where(over, -1e4, 2.0 * (th - 3.0))
+        return (loss, {}), grad[None]
+
+    c = tn.TuneConfig(learning_rate=lr, steps=steps, schedule="constant", explode=explode)
+    opt, lr_fn = tn._optimizer(c)
+    theta0 = jnp.asarray([-2.0])
+    f = tn._Fixed(c, None, None, vg, None, None, theta0, opt, jax.random.key(0), 1e3, 1.0, lr_fn)
+    loop = tn._Loop(theta0, opt.init(theta0), [], [], [], [], theta0, 1.0, 0.0, {}, 0.0, None)
+
+    def update(theta, opt_state, g, scale):
+        upd, opt_state = opt.update(g, opt_state, theta)
+        return optax.apply_updates(theta, jax.tree.map(lambda u: scale * u, upd)), opt_state
+
+    thetas = []
+    for step in range(steps):
+        tn._adam_step(f, loop, step, None, update)
+        thetas.append(float(loop.theta[0]))
+    return np.asarray(thetas), [r for r in loop.hist if r[5]]
+
+
+def test_a_step_whose_gradient_blew_up_is_stepped_back():
+    """``[tune] explode``: a step onto the cliff, where the gradient norm is far above the
+    recent median, is stepped back halfway to the last sane θ with the step size halved, so
+    θ keeps to the cliff's edge. With explode = 0 (off; the gradient is clipped all the same)
+    Adam walks onto the cliff and on along the useless gradient."""
+    thetas, back = _cliff_run()
+    assert back and all(r[2] > 1e3 and r[1] > 40 for r in back)
+    assert thetas.max() < 2.6 and abs(thetas[-1] - 2.2) < 0.05
+    thetas, back = _cliff_run(explode=0.0)
+    assert not back and thetas[-1] > 10.0
+    # the rule's arithmetic: not finite, too few taken steps, the norm against their median
+    hist = [[i, 1.0, 0.1, 0.1, i, 0.0] for i in range(5)]
+    assert tn._exploded(np.inf, 1.0, hist, 100.0) and tn._exploded(0.1, np.nan, [], 0.0)
+    assert not tn._exploded(1e6, 1.0, hist[:4], 100.0)  # fewer than 5 taken steps
+    assert tn._exploded(10.1, 1.0, hist, 100.0) and not tn._exploded(9.9, 1.0, hist, 100.0)
+    assert not tn._exploded(1e6, 1.0, hist, 0.0)  # explode = 0: only non-finite values
+    # rows stepped back do not count in the median (with them it would be 1e3)
+    assert tn._exploded(10.1, 1.0, hist + [[5, 1.0, 1e3, 0.1, 5, 1.0]] * 10, 100.0)
 
 
 def test_cmaes_minimises_a_rotated_quadratic():
