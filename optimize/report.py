@@ -84,6 +84,72 @@ def heldout_report(
     return report, warnings
 
 
+#: result.json's ``margins``: each tuned scalar parameter moved alone by these steps in θ (a
+#: log gain: ×0.61, ×0.78, ×1.28, ×1.65), the others kept, on the held-out ensemble; vector
+#: leaves (FIR taps) are left out
+MARGIN_STEPS = (-0.5, -0.25, 0.25, 0.5)
+#: a move of at most 0.25 in θ that raises the held-out loss this many times is warned of
+FRAGILE = 2.0
+
+
+def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[dict, list]:
+    """How the held-out loss ``loss`` of the tuned θ changes when one tuned scalar parameter
+    moves alone (:data:`MARGIN_STEPS`): {name: [{theta_step, value, heldout_loss, ratio,
+    failed_fraction}]}, with a warning for each parameter that a move of 0.25 in θ makes
+    :data:`FRAGILE` times worse. A tuned optimum can sit at the edge of the closed loop's
+    stability with the delay, where a modest change of one gain makes the loop ring or
+    diverge; the tuner says so."""
+    pm, base = obj.param_map, obj.built.ctrl_params
+    theta = jnp.asarray(theta, obj.sc.dtype)
+    out: dict = {}
+    warnings = []
+    start = 0
+    for name, shape in zip(pm.names, pm.shapes, strict=True):
+        i, start = start, start + int(np.prod(shape))
+        if shape != ():
+            continue
+        rows = []
+        for d in MARGIN_STEPS:
+            th = theta.at[i].add(d)
+            members = np.asarray(heldout_losses(th, jnp.nan))
+            ok = np.isfinite(members)
+            moved = float(np.mean(np.where(ok, members, fail_loss)))
+            rows.append(
+                {
+                    "theta_step": d,
+                    "value": float(np.asarray(getattr(pm.to_params(th, base), name))),
+                    "heldout_loss": moved,
+                    "ratio": moved / loss,
+                    "failed_fraction": float(np.mean(~ok)),
+                }
+            )
+        out[name] = rows
+        worst = max((r for r in rows if abs(r["theta_step"]) <= 0.25), key=lambda r: r["ratio"])
+        if worst["ratio"] > FRAGILE:
+            own = float(np.asarray(getattr(pm.to_params(theta, base), name)))
+            failed = worst["failed_fraction"]
+            warnings.append(
+                f"the tuned {name} = {own:.4g} has little margin: {name} = {worst['value']:.4g} "
+                f"(x{worst['value'] / own:.3g}) alone raises the held-out loss "
+                f"{worst['ratio']:.3g}x ({loss:.5g} -> {worst['heldout_loss']:.5g}"
+                + (f"; {100 * failed:.0f} % of the members diverge" if failed else "")
+                + ") (result.json: margins)"
+            )
+    return out, warnings
+
+
+def margins_summary(margins: dict) -> list[str]:
+    """Lines for :func:`margins`: a heading, then one per parameter with its moved values and
+    their loss ratios (none without scalar parameters)."""
+    if not margins:
+        return []
+    head = "margins: each tuned parameter moved alone, its value and the held-out loss / the tuned"
+    return [head] + [
+        f"  {name}: " + ", ".join(f"{r['value']:.4g} {r['ratio']:.3g}x" for r in rows)
+        for name, rows in margins.items()
+    ]
+
+
 def by_sea_state(states: list, losses: dict, fail_loss: float) -> list[dict]:
     """Each sea state of a mix (``[tune] sea_states``; member m in state m mod S) with the
     mean held-out loss of its members for each entry of ``losses`` (name -> per-member losses,

@@ -701,6 +701,9 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         selected.get("step"),
         validation if validating else None,
     )
+    margins, margin_warnings = report.margins(
+        obj, f.heldout_losses, theta, heldout_out, f.fail_loss
+    )
     result = {
         "initial_loss": hist[0][1] if hist else float("nan"),
         "final_loss": final_loss,
@@ -738,7 +741,8 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         "select": c.select,
         "seeds": {"train": c.seed, "heldout": c.heldout_seed},
         **best,
-        "warnings": warnings,
+        "margins": margins,
+        "warnings": warnings + margin_warnings,
     }
     if c.sea_states:
         result["sea_states"] = c.sea_states
@@ -842,6 +846,8 @@ def main(args) -> int:
         print(
             f"[tune] {report.sea_state_summary(row, report.METHOD_LABELS[res['baseline']['method']])}"
         )
+    for line in report.margins_summary(res["margins"]):
+        print(f"[tune] {line}")
     for w in res["warnings"]:
         print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:

@@ -652,6 +652,15 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     assert tuned["metrics"]["uncontrolled_rms_rope_extension"] > 0
     assert tuned["metrics"]["rope_extension_amplification"] >= 0
     assert full["heldout_best"]["loss"] == min(r[2] for r in full["heldout_curve"])
+    # the margins: each gain moved alone from the tuned one, evaluated on the held-out set
+    kp = full["margins"]["kp"]
+    assert [r["theta_step"] for r in kp] == list(rp.MARGIN_STEPS) and list(full["margins"]) == [
+        "kp",
+        "kd",
+    ]
+    for r in kp:
+        assert r["value"] == pytest.approx(full["params"]["kp"] * np.exp(r["theta_step"]))
+        assert r["ratio"] == pytest.approx(r["heldout_loss"] / full["heldout_final_loss"])
     r = json.loads((tmp_path / "full" / "result.json").read_text())
     for k in ("initial_loss", "final_loss", "heldout_initial_loss", "heldout_final_loss", "params"):
         assert k in r
@@ -722,6 +731,47 @@ def test_validation_selects_the_step_it_hands_over_and_resumes_exactly(tmp_path)
     ratio = pat["gradient_cost_in_forward_passes"]
     assert pat["rollouts"] == pytest.approx(stop * 2 * ratio + 2 * (stop + 1), rel=1e-12)
     assert full["stopped_early_at_step"] is None and full["patience"] is None
+
+
+def test_margins_move_each_scalar_parameter_alone_and_warn_of_an_edge():
+    """report.margins: each tuned scalar leaf moved alone by MARGIN_STEPS in θ (a log gain:
+    ×e^step), the held-out loss of each against the tuned one, diverged members counted at
+    fail_loss; a warning names the leaf that a move of 0.25 makes FRAGILE times worse, and
+    vector leaves (the FIR taps) are left out."""
+    obj = make_objective(_sc(PD_POOR, t_final=1.0, delay=0.0), ["kp", "kd"], None, 2)
+    theta = jnp.log(jnp.asarray([2.0, 0.5]))  # kp 2, kd 0.5
+
+    def heldout(th, fail):
+        # two members: both ∝ 1 + (log kd − log 0.5)²; kp beyond 2·e^0.2 is a cliff where
+        # member 1 diverges (NaN) and member 0 rings (×100)
+        base = 1.0 + (th[1] - jnp.log(0.5)) ** 2
+        over = th[0] > jnp.log(2.0) + 0.2
+        return jnp.stack([jnp.where(over, 100.0 * base, base), jnp.where(over, jnp.nan, base)])
+
+    m, warnings = rp.margins(obj, heldout, theta, 1.0, 50.0)
+    assert list(m) == ["kp", "kd"] and [r["theta_step"] for r in m["kp"]] == list(rp.MARGIN_STEPS)
+    for r in m["kp"] + m["kd"]:
+        own = 2.0 if r in m["kp"] else 0.5
+        assert r["value"] == pytest.approx(own * np.exp(r["theta_step"]), rel=1e-12)
+    kp = {r["theta_step"]: r for r in m["kp"]}
+    assert kp[-0.25]["ratio"] == pytest.approx(1.0) and kp[0.25]["failed_fraction"] == 0.5
+    assert kp[0.25]["heldout_loss"] == pytest.approx((100.0 + 50.0) / 2)
+    kd = {r["theta_step"]: r for r in m["kd"]}
+    assert kd[0.5]["ratio"] == pytest.approx(1.25) and kd[-0.25]["ratio"] == pytest.approx(1.0625)
+    assert len(warnings) == 1 and warnings[0].startswith("the tuned kp = 2 has little margin")
+    assert "75x" in warnings[0] and "50 % of the members diverge" in warnings[0]
+    # a move of 0.5 alone is not warned of, and FRAGILE is the threshold
+    flat = lambda th, fail: jnp.stack([1.0 + (th[1] - jnp.log(0.5)) ** 2] * 2)  # noqa: E731
+    assert rp.margins(obj, flat, theta, 1.0, 50.0)[1] == []
+    assert rp.margins(obj, flat, theta, 1.0625 / (rp.FRAGILE - 1e-9), 50.0)[1] == []
+    assert len(rp.margins(obj, flat, theta, 1.0625 / (rp.FRAGILE + 1e-9), 50.0)[1]) == 1
+    lines = rp.margins_summary(m)
+    assert lines[0].startswith("margins:") and lines[1].startswith(
+        "  kp: 1.213 1x, 1.558 1x, 2.568 75x"
+    )
+    assert rp.margins_summary({}) == []
+    fir = make_objective(_sc(FIR4, t_final=1.0), ["taps"], None, 2)
+    assert rp.margins(fir, heldout, jnp.zeros(4), 1.0, 50.0) == ({}, [])
 
 
 def test_heldout_report_warns_of_diverged_members_and_a_worse_end():
