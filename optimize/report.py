@@ -119,7 +119,7 @@ def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[
                     "theta_step": d,
                     "value": float(np.asarray(getattr(pm.to_params(th, base), name))),
                     "heldout_loss": moved,
-                    "ratio": moved / loss,
+                    "ratio": _ratio(moved, loss),
                     "failed_fraction": float(np.mean(~ok)),
                 }
             )
@@ -128,14 +128,22 @@ def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[
         if worst["ratio"] > FRAGILE:
             own = float(np.asarray(getattr(pm.to_params(theta, base), name)))
             failed = worst["failed_fraction"]
+            factor = f" (x{worst['value'] / own:.3g})" if own else ""
             warnings.append(
-                f"the tuned {name} = {own:.4g} has little margin: {name} = {worst['value']:.4g} "
-                f"(x{worst['value'] / own:.3g}) alone raises the held-out loss "
+                f"the tuned {name} = {own:.4g} has little margin: {name} = {worst['value']:.4g}"
+                f"{factor} alone raises the held-out loss "
                 f"{worst['ratio']:.3g}x ({loss:.5g} -> {worst['heldout_loss']:.5g}"
                 + (f"; {100 * failed:.0f} % of the members diverge" if failed else "")
                 + ") (result.json: margins)"
             )
     return out, warnings
+
+
+def _ratio(moved: float, loss: float) -> float:
+    """moved / loss, for a tuned loss of 0 too (inf when the move made it positive)."""
+    if loss > 0:
+        return moved / loss
+    return float("inf") if moved > loss else 1.0
 
 
 def margins_summary(margins: dict) -> list[str]:

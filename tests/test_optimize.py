@@ -770,6 +770,10 @@ def test_margins_move_each_scalar_parameter_alone_and_warn_of_an_edge():
         "  kp: 1.213 1x, 1.558 1x, 2.568 75x"
     )
     assert rp.margins_summary({}) == []
+    # a tuned loss of 0 (e.g. a loss that only prices slack rope): no division by zero
+    zero = lambda th, fail: jnp.stack([(th[0] > jnp.log(2.0) + 0.2) * 1.0] * 2)  # noqa: E731
+    m, warnings = rp.margins(obj, zero, theta, 0.0, 50.0)
+    assert [r["ratio"] for r in m["kp"]] == [1.0, 1.0, np.inf, np.inf] and len(warnings) == 1
     fir = make_objective(_sc(FIR4, t_final=1.0), ["taps"], None, 2)
     assert rp.margins(fir, heldout, jnp.zeros(4), 1.0, 50.0) == ({}, [])
 
