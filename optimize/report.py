@@ -84,55 +84,63 @@ def heldout_report(
     return report, warnings
 
 
-#: result.json's ``margins``: each tuned scalar parameter moved alone by these steps in θ (a
-#: log gain: ×0.61, ×0.78, ×1.28, ×1.65), the others kept, on the held-out ensemble; vector
-#: leaves (FIR taps) are left out
-MARGIN_STEPS = (-0.5, -0.25, 0.25, 0.5)
-#: a move of at most 0.25 in θ that raises the held-out loss this many times is warned of
-FRAGILE = 2.0
+#: result.json's ``margins``: each tuned leaf scaled alone by these factors (e^±0.25, e^±0.5),
+#: the others kept, on the held-out ensemble: a gain margin per parameter; for the FIR taps,
+#: of the whole feedforward
+MARGIN_FACTORS = tuple(float(np.exp(d)) for d in (-0.5, -0.25, 0.25, 0.5))
+#: a factor within e^±0.25 (×0.78 … ×1.28) that raises the held-out loss this many times is
+#: warned of: an order of magnitude from a quarter's change is what a loop near its stability
+#: edge does (the harmonic JONSWAP gains: λ ×1.28 gives 37×). A feedforward's gain error costs
+#: a few times (×0.78 leaves 22 % of the motion uncompensated: the FIR taps 5.5×, 2.9×)
+FRAGILE = 10.0
 
 
 def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[dict, list]:
-    """How the held-out loss ``loss`` of the tuned θ changes when one tuned scalar parameter
-    moves alone (:data:`MARGIN_STEPS`): {name: [{theta_step, value, heldout_loss, ratio,
-    failed_fraction}]}, with a warning for each parameter that a move of 0.25 in θ makes
-    :data:`FRAGILE` times worse. A tuned optimum can sit at the edge of the closed loop's
-    stability with the delay, where a modest change of one gain makes the loop ring or
-    diverge; the tuner says so."""
+    """How the held-out loss ``loss`` of the tuned θ changes when one tuned leaf is scaled
+    alone (:data:`MARGIN_FACTORS`): {name: [{factor, value (a scalar leaf's), heldout_loss,
+    ratio, failed_fraction}]}, leaving out a factor that takes the leaf out of its bounds,
+    with a warning for each leaf that a factor within e^±0.25 makes :data:`FRAGILE` times
+    worse. A tuned optimum can sit at the edge of the closed loop's stability with the delay,
+    where a modest change of one gain makes the loop ring or diverge; the tuner says so."""
     pm, base = obj.param_map, obj.built.ctrl_params
-    theta = jnp.asarray(theta, obj.sc.dtype)
+    dtype = obj.sc.dtype
+    tuned = pm.to_params(jnp.asarray(theta, dtype), base)
     out: dict = {}
     warnings = []
-    start = 0
-    for name, shape in zip(pm.names, pm.shapes, strict=True):
-        i, start = start, start + int(np.prod(shape))
-        if shape != ():
-            continue
+    for name in pm.names:
+        own = np.asarray(getattr(tuned, name))
         rows = []
-        for d in MARGIN_STEPS:
-            th = theta.at[i].add(d)
-            members = np.asarray(heldout_losses(th, jnp.nan))
+        for f in MARGIN_FACTORS:
+            try:
+                th = pm.to_theta(tuned._replace(**{name: jnp.asarray(own * f, dtype)}))
+            except ValueError:  # out of the leaf's bounds
+                continue
+            members = np.asarray(heldout_losses(jnp.asarray(th, dtype), jnp.nan))
             ok = np.isfinite(members)
             moved = float(np.mean(np.where(ok, members, fail_loss)))
+            row = {"factor": f} | ({"value": float(own) * f} if own.ndim == 0 else {})
             rows.append(
-                {
-                    "theta_step": d,
-                    "value": float(np.asarray(getattr(pm.to_params(th, base), name))),
+                row
+                | {
                     "heldout_loss": moved,
                     "ratio": _ratio(moved, loss),
                     "failed_fraction": float(np.mean(~ok)),
                 }
             )
         out[name] = rows
-        worst = max((r for r in rows if abs(r["theta_step"]) <= 0.25), key=lambda r: r["ratio"])
-        if worst["ratio"] > FRAGILE:
-            own = float(np.asarray(getattr(pm.to_params(theta, base), name)))
+        near = [r for r in rows if r["factor"] in MARGIN_FACTORS[1:3]]
+        worst = max(near, key=lambda r: r["ratio"], default=None)
+        if worst is not None and worst["ratio"] > FRAGILE:
             failed = worst["failed_fraction"]
-            factor = f" (x{worst['value'] / own:.3g})" if own else ""
+            what = (
+                f"the tuned {name} = {float(own):.4g} has little margin: {name} = "
+                f"{worst['value']:.4g} (x{worst['factor']:.3g})"
+                if own.ndim == 0
+                else f"the tuned {name} have little margin: {name} x{worst['factor']:.3g}"
+            )
             warnings.append(
-                f"the tuned {name} = {own:.4g} has little margin: {name} = {worst['value']:.4g}"
-                f"{factor} alone raises the held-out loss "
-                f"{worst['ratio']:.3g}x ({loss:.5g} -> {worst['heldout_loss']:.5g}"
+                f"{what} alone raises the held-out loss {worst['ratio']:.3g}x ({loss:.5g} -> "
+                f"{worst['heldout_loss']:.5g}"
                 + (f"; {100 * failed:.0f} % of the members diverge" if failed else "")
                 + ") (result.json: margins)"
             )
@@ -151,9 +159,9 @@ def margins_summary(margins: dict) -> list[str]:
     their loss ratios (none without scalar parameters)."""
     if not margins:
         return []
-    head = "margins: each tuned parameter moved alone, its value and the held-out loss / the tuned"
+    head = "margins: each tuned parameter scaled alone, and the held-out loss / the tuned"
     return [head] + [
-        f"  {name}: " + ", ".join(f"{r['value']:.4g} {r['ratio']:.3g}x" for r in rows)
+        f"  {name}: " + ", ".join(f"x{r['factor']:.3g} {r['ratio']:.3g}x" for r in rows)
         for name, rows in margins.items()
     ]
 

@@ -652,14 +652,12 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     assert tuned["metrics"]["uncontrolled_rms_rope_extension"] > 0
     assert tuned["metrics"]["rope_extension_amplification"] >= 0
     assert full["heldout_best"]["loss"] == min(r[2] for r in full["heldout_curve"])
-    # the margins: each gain moved alone from the tuned one, evaluated on the held-out set
+    # the margins: each gain scaled alone from the tuned one, evaluated on the held-out set
     kp = full["margins"]["kp"]
-    assert [r["theta_step"] for r in kp] == list(rp.MARGIN_STEPS) and list(full["margins"]) == [
-        "kp",
-        "kd",
-    ]
+    assert [r["factor"] for r in kp] == list(rp.MARGIN_FACTORS)
+    assert list(full["margins"]) == ["kp", "kd"]
     for r in kp:
-        assert r["value"] == pytest.approx(full["params"]["kp"] * np.exp(r["theta_step"]))
+        assert r["value"] == pytest.approx(full["params"]["kp"] * r["factor"])
         assert r["ratio"] == pytest.approx(r["heldout_loss"] / full["heldout_final_loss"])
     r = json.loads((tmp_path / "full" / "result.json").read_text())
     for k in ("initial_loss", "final_loss", "heldout_initial_loss", "heldout_final_loss", "params"):
@@ -733,13 +731,14 @@ def test_validation_selects_the_step_it_hands_over_and_resumes_exactly(tmp_path)
     assert full["stopped_early_at_step"] is None and full["patience"] is None
 
 
-def test_margins_move_each_scalar_parameter_alone_and_warn_of_an_edge():
-    """report.margins: each tuned scalar leaf moved alone by MARGIN_STEPS in θ (a log gain:
-    ×e^step), the held-out loss of each against the tuned one, diverged members counted at
-    fail_loss; a warning names the leaf that a move of 0.25 makes FRAGILE times worse, and
-    vector leaves (the FIR taps) are left out."""
+def test_margins_scale_each_parameter_alone_and_warn_of_an_edge():
+    """report.margins: each tuned leaf scaled alone by MARGIN_FACTORS (e^±0.25, e^±0.5), the
+    held-out loss of each against the tuned one, diverged members counted at fail_loss; a
+    warning names the leaf that a factor within e^±0.25 makes FRAGILE times worse. A factor
+    that leaves a leaf's bounds is left out, and a vector leaf (the FIR taps) is scaled whole."""
     obj = make_objective(_sc(PD_POOR, t_final=1.0, delay=0.0), ["kp", "kd"], None, 2)
     theta = jnp.log(jnp.asarray([2.0, 0.5]))  # kp 2, kd 0.5
+    f1, f2 = rp.MARGIN_FACTORS[2], rp.MARGIN_FACTORS[3]  # e^0.25, e^0.5
 
     def heldout(th, fail):
         # two members: both ∝ 1 + (log kd − log 0.5)²; kp beyond 2·e^0.2 is a cliff where
@@ -749,33 +748,49 @@ def test_margins_move_each_scalar_parameter_alone_and_warn_of_an_edge():
         return jnp.stack([jnp.where(over, 100.0 * base, base), jnp.where(over, jnp.nan, base)])
 
     m, warnings = rp.margins(obj, heldout, theta, 1.0, 50.0)
-    assert list(m) == ["kp", "kd"] and [r["theta_step"] for r in m["kp"]] == list(rp.MARGIN_STEPS)
-    for r in m["kp"] + m["kd"]:
-        own = 2.0 if r in m["kp"] else 0.5
-        assert r["value"] == pytest.approx(own * np.exp(r["theta_step"]), rel=1e-12)
-    kp = {r["theta_step"]: r for r in m["kp"]}
-    assert kp[-0.25]["ratio"] == pytest.approx(1.0) and kp[0.25]["failed_fraction"] == 0.5
-    assert kp[0.25]["heldout_loss"] == pytest.approx((100.0 + 50.0) / 2)
-    kd = {r["theta_step"]: r for r in m["kd"]}
-    assert kd[0.5]["ratio"] == pytest.approx(1.25) and kd[-0.25]["ratio"] == pytest.approx(1.0625)
+    assert list(m) == ["kp", "kd"]
+    assert [r["factor"] for r in m["kp"]] == pytest.approx([np.exp(-0.5), 1 / f1, f1, f2])
+    for name, own in (("kp", 2.0), ("kd", 0.5)):
+        for r in m[name]:
+            assert r["value"] == pytest.approx(own * r["factor"], rel=1e-12)
+    kp, kd = m["kp"], m["kd"]
+    assert kp[1]["ratio"] == pytest.approx(1.0) and kp[2]["failed_fraction"] == 0.5
+    assert kp[2]["heldout_loss"] == pytest.approx((100.0 + 50.0) / 2)
+    assert kd[3]["ratio"] == pytest.approx(1.25) and kd[1]["ratio"] == pytest.approx(1.0625)
     assert len(warnings) == 1 and warnings[0].startswith("the tuned kp = 2 has little margin")
-    assert "75x" in warnings[0] and "50 % of the members diverge" in warnings[0]
-    # a move of 0.5 alone is not warned of, and FRAGILE is the threshold
+    assert "(x1.28) alone raises the held-out loss 75x" in warnings[0]
+    assert "50 % of the members diverge" in warnings[0]
+    # a factor of e^±0.5 alone is not warned of, and FRAGILE is the threshold
     flat = lambda th, fail: jnp.stack([1.0 + (th[1] - jnp.log(0.5)) ** 2] * 2)  # noqa: E731
     assert rp.margins(obj, flat, theta, 1.0, 50.0)[1] == []
     assert rp.margins(obj, flat, theta, 1.0625 / (rp.FRAGILE - 1e-9), 50.0)[1] == []
     assert len(rp.margins(obj, flat, theta, 1.0625 / (rp.FRAGILE + 1e-9), 50.0)[1]) == 1
     lines = rp.margins_summary(m)
-    assert lines[0].startswith("margins:") and lines[1].startswith(
-        "  kp: 1.213 1x, 1.558 1x, 2.568 75x"
-    )
+    assert lines[0].startswith("margins:") and lines[1].startswith("  kp: x0.607 1x, x0.779 1x")
     assert rp.margins_summary({}) == []
     # a tuned loss of 0 (e.g. a loss that only prices slack rope): no division by zero
     zero = lambda th, fail: jnp.stack([(th[0] > jnp.log(2.0) + 0.2) * 1.0] * 2)  # noqa: E731
     m, warnings = rp.margins(obj, zero, theta, 0.0, 50.0)
     assert [r["ratio"] for r in m["kp"]] == [1.0, 1.0, np.inf, np.inf] and len(warnings) == 1
-    fir = make_objective(_sc(FIR4, t_final=1.0), ["taps"], None, 2)
-    assert rp.margins(fir, heldout, jnp.zeros(4), 1.0, 50.0) == ({}, [])
+    # bounds: kd within [0.1, 0.6] takes ×1.28 (0.64) and ×1.65 out of them
+    bounded = make_objective(
+        _sc(PD_POOR, t_final=1.0, delay=0.0), ["kp", "kd"], None, 2, {"kd": [0.1, 0.6]}
+    )
+    th_b = jnp.asarray(
+        bounded.param_map.to_theta(bounded.built.ctrl_params._replace(kp=2.0, kd=0.5))
+    )
+    m = rp.margins(bounded, lambda th, fail: jnp.ones(2), th_b, 1.0, 50.0)[0]
+    assert [r["factor"] for r in m["kd"]] == pytest.approx([np.exp(-0.5), 1 / f1])
+    # the FIR taps (whitened) scaled whole: the held-out function sees θ of taps × factor
+    fir = make_objective(_sc({**FIR4, "tune_basis": "whitened"}, t_final=1.0), ["taps"], None, 2)
+    taps = jnp.asarray([0.5, 0.3, -0.2, 0.1])
+    th_f = jnp.asarray(fir.param_map.to_theta(fir.built.ctrl_params._replace(taps=taps)))
+    norm = lambda th, fail: jnp.stack(  # noqa: E731
+        [jnp.sum(fir.param_map.to_params(th, fir.built.ctrl_params).taps ** 2)] * 2
+    )
+    m, warnings = rp.margins(fir, norm, th_f, float(jnp.sum(taps**2)), 50.0)
+    assert [r["ratio"] for r in m["taps"]] == pytest.approx(np.square(rp.MARGIN_FACTORS))
+    assert "value" not in m["taps"][0] and warnings == []
 
 
 def test_heldout_report_warns_of_diverged_members_and_a_worse_end():
