@@ -155,8 +155,8 @@ def _ratio(moved: float, loss: float) -> float:
 
 
 def margins_summary(margins: dict) -> list[str]:
-    """Lines for :func:`margins`: a heading, then one per parameter with its moved values and
-    their loss ratios (none without scalar parameters)."""
+    """Lines for :func:`margins`: a heading, then one per tuned leaf with its factors and their
+    loss ratios (none for an empty dict)."""
     if not margins:
         return []
     head = "margins: each tuned parameter scaled alone, and the held-out loss / the tuned"
