@@ -34,12 +34,12 @@ def run(
     out,
     say,
     progress,
-    per_state=None,
+    about_final=None,
 ):
     """The black-box baseline (``c.baseline``) on the same objective, held-out set and budget
     of rollouts, and the comparison both ways; ``grad_final`` is the held-out loss of the
-    parameters the gradient run hands over. ``per_state``: θ -> the held-out figures by sea
-    state (``[tune] sea_states``), recorded for the baseline's final θ."""
+    parameters the gradient run hands over. ``about_final``: (θ, its held-out loss) -> more
+    entries for the baseline's final θ (its held-out figures by sea state, its margins)."""
     method = run_cma if c.baseline == "cma" else run_nelder_mead
     path = out / "baseline_checkpoint.npz"
     budget = c.baseline_budget * grad_rollouts
@@ -48,8 +48,8 @@ def run(
         c, obj, theta0, fail_loss, budget, h0, heldout_losses, path, say, progress
     )
     res = compare(obj, theta0.dtype, curve, wall, theta, info, grad_heldout, grad_final)
-    if per_state is not None:
-        res["heldout_by_sea_state"] = per_state(jnp.asarray(theta, theta0.dtype))
+    if about_final is not None:
+        res.update(about_final(jnp.asarray(theta, theta0.dtype), res["heldout_final_loss"]))
     return res
 
 

@@ -634,9 +634,19 @@ def tune(
     wall_grad = wall0 + time.perf_counter() - t_run
     result, params_init, params_final = _result(sc, f, loop, state, mode, timed, wall_grad)
     if c.baseline:
-        per_state = None
-        if c.sea_states:
-            per_state = lambda th: _by_sea_state(f, final=f.heldout_losses(th, jnp.nan))  # noqa: E731
+        baseline_warnings: list[str] = []
+
+        def about_baseline(th, final: float) -> dict:
+            """The baseline's final θ: its held-out figures by sea state and its margins."""
+            extra: dict = {}
+            if c.sea_states:
+                extra["heldout_by_sea_state"] = _by_sea_state(
+                    f, final=f.heldout_losses(th, jnp.nan)
+                )
+            extra["margins"], warned = report.margins(obj, heldout_losses, th, final, f.fail_loss)
+            baseline_warnings.extend(f"{report.BASELINE_TOML}: {w}" for w in warned)
+            return extra
+
         result["baseline"] = baselines.run(
             c,
             obj,
@@ -649,12 +659,14 @@ def tune(
             out,
             say,
             progress,
-            per_state,
+            about_baseline,
         )
         result["baseline"]["toml"] = report.BASELINE_TOML
-        result["warnings"] += report.short_budget_warning(
-            c, result
-        ) + report.baseline_lower_warning(result)
+        result["warnings"] += (
+            report.short_budget_warning(c, result)
+            + report.baseline_lower_warning(result)
+            + baseline_warnings
+        )
     result["meta"] = io.meta(sc.raw, scenario=sc.name, config_digest=digest)
     report.write_outputs(
         out, sc, c, obj, result, loop.hist, loop.heldout, params_init, params_final
@@ -848,6 +860,10 @@ def main(args) -> int:
         )
     for line in report.margins_summary(res["margins"]):
         print(f"[tune] {line}")
+    if "baseline" in res:
+        who = report.METHOD_LABELS[res["baseline"]["method"]]
+        for line in report.margins_summary(res["baseline"]["margins"]):
+            print(f"[tune] {who}'s {line}" if line.startswith("margins") else f"[tune] {line}")
     for w in res["warnings"]:
         print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:

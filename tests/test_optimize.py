@@ -1073,6 +1073,19 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
     scn.validate(found)
     assert found.section("controller")["taps"] == pytest.approx(bl["params"]["taps"])
     assert found.section("controller")["taps"] != pytest.approx(res["params"]["taps"])
+    # the baseline's margins: its taps scaled whole, evaluated again here on the held-out set
+    rows = bl["margins"]["taps"]
+    assert [r["factor"] for r in rows] == list(rp.MARGIN_FACTORS)
+    sc = _sc(fir, t_final=3.0, delay=0.3, tune=tune)
+    c = tn.TuneConfig.from_scenario(sc)
+    obj = make_objective(
+        sc, ["taps"], LossSpec.make(c.loss, c.weights), c.n_members, sea_states=c.sea_states
+    )
+    taps = jnp.asarray(bl["params"]["taps"]) * rows[2]["factor"]
+    th = obj.param_map.to_theta(obj.built.ctrl_params._replace(taps=taps))
+    again = tn._ensemble_losses(obj, c.heldout_seed, c.heldout_members)(th, res["fail_loss"])
+    assert rows[2]["heldout_loss"] == pytest.approx(float(jnp.mean(again)), rel=1e-9)
+    assert rows[2]["ratio"] == pytest.approx(rows[2]["heldout_loss"] / bl["heldout_final_loss"])
 
 
 def test_a_baseline_ending_lower_is_warned_of():
