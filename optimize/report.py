@@ -154,12 +154,13 @@ def _ratio(moved: float, loss: float) -> float:
     return float("inf") if moved > loss else 1.0
 
 
-def margins_summary(margins: dict) -> list[str]:
+def margins_summary(margins: dict, who: str = "") -> list[str]:
     """Lines for :func:`margins`: a heading, then one per tuned leaf with its factors and their
-    loss ratios (none for an empty dict)."""
+    loss ratios (none for an empty dict); ``who``: whose parameters, e.g. CMA-ES."""
     if not margins:
         return []
-    head = "margins: each tuned parameter scaled alone, and the held-out loss / the tuned"
+    head = (f"{who}'s " if who else "") + "margins: each parameter scaled alone, and the "
+    head += "held-out loss / the unscaled one's"
     return [head] + [
         f"  {name}: " + ", ".join(f"x{r['factor']:.3g} {r['ratio']:.3g}x" for r in rows)
         for name, rows in margins.items()

@@ -643,7 +643,7 @@ def tune(
                 extra["heldout_by_sea_state"] = _by_sea_state(
                     f, final=f.heldout_losses(th, jnp.nan)
                 )
-            extra["margins"], warned = report.margins(obj, heldout_losses, th, final, f.fail_loss)
+            extra["margins"], warned = report.margins(obj, f.heldout_losses, th, final, f.fail_loss)
             baseline_warnings.extend(f"{report.BASELINE_TOML}: {w}" for w in warned)
             return extra
 
@@ -862,8 +862,8 @@ def main(args) -> int:
         print(f"[tune] {line}")
     if "baseline" in res:
         who = report.METHOD_LABELS[res["baseline"]["method"]]
-        for line in report.margins_summary(res["baseline"]["margins"]):
-            print(f"[tune] {who}'s {line}" if line.startswith("margins") else f"[tune] {line}")
+        for line in report.margins_summary(res["baseline"]["margins"], who):
+            print(f"[tune] {line}")
     for w in res["warnings"]:
         print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:

@@ -768,6 +768,7 @@ def test_margins_scale_each_parameter_alone_and_warn_of_an_edge():
     lines = rp.margins_summary(m)
     assert lines[0].startswith("margins:") and lines[1].startswith("  kp: x0.607 1x, x0.779 1x")
     assert rp.margins_summary({}) == []
+    assert rp.margins_summary(m, "CMA-ES")[0].startswith("CMA-ES's margins:")
     # a tuned loss of 0 (e.g. a loss that only prices slack rope): no division by zero
     zero = lambda th, fail: jnp.stack([(th[0] > jnp.log(2.0) + 0.2) * 1.0] * 2)  # noqa: E731
     m, warnings = rp.margins(obj, zero, theta, 0.0, 50.0)
