@@ -84,6 +84,13 @@ def heldout_report(
     return report, warnings
 
 
+def heldout_mean(member_losses, fail_loss: float) -> float:
+    """The held-out figure of per-member losses (NaN for a failed member): their mean, each
+    failed member counted at ``fail_loss``."""
+    m = np.asarray(member_losses)
+    return float(np.mean(np.where(np.isfinite(m), m, fail_loss)))
+
+
 #: result.json's ``margins``: each tuned leaf scaled alone by these factors (e^±0.25, e^±0.5),
 #: the others kept, on the held-out ensemble: a gain margin per parameter; for the FIR taps,
 #: of the whole feedforward
@@ -116,15 +123,14 @@ def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[
             except ValueError:  # out of the leaf's bounds
                 continue
             members = np.asarray(heldout_losses(jnp.asarray(th, dtype), jnp.nan))
-            ok = np.isfinite(members)
-            moved = float(np.mean(np.where(ok, members, fail_loss)))
+            moved = heldout_mean(members, fail_loss)
             row = {"factor": f} | ({"value": float(own) * f} if own.ndim == 0 else {})
             rows.append(
                 row
                 | {
                     "heldout_loss": moved,
                     "ratio": _ratio(moved, loss),
-                    "failed_fraction": float(np.mean(~ok)),
+                    "failed_fraction": float(np.mean(~np.isfinite(members))),
                 }
             )
         out[name] = rows
@@ -176,9 +182,7 @@ def by_sea_state(states: list, losses: dict, fail_loss: float) -> list[dict]:
         row: dict = {"sea_state": dict(state)}
         for name, member_losses in losses.items():
             mine = np.asarray(member_losses)[s :: len(states)]
-            row[f"heldout_{name}_loss"] = float(
-                np.mean(np.where(np.isfinite(mine), mine, fail_loss))
-            )
+            row[f"heldout_{name}_loss"] = heldout_mean(mine, fail_loss)
         row["members"] = int(mine.size)
         rows.append(row)
     return rows

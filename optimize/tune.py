@@ -288,7 +288,7 @@ def _start_state(
     first training ensemble ``k0``."""
     m0 = np.asarray(heldout_losses(theta0, jnp.nan))
     fail_loss = c.fail_loss or (10 * float(np.nanmax(m0)) if np.any(np.isfinite(m0)) else 1.0)
-    heldout0 = float(np.mean(np.where(np.isfinite(m0), m0, fail_loss)))
+    heldout0 = report.heldout_mean(m0, fail_loss)
     # measured cost of a gradient in forward passes (same ensemble, compiled, warm): the
     # fastest of COST_REPEATS interleaved calls of each, as one call carries the shared
     # machine's noise (single calls gave 4.0-5.7 forward passes for the same gradient)
@@ -416,9 +416,9 @@ class _Loop:
         return out
 
 
-def _checkpoint(ck_path: Path, resume: bool, digest: str, say) -> dict | None:
+def _checkpoint(ck_path: Path, resume: bool, digest: str, theta0, say) -> dict | None:
     """A resumed run's checkpoint state (None: a fresh run); refuses to clobber or to mix
-    configurations."""
+    configurations, or tuning coordinates (the start ``theta0`` in θ)."""
     out = ck_path.parent
     if not ck_path.exists():
         if resume:
@@ -433,6 +433,13 @@ def _checkpoint(ck_path: Path, resume: bool, digest: str, say) -> dict | None:
     if str(ck["digest"]) != digest:
         raise scn.ScenarioError(
             f"--resume: {ck_path} was written for a different CONFIG; use another --out"
+        )
+    if not np.array_equal(ck["thetas"][0], np.asarray(theta0)):
+        # the same CONFIG, another start in θ: the tuner's coordinates (e.g. the FIR taps'
+        # whitened basis) are not those the checkpoint's θ and optimiser state are in
+        raise scn.ScenarioError(
+            f"--resume: {ck_path} starts from another θ than CONFIG does now (the tuning "
+            "coordinates changed, e.g. the FIR taps' whitened basis); use another --out"
         )
     say(f"[tune] resuming from step {int(ck['step'])} ({ck_path})")
     return ck
@@ -534,14 +541,7 @@ def tune(
     ck_path = out / "checkpoint.npz"
     digest = scn.digest(sc)
     say = print if progress else (lambda *a, **k: None)
-    resumed = _checkpoint(ck_path, resume, digest, say)
-    if resumed is not None and not np.array_equal(resumed["thetas"][0], np.asarray(theta0)):
-        # the same CONFIG, another start in θ: the tuner's coordinates (e.g. the FIR taps'
-        # whitened basis) are not those the checkpoint's θ and optimiser state are in
-        raise scn.ScenarioError(
-            f"--resume: {ck_path} starts from another θ than CONFIG does now (the tuning "
-            "coordinates changed, e.g. the FIR taps' whitened basis); use another --out"
-        )
+    resumed = _checkpoint(ck_path, resume, digest, theta0, say)
 
     fwd = obj.jit(obj)  # jax.jit caches on the function: the same objective, no retrace
     # "auto": a rule of the parameter count (Objective.gradient_mode), so that a run is
