@@ -439,6 +439,37 @@ def mixture_wave(sc: Scenario, seas: wv.SeaState, key, n_members: int):
     return jax.vmap(lambda k, s: wv.synthesize(k, s, grid, amp))(keys, per_member)
 
 
+def plant_mixture(sc: Scenario, variants, where: str) -> pl.PlantParams:
+    """The true plants ``variants`` (a list of tables, each overriding parameters of [plant],
+    SPEC §2 names) stacked on a leading axis: an ensemble over the plant's uncertainty, whose
+    controller keeps the scenario's [plant] as its model. ``where`` names the setting in the
+    errors (e.g. "[tune] plants")."""
+    if not isinstance(variants, list) or not variants:
+        raise ScenarioError(f"{where} = {variants!r}: must be a non-empty list of tables")
+    plants = []
+    for i, v in enumerate(variants):
+        if not isinstance(v, dict):
+            raise ScenarioError(f"{where}[{i}] = {v!r}: must be a table, e.g. {{winch_gain = 0.9}}")
+        bad = sorted(set(v) - set(pl.PARAM_NAMES))
+        if bad:
+            raise ScenarioError(
+                f"{where}[{i}]: unknown key {bad[0]!r} (a plant sets {', '.join(pl.PARAM_NAMES)})"
+            )
+        try:
+            values = plant_values(sc.with_overrides(plant=v))
+        except ScenarioError as e:
+            raise ScenarioError(f"{where}[{i}]: {e}") from None
+        plants.append(pl.make_params("thesis", sc.dtype, **values))
+    return jax.tree.map(lambda *a: jnp.stack(a), *plants)
+
+
+def mixture_index(n_members: int, n_seas: int, n_plants: int):
+    """(sea state, plant) of each of ``n_members`` members of a mixed ensemble: member m is in
+    sea state m mod S and plant (m div S) mod P, so that every S·P members hold each pair once."""
+    m = np.arange(n_members)
+    return m % n_seas, (m // n_seas) % n_plants
+
+
 def synthesis(sc: Scenario) -> tuple[wv.SeaState, wv.SynthesisGrid, str]:
     """(sea state, synthesis grid, amplitude model) of an irregular [wave]."""
     w = sc.section("wave")

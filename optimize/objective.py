@@ -29,6 +29,7 @@ from jax.flatten_util import ravel_pytree
 from jax.sharding import PartitionSpec as P
 
 from ahc_jax import metrics as mt
+from ahc_jax import plant as pl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax import sharding as sh
@@ -119,6 +120,18 @@ class Objective:
     # a mix of sea states (scn.sea_mixture, stacked): member m is drawn in state m mod S;
     # None: the scenario's [wave]
     seas: wv.SeaState | None = None
+    # a mix of true plants (scn.plant_mixture, stacked): member m runs on plant (m div S) mod P
+    # (scn.mixture_index) under a controller whose model stays the scenario's plant; None: the
+    # scenario's plant
+    plants: pl.PlantParams | None = None
+
+    @property
+    def mix(self) -> int:
+        """How many members hold each (sea state, plant) pair of the mixes once: every
+        ensemble's size (and each device's share of it) is a multiple of it."""
+        seas = 1 if self.seas is None else int(self.seas.hs.shape[0])
+        plants = 1 if self.plants is None else int(self.plants.winch_gain.shape[0])
+        return seas * plants
 
     def batched(self, k: int) -> Objective:
         """This objective for use under a vmap of ``k`` θ (SimSpec.batch): the same values,
@@ -149,7 +162,12 @@ class Objective:
         return lambda theta, *args: jitted(self.place(theta), *args)
 
     def _sharded(self, n: int) -> bool:
-        return sh.splits(self.mesh, n)
+        """Whether n members are split over the mesh: with a mix of plants each device's share
+        must hold whole cycles of the mixes (:attr:`mix`), as the plants are grouped per share."""
+        if not sh.splits(self.mesh, n):
+            return False
+        assert self.mesh is not None
+        return self.plants is None or (n // self.mesh.size) % self.mix == 0
 
     def _shard(self, fn, out_specs):
         """fn(θ, fail_loss, waves, keys) run with the members split over the mesh."""
@@ -169,8 +187,38 @@ class Objective:
         spec = b.spec
         if differentiated:
             spec = dataclasses.replace(spec, prefilter=True, lanes=lanes)
-        res = ro._ensemble(b.controller, spec, b.plant, cp, waves, b.sensors, b.window, keys)
+        if self.plants is None:
+            res = ro._ensemble(b.controller, spec, b.plant, cp, waves, b.sensors, b.window, keys)
+        else:
+            res = self._over_plants(spec, cp, waves, keys)
         return self.loss.member(res.metrics, res.status, fail_loss), res
+
+    def _over_plants(self, spec, cp, waves, keys) -> ro.Result:
+        """The members' rollouts on their plants of :attr:`plants` (those of plant p as one
+        ensemble, vmapped over p, the controller's model the scenario's plant), in the
+        members' order."""
+        b, plants = self.built, self.plants
+        assert plants is not None
+        n_plants = int(plants.winch_gain.shape[0])
+        n_seas = self.mix // n_plants
+        n = keys.shape[0]
+        assert n % self.mix == 0, (n, self.mix)
+
+        def grouped(a):  # [n, ...] -> [P, n/P, ...]: member m = (i·P + p)·S + s
+            a = a.reshape((n // self.mix, n_plants, n_seas) + a.shape[1:])
+            return jnp.moveaxis(a, 1, 0).reshape((n_plants, n // n_plants) + a.shape[3:])
+
+        def ungrouped(a):  # the inverse
+            a = a.reshape((n_plants, n // self.mix, n_seas) + a.shape[2:])
+            return jnp.moveaxis(a, 0, 1).reshape((n,) + a.shape[3:])
+
+        spec = dataclasses.replace(spec, batch=spec.batch * n_plants)
+
+        def one(plant, w, k):
+            return ro._ensemble(b.controller, spec, plant, cp, w, b.sensors, b.window, k, b.plant)
+
+        res = jax.vmap(one)(plants, jax.tree.map(grouped, waves), grouped(keys))
+        return jax.tree.map(ungrouped, res)
 
     def _sums(self, theta, fail_loss, waves, keys, differentiated=False, lanes=1):
         """(Σ loss, Σ aux) over the given members."""
@@ -248,9 +296,12 @@ def make_objective(
     truncate_s: float = 0.0,
     devices=None,
     sea_states=None,
+    plants=None,
 ) -> Objective:
     """The objective of scenario ``sc``; ``sea_states``: a list of [wave] overrides (hs, tp,
-    gamma, rao) whose mix the members are drawn from, in turn (``[tune] sea_states``)."""
+    gamma, rao) whose mix the members are drawn from, in turn (``[tune] sea_states``);
+    ``plants``: a list of [plant] overrides, the true plants the members run on, in turn
+    (``[tune] plants``; the controller's model stays the scenario's plant)."""
     from .transforms import make_param_map
 
     loss = loss or LossSpec.make("rms_rope_extension")
@@ -267,7 +318,8 @@ def make_objective(
     pm = make_param_map(b.controller, b.ctrl_params, param_names, bounds)
     mesh = sh.member_mesh(devices) if devices is not None and len(devices) > 1 else None
     seas = scn.sea_mixture(sc, sea_states, "[tune] sea_states") if sea_states is not None else None
-    return Objective(sc, b, pm, loss, int(n_members), mesh, seas)
+    plant_mix = scn.plant_mixture(sc, plants, "[tune] plants") if plants is not None else None
+    return Objective(sc, b, pm, loss, int(n_members), mesh, seas, plant_mix)
 
 
 #: ``gradient = "auto"``: forward mode for at most this many parameters, reverse beyond. A rule

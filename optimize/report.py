@@ -173,27 +173,34 @@ def margins_summary(margins: dict, who: str = "") -> list[str]:
     ]
 
 
-def by_sea_state(states: list, losses: dict, fail_loss: float) -> list[dict]:
-    """Each sea state of a mix (``[tune] sea_states``; member m in state m mod S) with the
-    mean held-out loss of its members for each entry of ``losses`` (name -> per-member losses,
-    NaN for a failed member, which counts ``fail_loss`` as in the held-out figure)."""
+#: the mixes an ensemble can be drawn from: [tune] key -> result.json's key of a row's table
+MIXES = {"sea_states": "sea_state", "plants": "plant"}
+
+
+def by_mix(mix: str, tables: list, which, losses: dict, fail_loss: float) -> list[dict]:
+    """Each table of a mix (``mix``: a key of :data:`MIXES`, e.g. ``[tune] sea_states``) with
+    the mean held-out loss of its members for each entry of ``losses`` (name -> per-member
+    losses, NaN for a failed member, which counts ``fail_loss`` as in the held-out figure);
+    ``which``: each member's table (scn.mixture_index)."""
     rows = []
-    for s, state in enumerate(states):
-        row: dict = {"sea_state": dict(state)}
+    which = np.asarray(which)
+    for i, table in enumerate(tables):
+        row: dict = {MIXES[mix]: dict(table)}
         for name, member_losses in losses.items():
-            mine = np.asarray(member_losses)[s :: len(states)]
+            mine = np.asarray(member_losses)[which == i]
             row[f"heldout_{name}_loss"] = heldout_mean(mine, fail_loss)
-        row["members"] = int(mine.size)
+        row["members"] = int(np.sum(which == i))
         rows.append(row)
     return rows
 
 
-def sea_state_summary(row: dict, who: str = "") -> str:
-    """One line for a row of :func:`by_sea_state` (``who``: whose parameters, e.g. CMA-ES)."""
-    state = ", ".join(f"{k} {v}" for k, v in row["sea_state"].items())
+def mix_summary(row: dict, who: str = "") -> str:
+    """One line for a row of :func:`by_mix` (``who``: whose parameters, e.g. CMA-ES)."""
+    label = next(k for k in MIXES.values() if k in row)
+    table = ", ".join(f"{k} {v}" for k, v in row[label].items()) or "as [plant]"
     start = f"{row['heldout_initial_loss']:.5g} -> " if "heldout_initial_loss" in row else ""
     return (
-        f"{who + ', ' if who else ''}sea state {state}: held-out loss {start}"
+        f"{who + ', ' if who else ''}{label.replace('_', ' ')} {table}: held-out loss {start}"
         f"{row['heldout_final_loss']:.5g} ({row['members']} members)"
     )
 

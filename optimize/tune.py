@@ -51,6 +51,7 @@ instead, so that a rerun gives the baseline the same budget.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections import OrderedDict
@@ -105,6 +106,7 @@ TUNE_KEYS = {
     "patience",
     "gradient_cost",
     "sea_states",
+    "plants",
 }
 
 
@@ -147,6 +149,10 @@ class TuneConfig:
     # a mix of sea states, each a table of [wave] overrides (hs, tp, gamma, rao): every
     # ensemble (training, held-out, validation, the baseline's) draws member m in state m mod S
     sea_states: list | None = None
+    # a mix of true plants, each a table of [plant] overrides (a robust tune over the plant's
+    # uncertainty): every ensemble draws member m on plant (m div S) mod P, S the sea states
+    # (1 without), under a controller whose model stays the scenario's [plant]
+    plants: list | None = None
 
     @staticmethod
     def from_scenario(sc: scn.Scenario) -> TuneConfig:
@@ -220,16 +226,21 @@ class TuneConfig:
                 f"[tune] optimizer = 'bfgs' needs the loss's own gradient, and truncate_s = "
                 f"{c.truncate_s:g} cuts it: set truncate_s = 0 or use optimizer = 'adam'"
             )
-        if "sea_states" in t:
-            c.sea_states = t["sea_states"]  # its tables are checked by scn.sea_mixture
-            n = len(c.sea_states) if isinstance(c.sea_states, list) else 0
-            for k in ("n_members", "heldout_members", "validation_members"):
-                v = getattr(c, k)
-                if n and v % n:
-                    # every state gets the same share of each ensemble, or the mix tilts
-                    raise scn.ScenarioError(
-                        f"[tune] {k} = {v}: must be a multiple of the {n} sea_states"
-                    )
+        # their tables are checked by scn.sea_mixture and scn.plant_mixture
+        c.sea_states = t.get("sea_states")
+        c.plants = t.get("plants")
+        mixes = [
+            (len(v), k) for k in ("sea_states", "plants") if isinstance(v := t.get(k), list) and v
+        ]
+        cycle = math.prod(n for n, _ in mixes)
+        for k in ("n_members", "heldout_members", "validation_members"):
+            v = getattr(c, k)
+            if mixes and v % cycle:
+                # every state and plant gets the same share of each ensemble, or the mix tilts
+                what = " × ".join(f"{n} {name}" for n, name in mixes)
+                raise scn.ScenarioError(
+                    f"[tune] {k} = {v}: must be a multiple of {cycle} (the {what})"
+                )
         if not c.eval_every:
             c.eval_every = max(1, c.steps // 10)
         if c.select == "validation":
@@ -639,10 +650,8 @@ def tune(
         def about_baseline(th, final: float) -> dict:
             """The baseline's final θ: its held-out figures by sea state and its margins."""
             extra: dict = {}
-            if c.sea_states:
-                extra["heldout_by_sea_state"] = _by_sea_state(
-                    f, final=f.heldout_losses(th, jnp.nan)
-                )
+            if c.sea_states or c.plants:
+                extra.update(_by_mixes(f, final=f.heldout_losses(th, jnp.nan)))
             extra["margins"], warned = report.margins(obj, f.heldout_losses, th, final, f.fail_loss)
             baseline_warnings.extend(f"{report.BASELINE_TOML}: {w}" for w in warned)
             return extra
@@ -756,11 +765,10 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         "margins": margins,
         "warnings": warnings + margin_warnings,
     }
-    if c.sea_states:
-        result["sea_states"] = c.sea_states
-        result["heldout_by_sea_state"] = _by_sea_state(
-            f, initial=state["heldout0_members"], final=final_members
-        )
+    for mix in report.MIXES:
+        if getattr(c, mix):
+            result[mix] = getattr(c, mix)
+    result.update(_by_mixes(f, initial=state["heldout0_members"], final=final_members))
     if validating:
         result["selected"] = selected
         result["validation_members"] = c.validation_members
@@ -780,10 +788,18 @@ _RECENT: OrderedDict[str, tuple[Objective, dict]] = OrderedDict()
 RECENT_KEPT = 4
 
 
-def _by_sea_state(f: _Fixed, **member_losses) -> list[dict]:
-    """result.json's ``heldout_by_sea_state``: the held-out losses per member (by name, e.g.
-    initial=, final=) averaged over each of ``[tune] sea_states``."""
-    return report.by_sea_state(f.c.sea_states or [], member_losses, f.fail_loss)
+def _by_mixes(f: _Fixed, **member_losses) -> dict:
+    """result.json's ``heldout_by_sea_state`` and ``heldout_by_plant`` (those of the mixes
+    set): the held-out losses per member (by name, e.g. initial=, final=) averaged over each
+    of ``[tune] sea_states`` and of ``[tune] plants``."""
+    c = f.c
+    seas, plants = c.sea_states or [], c.plants or []
+    which = scn.mixture_index(c.heldout_members, len(seas) or 1, len(plants) or 1)
+    out = {}
+    for (mix, label), tables, w in zip(report.MIXES.items(), (seas, plants), which, strict=True):
+        if tables:
+            out[f"heldout_by_{label}"] = report.by_mix(mix, tables, w, member_losses, f.fail_loss)
+    return out
 
 
 def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
@@ -793,12 +809,20 @@ def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
     rest = scn.Scenario(sc.name, {k: v for k, v in sc.raw.items() if k != "tune"}, sc.base_dir)
     key = repr(
         (scn.digest(rest), str(sc.base_dir), c.params, c.loss, c.weights, c.n_members)
-        + (c.bounds, c.truncate_s, jax.devices(), c.sea_states)
+        + (c.bounds, c.truncate_s, jax.devices(), c.sea_states, c.plants)
     )
     if key not in _RECENT:
         loss = LossSpec.make(c.loss, c.weights)
         obj = make_objective(
-            sc, c.params, loss, c.n_members, c.bounds, c.truncate_s, jax.devices(), c.sea_states
+            sc,
+            c.params,
+            loss,
+            c.n_members,
+            c.bounds,
+            c.truncate_s,
+            jax.devices(),
+            c.sea_states,
+            c.plants,
         )
         _RECENT[key] = (obj, {})
         while len(_RECENT) > RECENT_KEPT:
@@ -852,12 +876,12 @@ def main(args) -> int:
     if "baseline" in res:
         bl = res["baseline"]
         print(f"[tune] {report.baseline_summary(bl)}")
-    for row in res.get("heldout_by_sea_state", ()):
-        print(f"[tune] {report.sea_state_summary(row)}")
-    for row in res.get("baseline", {}).get("heldout_by_sea_state", ()):
-        print(
-            f"[tune] {report.sea_state_summary(row, report.METHOD_LABELS[res['baseline']['method']])}"
-        )
+    for label in report.MIXES.values():
+        for row in res.get(f"heldout_by_{label}", ()):
+            print(f"[tune] {report.mix_summary(row)}")
+        for row in res.get("baseline", {}).get(f"heldout_by_{label}", ()):
+            who = report.METHOD_LABELS[res["baseline"]["method"]]
+            print(f"[tune] {report.mix_summary(row, who)}")
     for line in report.margins_summary(res["margins"]):
         print(f"[tune] {line}")
     if "baseline" in res:

@@ -207,6 +207,54 @@ def test_a_mix_of_sea_states_draws_each_member_in_its_own_state():
             make_objective(sc, None, None, 4, sea_states=bad)
 
 
+def test_a_mix_of_plants_runs_each_member_on_its_own_plant_under_the_nominal_model():
+    """Member m of an ensemble over sea states and plants runs on plant (m div S) mod P, in
+    sea state m mod S, with the controller's model the scenario's plant: each member's loss
+    is that of its own rollout run alone (not vmapped over the plants) so; a mix of one plant
+    as the scenario's is the plain objective; bad plants are refused by name."""
+    sc = _sc(SMC, t_final=2.0)
+    seas = [{"tp": 6.0}, {"tp": 9.0}]
+    plants = [{"winch_gain": 0.8}, {}, {"equivalent_mass": 4500.0, "winch_time_constant": 0.1}]
+    obj = make_objective(sc, None, None, 6, sea_states=seas, plants=plants)
+    assert obj.mix == 6
+    theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+    key = jax.random.key(5)
+    mixed = np.asarray(jax.jit(lambda th: obj.per_member(th, key, 10.0)[0])(theta))
+    b = obj.built
+    waves, keys = obj.members(key, 6)
+    _, on_plant = scn.mixture_index(6, len(seas), len(plants))
+    np.testing.assert_array_equal(on_plant, [0, 0, 1, 1, 2, 2])
+
+    @jax.jit
+    def alone(plant, model, w, k):
+        res = ro._ensemble(
+            b.controller, b.spec, plant, b.ctrl_params, w, b.sensors, b.window, k, model
+        )
+        return obj.loss.member(res.metrics, res.status, 10.0)
+
+    for p, over in enumerate(plants):
+        true = scn.plant_mixture(sc, [over], "p")
+        true = jax.tree.map(lambda a: a[0], true)
+        mine = np.flatnonzero(on_plant == p)
+        w = jax.tree.map(lambda a: a[mine], waves)
+        np.testing.assert_allclose(mixed[mine], alone(true, b.plant, w, keys[mine]), rtol=1e-10)
+        if over:  # the model is the nominal plant's, not the true plant's
+            assert not np.allclose(mixed[mine], alone(true, true, w, keys[mine]), rtol=1e-3)
+    plain = make_objective(sc, None, None, 2)
+    one = make_objective(sc, None, None, 2, plants=[{}])
+    f = jax.jit(lambda th: (plain(th, key, 10.0)[0], one(th, key, 10.0)[0]))
+    v_plain, v_one = f(theta)
+    assert float(v_one) == pytest.approx(float(v_plain), rel=1e-12)
+    for bad, needle in (
+        ([{"winch_gain": 0.8, "max_winch_speed": 3.0}], r"plants\[0\]: unknown key 'max_winch_"),
+        ([{}, {"equivalent_mass": -1.0}], r"\[tune\] plants\[1\]: \[plant\] equivalent_mass"),
+        ({"winch_gain": 0.8}, r"\[tune\] plants = \{.*must be a non-empty list of tables"),
+        ([0.8], r"\[tune\] plants\[0\] = 0.8: must be a table"),
+    ):
+        with pytest.raises(scn.ScenarioError, match=needle):
+            make_objective(sc, None, None, 2, plants=bad)
+
+
 def test_array_leaf_of_the_wrong_shape_is_rejected():
     with pytest.raises(scn.ScenarioError, match=r"\[controller\] poles: must be an array of shape"):
         _sc({"type": "fl_pd", "output": "payload", "poles": [5.0, 6.0]})  # ρ = 3 poles
@@ -1030,6 +1078,29 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
     assert fixed["params"] == timed["params"]  # the count does not touch the path
 
 
+def test_a_tune_over_plants_reports_the_heldout_loss_on_each(tmp_path, capsys):
+    """`ahc tune` with [tune] plants: result.json records the plants and splits the held-out
+    figure by plant (the rows' mean is that figure), and the split is printed."""
+    tune = {**TUNE, "plants": [{}, {"winch_gain": 0.7}], "steps": 2, "eval_every": 1}
+    raw = {"controller": PD_POOR, "sim": {"t_final": 2.0}, "tune": tune}
+    from ahc_jax.outputs import toml_dumps
+
+    path = tmp_path / "c.toml"
+    path.write_text(toml_dumps(raw))
+    assert cli.main(["tune", str(path), "--out", str(tmp_path / "o")]) == 0
+    res = json.loads((tmp_path / "o" / "result.json").read_text())
+    rows = res["heldout_by_plant"]
+    assert res["plants"] == tune["plants"] and "heldout_by_sea_state" not in res
+    assert [r["plant"] for r in rows] == tune["plants"] and rows[1]["members"] == 1
+    for when in ("initial", "final"):
+        mean = np.mean([r[f"heldout_{when}_loss"] for r in rows])
+        assert mean == pytest.approx(res[f"heldout_{when}_loss"], rel=1e-12)
+    assert rows[0]["heldout_final_loss"] != pytest.approx(rows[1]["heldout_final_loss"])
+    out = capsys.readouterr().out
+    assert "[tune] plant as [plant]: held-out loss " in out
+    assert "[tune] plant winch_gain 0.7: held-out loss " in out
+
+
 def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
     """A many-parameter tune (6 FIR taps) with the CMA-ES baseline: both held-out curves are
     written, the rollout ratios are read off them consistently, and tuned.toml carries the taps
@@ -1049,7 +1120,7 @@ def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
     bl_rows = bl["heldout_by_sea_state"]  # the baseline's final parameters, split the same way
     mean = np.mean([r["heldout_final_loss"] for r in bl_rows])
     assert mean == pytest.approx(bl["heldout_final_loss"], rel=1e-12)
-    assert "CMA-ES, sea state tp 6.0: held-out loss " in rp.sea_state_summary(bl_rows[0], "CMA-ES")
+    assert "CMA-ES, sea state tp 6.0: held-out loss " in rp.mix_summary(bl_rows[0], "CMA-ES")
     assert (tmp_path / "baseline_checkpoint.npz").exists() and bl["popsize"] == cmaes.popsize(6)
     curve = np.asarray(bl["curve"])
     assert bl["heldout_best_loss"] == pytest.approx(curve[:, 2].min())
@@ -1125,8 +1196,17 @@ def test_a_baseline_ending_lower_is_warned_of():
         ({"weights": {"startup_rms_u": 1.0}}, "[tune] 'startup_rms_u': prices the start-up"),
         (
             {"sea_states": [{"tp": 6.0}, {"tp": 9.0}], "n_members": 3},
-            "[tune] n_members = 3: must be a multiple of the 2 sea_states",
+            "[tune] n_members = 3: must be a multiple of 2 (the 2 sea_states)",
         ),
+        (
+            {
+                "plants": [{}, {"winch_gain": 0.9}, {"winch_gain": 1.1}],
+                "n_members": 3,
+                "heldout_members": 4,
+            },
+            "[tune] heldout_members = 4: must be a multiple of 3 (the 3 plants)",
+        ),
+        ({"plants": [{"winch_gain": "fast"}]}, "[tune] plants[0]: [plant] winch_gain = 'fast'"),
     ],
 )
 def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
