@@ -75,6 +75,9 @@ CASES: list[tuple[str, dict, Any, Any, float | None, str]] = [
     ("smc-tuned-w1-delay", W1, 1.0, "smc-payload-harmonic-w1-delay", None, "-"),
     ("smc-tuned-js9-delay", _js(9.0), 1.0, "smc-payload-harmonic-js9-delay", None, "-"),
     ("smc-tuned-js6-delay", _js(6.0), 1.0, "smc-payload-harmonic-js9-delay", None, "-"),
+    # the same law tuned robustly, over four true plants (winch gain ±15 %, mass ±20 %) under
+    # the nominal model (jonswap-tp9-delay-robust.toml), run on the nominal plant
+    ("smc-robust-js9-delay", _js(9.0), 1.0, "smc-payload-harmonic-js9-delay-robust", None, "-"),
     ("smc-tuned-wiener-js9-delay", _js(9.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     ("smc-tuned-wiener-js6-delay", _js(6.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     # crane-tip feedforward through a 32-tap FIR predictor: the spectrum's optimal predictor
@@ -105,10 +108,14 @@ def tuned(name: str) -> tuple[dict, dict, str]:
 
     d = gain_sets()[name]
     terms = [d["loss"]] + [f"{w:g}·{k}" for k, w in d.get("weights", {}).items()]
-    seas = "; ".join(", ".join(f"{k} {v}" for k, v in s.items()) for s in d.get("sea_states", []))
+    seas, plants = (
+        "; ".join(", ".join(f"{k} {v}" for k, v in s.items()) or "as [plant]" for s in d.get(m, []))
+        for m in ("sea_states", "plants")
+    )
     src = (
         f"tuned by `ahc tune {d['config']}` ({d['steps']} steps; loss {' + '.join(terms)}; "
         + (f"over a mix of the sea states {seas}; " if seas else "")
+        + (f"over the true plants {plants}, the model nominal; " if plants else "")
         + "held-out loss "
         f"{d['heldout_initial_loss']:.4g} from poor gains, {d['heldout_package_default_loss']:.4g} "
         f"with the package defaults, {d['heldout_final_loss']:.4g} tuned)"

@@ -26,10 +26,12 @@ def entry(result_dir: Path) -> dict:
     ctrl = {k: v for k, v in sc.section("controller").items()}
     ctrl.update(r["params"])
     plant = {k: v for k, v in sc.section("plant").items() if k != "preset"}
-    mix = {"sea_states": r["sea_states"]} if r.get("sea_states") else {}
+    mix = {k: r[k] for k in ("sea_states", "plants") if r.get(k)}
     return {
         "config": r["meta"]["command"].split("tune", 1)[-1].split("--out")[0].strip(),
-        **mix,  # the seas its ensembles were drawn from (else the config's [wave])
+        # the seas and true plants its ensembles were drawn from (else the config's [wave]
+        # and [plant])
+        **mix,
         "steps": r["steps"],
         "seed": r["seeds"]["train"],
         "heldout_seed": r["seeds"]["heldout"],

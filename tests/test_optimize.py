@@ -236,7 +236,7 @@ def test_a_mix_of_plants_runs_each_member_on_its_own_plant_under_the_nominal_mod
         true = scn.plant_mixture(sc, [over], "p")
         true = jax.tree.map(lambda a: a[0], true)
         mine = np.flatnonzero(on_plant == p)
-        w = jax.tree.map(lambda a: a[mine], waves)
+        w = jax.tree.map(lambda a, i=mine: a[i], waves)
         np.testing.assert_allclose(mixed[mine], alone(true, b.plant, w, keys[mine]), rtol=1e-10)
         if over:  # the model is the nominal plant's, not the true plant's
             assert not np.allclose(mixed[mine], alone(true, true, w, keys[mine]), rtol=1e-3)
@@ -1230,6 +1230,11 @@ def test_shipped_tuned_gains_are_valid_scenarios():
         ctrl, plant, source = rp.tuned(n)
         if n == "fir-mixed-delay":  # tuned over two seas, and its provenance says which
             assert "over a mix of the sea states tp 6.0; tp 9.0;" in source
+        if n == "smc-payload-harmonic-js9-delay-robust":  # tuned over four true plants
+            assert (
+                "over the true plants winch_gain 0.85; winch_gain 1.15; equivalent_mass" in source
+            )
+            assert "the model nominal;" in source
         sc = rp._scenario(rp.W1, 1.0, ctrl, plant)
         b = scn.build(sc, record=False)
         assert plant["max_winch_speed"] == 4.0 and "ahc tune" in source
