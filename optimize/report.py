@@ -258,7 +258,8 @@ def tuned_scenario(sc: scn.Scenario, params: dict) -> dict:
 def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final):
     # before/after on the first held-out member, recorded; the tuned run's notes (slack rope,
     # saturation, amplified heave, a loop oscillating by itself, as `ahc simulate` prints
-    # them) go into result.json
+    # them) go into result.json. Its wave runs on the scenario's [plant], as tuned.toml runs
+    # it, also under [tune] plants (where held-out member 0 ran on the first plant)
     b = scn.build(sc, record=True, n_members=None, key=jax.random.key(c.heldout_seed))
     wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
     wave = jax.tree.map(lambda a: a[0], wave)
