@@ -231,8 +231,12 @@ class Objective:
 
     def per_member(self, theta, key, fail_loss, n=None):
         n = n or self.n_members
-        waves, keys = self.members(key, n)
-        if self._sharded(n):
+        return self.losses_on(theta, fail_loss, *self.members(key, n))
+
+    def losses_on(self, theta, fail_loss, waves, keys):
+        """(per-member losses, rollout result) of θ on the members ``waves``, ``keys``, split
+        over the mesh where they divide evenly."""
+        if self._sharded(keys.shape[0]):
             return self._shard(self._losses, P(sh.AXIS))(theta, fail_loss, waves, keys)
         return self._losses(theta, fail_loss, waves, keys)
 

@@ -5,6 +5,7 @@ history.csv, loss.png, before_after.png)."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io as _io
 
 import jax
@@ -170,6 +171,89 @@ def margins_summary(margins: dict, who: str = "") -> list[str]:
     return [head] + [
         f"  {name}: " + ", ".join(f"x{r['factor']:.3g} {r['ratio']:.3g}x" for r in rows)
         for name, rows in margins.items()
+    ]
+
+
+#: ``[tune] plant_margins``: each named plant parameter scaled alone by these factors
+PLANT_FACTORS = (0.75, 0.9, 1.1, 1.25)
+
+
+def plant_margins(obj, names, seed: int, n: int, fail_loss: float):
+    """θ -> (plant margins, warnings) for ``[tune] plant_margins``: the held-out members (the
+    ``n`` of ``seed``; a failed one counts ``fail_loss``) run on the scenario's plant with
+    each parameter of ``names`` scaled
+    alone by :data:`PLANT_FACTORS`, the controller's model kept as the scenario's plant (a
+    real plant is not what the model says): {"nominal_plant_heldout_loss": the same members
+    on the nominal plant, name: [{factor, value, heldout_loss, ratio, failed_fraction}]}, with
+    a warning for each parameter that ±10 % makes :data:`FRAGILE` times worse. Every member
+    runs on every plant in one jitted call (:attr:`Objective.plants`, the members tiled)."""
+    b = obj.built
+    variants = [b.plant] + [
+        b.plant._replace(**{name: getattr(b.plant, name) * f})
+        for name in names
+        for f in PLANT_FACTORS
+    ]
+    v = len(variants)
+    probe = dataclasses.replace(obj, plants=jax.tree.map(lambda *a: jnp.stack(a), *variants))
+    seas = probe.mix // v
+    waves, keys = obj.members(jax.random.key(seed), n)
+
+    def tiled(a):  # member i·S + s -> member (i·V + p)·S + s on plant p, for every p
+        a = a.reshape((n // seas, 1, seas) + a.shape[1:])
+        a = jnp.broadcast_to(a, (n // seas, v, seas) + a.shape[3:])
+        return a.reshape((n * v,) + a.shape[3:])
+
+    waves, keys = jax.tree.map(tiled, waves), tiled(keys)
+    # the members are arguments: closed over, they would be constants compiled into the
+    # program (measured: 20 s to compile 5 plants × 64 members so, against 7 s for the 64)
+    run = obj.jit(lambda th, w, k: probe.losses_on(th, jnp.nan, w, k)[0])
+
+    def of(theta) -> tuple[dict, list]:
+        losses = np.asarray(run(jnp.asarray(theta, obj.sc.dtype), waves, keys))
+        losses = losses.reshape(n // seas, v, seas)
+        per_plant = [losses[:, i].ravel() for i in range(v)]
+        ref = heldout_mean(per_plant[0], fail_loss)
+        out: dict = {"nominal_plant_heldout_loss": ref}
+        warnings = []
+        for j, name in enumerate(names):
+            rows = []
+            for k, f in enumerate(PLANT_FACTORS):
+                members = per_plant[1 + j * len(PLANT_FACTORS) + k]
+                moved = heldout_mean(members, fail_loss)
+                rows.append(
+                    {
+                        "factor": f,
+                        "value": float(getattr(b.plant, name)) * f,
+                        "heldout_loss": moved,
+                        "ratio": _ratio(moved, ref),
+                        "failed_fraction": float(np.mean(~np.isfinite(members))),
+                    }
+                )
+            out[name] = rows
+            near = [r for r in rows if r["factor"] in (0.9, 1.1)]
+            worst = max(near, key=lambda r: r["ratio"])
+            if worst["ratio"] > FRAGILE:
+                warnings.append(
+                    f"the plant's {name} x{worst['factor']:g} (the model unchanged) raises the "
+                    f"held-out loss {worst['ratio']:.3g}x ({ref:.5g} -> {worst['heldout_loss']:.5g})"
+                    " (result.json: plant_margins)"
+                )
+        return out, warnings
+
+    return of
+
+
+def plant_margins_summary(margins: dict, who: str = "") -> list[str]:
+    """Lines for :func:`plant_margins` (none for an empty dict)."""
+    if not margins:
+        return []
+    head = (f"{who}'s " if who else "") + "plant margins: each plant parameter scaled alone, "
+    head += "the model nominal, and the held-out loss / the nominal plant's "
+    head += f"({margins['nominal_plant_heldout_loss']:.5g})"
+    return [head] + [
+        f"  {name}: " + ", ".join(f"x{r['factor']:g} {r['ratio']:.3g}x" for r in rows)
+        for name, rows in margins.items()
+        if name != "nominal_plant_heldout_loss"
     ]
 
 

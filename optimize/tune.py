@@ -66,6 +66,7 @@ import numpy as np
 import optax
 
 from ahc_jax import outputs as io
+from ahc_jax import plant as pl
 from ahc_jax import scenario as scn
 from ahc_jax.bench import fastest_in_turn
 from ahc_jax.progress import Progress
@@ -107,6 +108,7 @@ TUNE_KEYS = {
     "gradient_cost",
     "sea_states",
     "plants",
+    "plant_margins",
 }
 
 
@@ -153,6 +155,9 @@ class TuneConfig:
     # uncertainty): every ensemble draws member m on plant (m div S) mod P, S the sea states
     # (1 without), under a controller whose model stays the scenario's [plant]
     plants: list | None = None
+    # plant parameters (SPEC §2 names) whose margins result.json reports: the held-out
+    # members on the plant with each scaled alone (report.PLANT_FACTORS), the model nominal
+    plant_margins: list | None = None
 
     @staticmethod
     def from_scenario(sc: scn.Scenario) -> TuneConfig:
@@ -226,6 +231,24 @@ class TuneConfig:
                 f"[tune] optimizer = 'bfgs' needs the loss's own gradient, and truncate_s = "
                 f"{c.truncate_s:g} cuts it: set truncate_s = 0 or use optimizer = 'adam'"
             )
+        if "plant_margins" in t:
+            names = t["plant_margins"]
+            if (
+                not isinstance(names, list)
+                or not names
+                or not all(isinstance(n, str) for n in names)
+            ):
+                raise scn.ScenarioError(
+                    f"[tune] plant_margins = {names!r}: must be a non-empty list of plant "
+                    "parameter names, e.g. ['winch_gain', 'equivalent_mass']"
+                )
+            for n in names:
+                if n not in pl.PARAM_NAMES:
+                    raise scn.ScenarioError(
+                        f"[tune] plant_margins: {n!r} is not a plant parameter (use "
+                        f"{', '.join(pl.PARAM_NAMES)})"
+                    )
+            c.plant_margins = list(dict.fromkeys(names))
         # their tables are checked by scn.sea_mixture and scn.plant_mixture
         c.sea_states = t.get("sea_states")
         c.plants = t.get("plants")
@@ -367,6 +390,7 @@ class _Fixed(NamedTuple):
     fail_loss: float
     ratio: float  # what each gradient counts as, in forward passes
     lr_fn: Any  # Adam's schedule
+    plant_margins: Any  # θ -> (plant margins, warnings) (report.plant_margins), or None
 
 
 @dataclass
@@ -600,6 +624,16 @@ def tune(
         float(state["fail_loss"]),
         c.gradient_cost or timed,
         lr_fn,
+        _memo(
+            jitted,
+            ("plant_margins", tuple(c.plant_margins or ()), c.heldout_seed, c.heldout_members)
+            + (float(state["fail_loss"]),),
+            lambda: report.plant_margins(
+                obj, c.plant_margins, c.heldout_seed, c.heldout_members, float(state["fail_loss"])
+            ),
+        )
+        if c.plant_margins
+        else None,
     )
     loop = _Loop.from_state(state, f)
     wall0 = float(state["wall"])
@@ -653,6 +687,9 @@ def tune(
             if c.sea_states or c.plants:
                 extra.update(_by_mixes(f, final=f.heldout_losses(th, jnp.nan)))
             extra["margins"], warned = report.margins(obj, f.heldout_losses, th, final, f.fail_loss)
+            if f.plant_margins:
+                extra["plant_margins"], more = f.plant_margins(th)
+                warned = warned + more
             baseline_warnings.extend(f"{report.BASELINE_TOML}: {w}" for w in warned)
             return extra
 
@@ -725,6 +762,9 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
     margins, margin_warnings = report.margins(
         obj, f.heldout_losses, theta, heldout_out, f.fail_loss
     )
+    if f.plant_margins:
+        plant_margins, more = f.plant_margins(theta)
+        margin_warnings += more
     result = {
         "initial_loss": hist[0][1] if hist else float("nan"),
         "final_loss": final_loss,
@@ -763,6 +803,7 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         "seeds": {"train": c.seed, "heldout": c.heldout_seed},
         **best,
         "margins": margins,
+        **({"plant_margins": plant_margins} if f.plant_margins else {}),
         "warnings": warnings + margin_warnings,
     }
     for mix in report.MIXES:
@@ -887,6 +928,11 @@ def main(args) -> int:
     if "baseline" in res:
         who = report.METHOD_LABELS[res["baseline"]["method"]]
         for line in report.margins_summary(res["baseline"]["margins"], who):
+            print(f"[tune] {line}")
+    for line in report.plant_margins_summary(res.get("plant_margins", {})):
+        print(f"[tune] {line}")
+    if "baseline" in res:
+        for line in report.plant_margins_summary(res["baseline"].get("plant_margins", {}), who):
             print(f"[tune] {line}")
     for w in res["warnings"]:
         print(f"[tune] warning: {w}", file=sys.stderr)

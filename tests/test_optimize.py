@@ -255,6 +255,36 @@ def test_a_mix_of_plants_runs_each_member_on_its_own_plant_under_the_nominal_mod
             make_objective(sc, None, None, 2, plants=bad)
 
 
+def test_plant_margins_run_every_heldout_member_on_every_scaled_plant():
+    """report.plant_margins: each row is the held-out figure of the same members on the plant
+    with that parameter scaled, the model nominal, as an objective over that one plant gives
+    it (members tiled over the plants and sea states correctly); the reference is the
+    nominal plant's held-out figure."""
+    sc = _sc(FIR4, t_final=2.0)
+    seas = [{"tp": 6.0}, {"tp": 9.0}]
+    obj = make_objective(sc, None, None, 2, sea_states=seas)
+    theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+    margins, warnings = rp.plant_margins(obj, ["winch_gain", "rope_damping"], 4, 4, 10.0)(theta)
+    key = jax.random.key(4)
+
+    def heldout(o):
+        return float(jnp.mean(jax.jit(lambda th: o.per_member(th, key, 10.0, 4)[0])(theta)))
+
+    assert margins["nominal_plant_heldout_loss"] == pytest.approx(heldout(obj), rel=1e-10)
+    assert [r["factor"] for r in margins["winch_gain"]] == list(rp.PLANT_FACTORS)
+    for name, k in (("winch_gain", 0), ("rope_damping", 3)):
+        row = margins[name][k]
+        assert row["value"] == pytest.approx(float(getattr(obj.built.plant, name)) * row["factor"])
+        alone = make_objective(sc, None, None, 2, sea_states=seas, plants=[{name: row["value"]}])
+        assert row["heldout_loss"] == pytest.approx(heldout(alone), rel=1e-10)
+        assert row["ratio"] == pytest.approx(row["heldout_loss"] / heldout(obj), rel=1e-10)
+    assert margins["winch_gain"][0]["ratio"] != pytest.approx(1.0)
+    assert warnings == []  # (±10 % of the winch gain does not make this loss 10x worse)
+    lines = rp.plant_margins_summary(margins)
+    assert lines[0].startswith("plant margins: each plant parameter scaled alone, the model")
+    assert lines[1].startswith("  winch_gain: x0.75 ") and len(lines) == 3
+
+
 def test_array_leaf_of_the_wrong_shape_is_rejected():
     with pytest.raises(scn.ScenarioError, match=r"\[controller\] poles: must be an array of shape"):
         _sc({"type": "fl_pd", "output": "payload", "poles": [5.0, 6.0]})  # ρ = 3 poles
@@ -1082,6 +1112,7 @@ def test_a_tune_over_plants_reports_the_heldout_loss_on_each(tmp_path, capsys):
     """`ahc tune` with [tune] plants: result.json records the plants and splits the held-out
     figure by plant (the rows' mean is that figure), and the split is printed."""
     tune = {**TUNE, "plants": [{}, {"winch_gain": 0.7}], "steps": 2, "eval_every": 1}
+    tune["plant_margins"] = ["winch_gain"]
     raw = {"controller": PD_POOR, "sim": {"t_final": 2.0}, "tune": tune}
     from ahc_jax.outputs import toml_dumps
 
@@ -1099,6 +1130,11 @@ def test_a_tune_over_plants_reports_the_heldout_loss_on_each(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "[tune] plant as [plant]: held-out loss " in out
     assert "[tune] plant winch_gain 0.7: held-out loss " in out
+    # the tuned gains' plant margins: on the scenario's plant, scaled
+    pm = res["plant_margins"]
+    assert [r["factor"] for r in pm["winch_gain"]] == list(rp.PLANT_FACTORS)
+    assert "[tune] plant margins: each plant parameter scaled alone" in out
+    assert "[tune]   winch_gain: x0.75 " in out
 
 
 def test_fir_tune_with_the_cma_baseline_reports_both_ways(tmp_path):
@@ -1207,6 +1243,11 @@ def test_a_baseline_ending_lower_is_warned_of():
             "[tune] heldout_members = 4: must be a multiple of 3 (the 3 plants)",
         ),
         ({"plants": [{"winch_gain": "fast"}]}, "[tune] plants[0]: [plant] winch_gain = 'fast'"),
+        ({"plant_margins": ["winch_speed"]}, "[tune] plant_margins: 'winch_speed' is not a plant"),
+        (
+            {"plant_margins": "winch_gain"},
+            "[tune] plant_margins = 'winch_gain': must be a non-empty",
+        ),
     ],
 )
 def test_bad_tune_input_one_line(tmp_path, capsys, tune, needle):
