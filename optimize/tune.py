@@ -624,16 +624,7 @@ def tune(
         float(state["fail_loss"]),
         c.gradient_cost or timed,
         lr_fn,
-        _memo(
-            jitted,
-            ("plant_margins", tuple(c.plant_margins or ()), c.heldout_seed, c.heldout_members)
-            + (float(state["fail_loss"]),),
-            lambda: report.plant_margins(
-                obj, c.plant_margins, c.heldout_seed, c.heldout_members, float(state["fail_loss"])
-            ),
-        )
-        if c.plant_margins
-        else None,
+        _plant_probe(obj, jitted, c, float(state["fail_loss"])),
     )
     loop = _Loop.from_state(state, f)
     wall0 = float(state["wall"])
@@ -682,7 +673,8 @@ def tune(
         baseline_warnings: list[str] = []
 
         def about_baseline(th, final: float) -> dict:
-            """The baseline's final θ: its held-out figures by sea state and its margins."""
+            """The baseline's final θ: its held-out figures by sea state and by plant, its
+            margins and its plant margins."""
             extra: dict = {}
             if c.sea_states or c.plants:
                 extra.update(_by_mixes(f, final=f.heldout_losses(th, jnp.nan)))
@@ -872,6 +864,17 @@ def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
     return _RECENT[key]
 
 
+def _plant_probe(obj, jitted: dict, c: TuneConfig, fail_loss: float):
+    """θ -> (plant margins, warnings) of ``[tune] plant_margins`` on the held-out members
+    (report.plant_margins, compiled once per objective and setting), or None when unset."""
+    if not c.plant_margins:
+        return None
+    names = tuple(c.plant_margins)
+    key = ("plant_margins", names, c.heldout_seed, c.heldout_members, fail_loss)
+    make = lambda: report.plant_margins(obj, names, c.heldout_seed, c.heldout_members, fail_loss)  # noqa: E731
+    return _memo(jitted, key, make)
+
+
 def _memo(jitted: dict, key, make):
     """jitted[key], made by make() the first time."""
     if key not in jitted:
@@ -923,17 +926,16 @@ def main(args) -> int:
         for row in res.get("baseline", {}).get(f"heldout_by_{label}", ()):
             who = report.METHOD_LABELS[res["baseline"]["method"]]
             print(f"[tune] {report.mix_summary(row, who)}")
-    for line in report.margins_summary(res["margins"]):
-        print(f"[tune] {line}")
-    if "baseline" in res:
-        who = report.METHOD_LABELS[res["baseline"]["method"]]
-        for line in report.margins_summary(res["baseline"]["margins"], who):
+    bl = res.get("baseline", {})
+    for summary, key in (
+        (report.margins_summary, "margins"),
+        (report.plant_margins_summary, "plant_margins"),
+    ):
+        for line in summary(res.get(key, {})):
             print(f"[tune] {line}")
-    for line in report.plant_margins_summary(res.get("plant_margins", {})):
-        print(f"[tune] {line}")
-    if "baseline" in res:
-        for line in report.plant_margins_summary(res["baseline"].get("plant_margins", {}), who):
-            print(f"[tune] {line}")
+        if bl:
+            for line in summary(bl.get(key, {}), report.METHOD_LABELS[bl["method"]]):
+                print(f"[tune] {line}")
     for w in res["warnings"]:
         print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:
