@@ -390,7 +390,7 @@ class _Fixed(NamedTuple):
     fail_loss: float
     ratio: float  # what each gradient counts as, in forward passes
     lr_fn: Any  # Adam's schedule
-    plant_margins: Any  # θ -> (plant margins, warnings) (report.plant_margins), or None
+    plant_margins: Any = None  # θ -> (plant margins, warnings) (report.plant_margins)
 
 
 @dataclass
