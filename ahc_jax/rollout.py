@@ -806,8 +806,12 @@ def _canonical(controller, spec, plant, *trees):
 def _entry(fn, doc):
     jitted = jax.jit(fn, static_argnums=(0, 1))
 
-    def entry(controller, spec, plant, ctrl_params, wave, sensors, win, key):
-        return jitted(*_canonical(controller, spec, plant, ctrl_params, wave, sensors, win, key))
+    def entry(controller, spec, plant, ctrl_params, wave, sensors, win, key, model=None):
+        args = _canonical(controller, spec, plant, ctrl_params, wave, sensors, win, key)
+        if model is None:  # (the grid's entry takes none)
+            return jitted(*args)
+        dtype = args[2].equivalent_mass.dtype
+        return jitted(*args, jax.tree.map(lambda x: jnp.asarray(x, dtype), model))
 
     entry.__doc__ = doc
     entry.jitted = jitted
@@ -826,9 +830,11 @@ def _grid(controller, spec, plants, ctrl_params, waves, sensors, win, keys):
 
 simulate = _entry(
     _rollout,
-    """simulate(controller, spec, plant, ctrl_params, wave, sensors, window, key) -> Result
+    """simulate(controller, spec, plant, ctrl_params, wave, sensors, window, key, model=None)
+-> Result
 
-One closed-loop rollout (jitted once per controller/spec; numeric arguments never recompile).""",
+One closed-loop rollout (jitted once per controller/spec; numeric arguments never recompile);
+``model``: the controller's model of the plant, where it is not ``plant`` ([model]).""",
 )
 simulate_ensemble = _entry(
     _ensemble, """Members stacked on the leading axis of ``waves`` and ``keys``."""

@@ -39,7 +39,7 @@ class ScenarioError(ValueError):
     """Bad scenario input; the message is one line naming the key."""
 
 
-SECTIONS = ("plant", "wave", "sensors", "controller", "sim", "tune", "sweep", "meta")
+SECTIONS = ("plant", "model", "wave", "sensors", "controller", "sim", "tune", "sweep", "meta")
 PLANT_KEYS = set(pl.PARAM_NAMES) | {
     "preset",
     "rope_model",
@@ -251,6 +251,7 @@ def validate(sc: Scenario) -> None:
     if sim.get("adjoint", "same") not in ro.ADJOINTS:
         raise ScenarioError(f"[sim] adjoint = {sim['adjoint']!r}: use one of {list(ro.ADJOINTS)}")
     plant_values(sc)  # validates [plant], including dt against T_w
+    model_values(sc)
     _check_keys("sensors", sc.section("sensors"), SENSOR_KEYS)
     delays(sc)
     sens = sc.section("sensors")
@@ -310,6 +311,34 @@ def plant_values(sc: Scenario) -> dict[str, float]:
             msg if msg.startswith("sim.") else f"[plant] {msg.removeprefix('plant.')}"
         ) from None
     return values
+
+
+def model_values(sc: Scenario) -> dict[str, float] | None:
+    """The controller's model of the plant, where ``[model]`` sets one: [plant]'s values with
+    the section's overrides (SPEC §2 names), e.g. ``winch_gain = 1.1`` for a controller that
+    believes the winch 10 % faster than [plant]'s; None without a [model] (the model is the
+    plant itself). The controller's defaults, equivalent control and predictor use it; the
+    simulated plant stays [plant]."""
+    if "model" not in sc.raw:
+        return None
+    m = sc.section("model")
+    bad = sorted(set(m) - set(pl.PARAM_NAMES))
+    if bad:
+        hint = difflib.get_close_matches(bad[0], pl.PARAM_NAMES, n=1)
+        raise ScenarioError(
+            f"[model] {bad[0]}: not a plant parameter"
+            + (f" (did you mean {hint[0]}?)" if hint else f" (use {', '.join(pl.PARAM_NAMES)})")
+        )
+    try:
+        return plant_values(sc.with_overrides(plant=m))
+    except ScenarioError as e:
+        raise ScenarioError(f"[model] {str(e).removeprefix('[plant] ')}") from None
+
+
+def model_params(sc: Scenario) -> pl.PlantParams | None:
+    """:func:`model_values` as plant parameters (None without a [model])."""
+    values = model_values(sc)
+    return None if values is None else pl.make_params("thesis", sc.dtype, **values)
 
 
 def rope_model(sc: Scenario) -> str:
@@ -604,7 +633,8 @@ def make_controller(sc: Scenario, override: str | None = None):
         raise
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
-    plant = pl.make_params("thesis", sc.dtype, **plant_values(sc))
+    # the defaults are designed on what the controller knows: its model of the plant
+    plant = model_params(sc) or pl.make_params("thesis", sc.dtype, **plant_values(sc))
     params = ctrl.default_params(plant, sc.dt)
     updates = {}
     for k in param_names & set(c):
@@ -644,8 +674,16 @@ class Built:
     sensors: ro.SensorParams
     window: mt.Window
     key: Any
+    # the controller's model of the plant ([model]); None: the plant itself
+    model: pl.PlantParams | None = None
+
+    @property
+    def controller_model(self) -> pl.PlantParams:
+        """The plant as the controller knows it: [model], else [plant]."""
+        return self.plant if self.model is None else self.model
 
     def args(self):
+        """The arguments of ``ro.simulate`` (and of an ensemble's), in its order."""
         return (
             self.controller,
             self.spec,
@@ -655,6 +693,7 @@ class Built:
             self.sensors,
             self.window,
             self.key,
+            self.model,
         )
 
 
@@ -710,4 +749,4 @@ def build(
     noise_key = jax.random.fold_in(base_key, 1)
     if n_members:
         noise_key = jax.random.split(noise_key, n_members)
-    return Built(ctrl, spec, plant, cp, wave, sensors, win, noise_key)
+    return Built(ctrl, spec, plant, cp, wave, sensors, win, noise_key, model_params(sc))

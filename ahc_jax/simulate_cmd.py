@@ -124,7 +124,8 @@ def loop_metrics(b, arrays: dict, reference: dict, ctrl_params=None) -> dict:
     if out:
         params = b.ctrl_params if ctrl_params is None else ctrl_params
         out["rope_natural_frequency"] = float(pl.natural_frequency(b.plant))
-        out["feedback_groups"] = ro.feedback_groups(b.controller, b.plant, params, b.spec.dt)
+        model = b.controller_model
+        out["feedback_groups"] = ro.feedback_groups(b.controller, model, params, b.spec.dt)
     return out
 
 

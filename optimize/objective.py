@@ -188,15 +188,17 @@ class Objective:
         if differentiated:
             spec = dataclasses.replace(spec, prefilter=True, lanes=lanes)
         if self.plants is None:
-            res = ro._ensemble(b.controller, spec, b.plant, cp, waves, b.sensors, b.window, keys)
+            res = ro._ensemble(
+                b.controller, spec, b.plant, cp, waves, b.sensors, b.window, keys, b.model
+            )
         else:
             res = self._over_plants(spec, cp, waves, keys)
         return self.loss.member(res.metrics, res.status, fail_loss), res
 
     def _over_plants(self, spec, cp, waves, keys) -> ro.Result:
         """The members' rollouts on their plants of :attr:`plants` (those of plant p as one
-        ensemble, vmapped over p, the controller's model the scenario's plant), in the
-        members' order."""
+        ensemble, vmapped over p, the controller's model the scenario's: [model], else
+        [plant]), in the members' order."""
         b, plants = self.built, self.plants
         assert plants is not None
         n_plants = int(plants.winch_gain.shape[0])
@@ -215,7 +217,8 @@ class Objective:
         spec = dataclasses.replace(spec, batch=spec.batch * n_plants)
 
         def one(plant, w, k):
-            return ro._ensemble(b.controller, spec, plant, cp, w, b.sensors, b.window, k, b.plant)
+            model = b.controller_model
+            return ro._ensemble(b.controller, spec, plant, cp, w, b.sensors, b.window, k, model)
 
         res = jax.vmap(one)(plants, jax.tree.map(grouped, waves), grouped(keys))
         return jax.tree.map(ungrouped, res)

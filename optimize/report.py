@@ -349,7 +349,7 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
     wave = jax.tree.map(lambda a: a[0], wave)
     runs = {
         label: simc.ro.simulate(
-            b.controller, b.spec, b.plant, p, wave, b.sensors, b.window, keys[0]
+            b.controller, b.spec, b.plant, p, wave, b.sensors, b.window, keys[0], b.model
         )
         for label, p in (("before", params_init), ("after", params_final))
     }

@@ -897,7 +897,7 @@ def package_default_heldout(obj, heldout_losses, fail_loss: float, c: TuneConfig
     tuned transforms express them, else (a default on a transform's bound, as smc+ngpc's
     blend 0 or a zero gain) by a rollout of the parameters themselves on the same members."""
     b = obj.built
-    shipped = b.controller.default_params(b.plant, obj.sc.dt)
+    shipped = b.controller.default_params(b.controller_model, obj.sc.dt)
     cp = b.ctrl_params._replace(**{n: getattr(shipped, n) for n in obj.param_map.names})
     try:
         th = obj.param_map.to_theta(cp)

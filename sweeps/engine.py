@@ -65,7 +65,9 @@ def make_runner(sc: scn.Scenario, devices=None) -> Runner:
     def local(plant, cp, sea, key_data):
         keys = jax.vmap(jax.random.wrap_key_data)(key_data)
         waves, noise = jax.vmap(lambda k: member_inputs(k, sea, grid, amp))(keys)
-        res = ro._ensemble(b.controller, b.spec, plant, cp, waves, b.sensors, b.window, noise)
+        res = ro._ensemble(
+            b.controller, b.spec, plant, cp, waves, b.sensors, b.window, noise, b.model
+        )
         out = {k: res.metrics[k] for k in KEEP}
         out["status"] = res.status
         return out

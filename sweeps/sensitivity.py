@@ -85,7 +85,16 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
             sd = s[names.index(DELAY)]
             frac = jnp.where(mask > 0, jnp.asarray(tau0 / sc.dt, dtype) * sd - steps, sens.frac)
             sens = sens._replace(frac=frac)
-        ctrl_model = b.plant if model == "fixed" else plant
+        # "fixed": the controller's model as the scenario sets it ([model], else [plant]);
+        # "follows": that model scaled as the plant is
+        base = b.controller_model
+        ctrl_model = (
+            base
+            if model == "fixed"
+            else base._replace(
+                **{n: getattr(base, n) * s[i] for i, n in enumerate(names) if n != DELAY}
+            )
+        )
         res = ro._ensemble(
             b.controller, spec, plant, b.ctrl_params, waves, sens, b.window, keys, ctrl_model
         )

@@ -486,7 +486,7 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
         _, grid, amp = scn.synthesis(csc)
         wave, noise = member_inputs(key, scn.sea_state(csc), grid, amp)
         return b, ro.simulate(
-            b.controller, b.spec, b.plant, b.ctrl_params, wave, b.sensors, b.window, noise
+            b.controller, b.spec, b.plant, b.ctrl_params, wave, b.sensors, b.window, noise, b.model
         )
 
     csc = cell_scenario(sc, cfg, cell)

@@ -81,6 +81,8 @@ BAD = [
     ("[sim]\nt_final = 1e9\n", "t_final"),  # a record that cannot fit in memory
     ("[sim]\nt_final = 20.0\nt_eval_start = 5.0\nt_eval_end = 5.0\n", "t_eval_end"),
     ("[sim]\nblock = 7.5\n", "block"),
+    ("[model]\nwinch_speed = 1.0\n", "[model] winch_speed"),
+    ("[model]\nequivalent_mass = -1.0\n", "[model] equivalent_mass"),
 ]
 
 
@@ -412,3 +414,41 @@ def test_a_loop_unstable_with_its_delay_is_reported(tmp_path, capsys):
             none["rms_rope_extension"], rel=1e-3
         )
     assert "rope_extension_amplification" not in none and none["notes"] == []
+
+
+def test_a_model_section_sets_the_controllers_model_not_the_plant(tmp_path):
+    """[model] gives the controller another plant than the simulated one: `ahc simulate`'s run
+    equals the engine's with that model passed explicitly and [plant] simulated; a [model]
+    equal to [plant] changes nothing; 10 % of winch gain wrong in the Smith predictor shows."""
+
+    from ahc_jax import plant as pl
+    from ahc_jax import rollout as ro
+    from ahc_jax.outputs import toml_dumps
+
+    raw = {
+        "wave": {"type": "regular", "amplitudes": [0.5], "omegas": [5.0], "phases": [0.0]},
+        "sensors": {"delay": 1.0},
+        "controller": {"type": "smc", "output": "payload", "predict": "harmonic"},
+        "sim": {"t_final": 8.0, "t_eval_start": 4.0},
+    }
+    runs = {}
+    for name, model in (
+        ("none", None),
+        ("same", {"winch_gain": 1.0}),
+        ("off", {"winch_gain": 1.1}),
+    ):
+        path = tmp_path / f"{name}.toml"
+        path.write_text(toml_dumps({**raw, **({"model": model} if model else {})}))
+        assert cli.main(["simulate", str(path), "--out", str(tmp_path / name)]) == 0
+        runs[name] = json.loads((tmp_path / name / "metrics.json").read_text())
+    key = "rms_rope_extension"
+    assert runs["same"][key] == pytest.approx(runs["none"][key], rel=1e-12)
+    assert runs["off"][key] > 1.05 * runs["none"][key]
+    b = scn.build(scn.Scenario("x", raw))
+    assert b.model is None
+    model = pl.make_params("thesis", winch_gain=1.1)
+    res = ro.simulate(*b.args()[:8], model)
+    dl_ = np.asarray(res.traj.x[:, 0])
+    t = np.asarray(res.traj.t)
+    mine = np.sqrt(np.mean(dl_[(t >= 4.0)] ** 2))
+    assert mine == pytest.approx(runs["off"][key], rel=1e-6)

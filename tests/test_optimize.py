@@ -242,9 +242,17 @@ def test_a_mix_of_plants_runs_each_member_on_its_own_plant_under_the_nominal_mod
             assert not np.allclose(mixed[mine], alone(true, true, w, keys[mine]), rtol=1e-3)
     plain = make_objective(sc, None, None, 2)
     one = make_objective(sc, None, None, 2, plants=[{}])
-    f = jax.jit(lambda th: (plain(th, key, 10.0)[0], one(th, key, 10.0)[0]))
-    v_plain, v_one = f(theta)
-    assert float(v_one) == pytest.approx(float(v_plain), rel=1e-12)
+    # with a [model], the model both keep is that one, not the plant
+    sc_m = sc.with_overrides(model={"winch_gain": 1.1})
+    plain_m = make_objective(sc_m, None, None, 2)
+    one_m = make_objective(sc_m, None, None, 2, plants=[{}])
+    f = jax.jit(
+        lambda th: [o(th, key, 10.0)[0] for o in (plain, one, plain_m, one_m)]  # noqa: B023
+    )
+    v_plain, v_one, v_plain_m, v_one_m = (float(v) for v in f(theta))
+    assert v_one == pytest.approx(v_plain, rel=1e-12)
+    assert v_one_m == pytest.approx(v_plain_m, rel=1e-12)
+    assert v_plain_m != pytest.approx(v_plain, rel=1e-3)
     for bad, needle in (
         ([{"winch_gain": 0.8, "max_winch_speed": 3.0}], r"plants\[0\]: unknown key 'max_winch_"),
         ([{}, {"equivalent_mass": -1.0}], r"\[tune\] plants\[1\]: \[plant\] equivalent_mass"),
