@@ -437,24 +437,35 @@ def sea_mixture(sc: Scenario, states, where: str) -> wv.SeaState:
     typ = sc.section("wave").get("type", "regular")
     if typ not in ("jonswap", "pm"):
         raise ScenarioError(f"{where}: needs an irregular [wave] (jonswap or pm), not {typ!r}")
-    if not isinstance(states, list) or not states:
-        raise ScenarioError(f"{where} = {states!r}: must be a non-empty list of tables")
-    seas = []
-    for i, st in enumerate(states):
-        if not isinstance(st, dict):
-            raise ScenarioError(f"{where}[{i}] = {st!r}: must be a table, e.g. {{tp = 6.0}}")
-        bad = sorted(set(st) - SEA_STATE_KEYS)
+
+    def one(st):
+        scn1 = sc.with_overrides(wave=st)
+        _check_cutoff(scn1)
+        return sea_state(scn1)
+
+    return _mixture(where, states, sorted(SEA_STATE_KEYS), "{tp = 6.0}", "sea state", one)
+
+
+def _mixture(where: str, tables, allowed, example: str, what: str, make):
+    """``make(table)`` for each table of a mix (``[tune] sea_states``, ``plants``), stacked on a
+    leading axis; a table that is not one, has a key outside ``allowed``, or that ``make``
+    refuses is named in one line (``where[i]``)."""
+    if not isinstance(tables, list) or not tables:
+        raise ScenarioError(f"{where} = {tables!r}: must be a non-empty list of tables")
+    made = []
+    for i, table in enumerate(tables):
+        if not isinstance(table, dict):
+            raise ScenarioError(f"{where}[{i}] = {table!r}: must be a table, e.g. {example}")
+        bad = sorted(set(table) - set(allowed))
         if bad:
             raise ScenarioError(
-                f"{where}[{i}]: unknown key {bad[0]!r} (a sea state sets {sorted(SEA_STATE_KEYS)})"
+                f"{where}[{i}]: unknown key {bad[0]!r} (a {what} sets {', '.join(allowed)})"
             )
-        one = sc.with_overrides(wave=st)
         try:
-            _check_cutoff(one)
-            seas.append(sea_state(one))
+            made.append(make(table))
         except ScenarioError as e:
             raise ScenarioError(f"{where}[{i}]: {e}") from None
-    return jax.tree.map(lambda *a: jnp.stack(a), *seas)
+    return jax.tree.map(lambda *a: jnp.stack(a), *made)
 
 
 def mixture_wave(sc: Scenario, seas: wv.SeaState, key, n_members: int):
@@ -471,25 +482,13 @@ def mixture_wave(sc: Scenario, seas: wv.SeaState, key, n_members: int):
 def plant_mixture(sc: Scenario, variants, where: str) -> pl.PlantParams:
     """The true plants ``variants`` (a list of tables, each overriding parameters of [plant],
     SPEC §2 names) stacked on a leading axis: an ensemble over the plant's uncertainty, whose
-    controller keeps the scenario's [plant] as its model. ``where`` names the setting in the
-    errors (e.g. "[tune] plants")."""
-    if not isinstance(variants, list) or not variants:
-        raise ScenarioError(f"{where} = {variants!r}: must be a non-empty list of tables")
-    plants = []
-    for i, v in enumerate(variants):
-        if not isinstance(v, dict):
-            raise ScenarioError(f"{where}[{i}] = {v!r}: must be a table, e.g. {{winch_gain = 0.9}}")
-        bad = sorted(set(v) - set(pl.PARAM_NAMES))
-        if bad:
-            raise ScenarioError(
-                f"{where}[{i}]: unknown key {bad[0]!r} (a plant sets {', '.join(pl.PARAM_NAMES)})"
-            )
-        try:
-            values = plant_values(sc.with_overrides(plant=v))
-        except ScenarioError as e:
-            raise ScenarioError(f"{where}[{i}]: {e}") from None
-        plants.append(pl.make_params("thesis", sc.dtype, **values))
-    return jax.tree.map(lambda *a: jnp.stack(a), *plants)
+    controller keeps the scenario's model ([model], else [plant]). ``where`` names the setting
+    in the errors (e.g. "[tune] plants")."""
+
+    def one(v):
+        return pl.make_params("thesis", sc.dtype, **plant_values(sc.with_overrides(plant=v)))
+
+    return _mixture(where, variants, pl.PARAM_NAMES, "{winch_gain = 0.9}", "plant", one)
 
 
 def mixture_index(n_members: int, n_seas: int, n_plants: int):
