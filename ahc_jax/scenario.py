@@ -473,7 +473,7 @@ def mixture_wave(sc: Scenario, seas: wv.SeaState, key, n_members: int):
     (:func:`sea_mixture`) with the phases member m has in an ensemble of one sea state: with
     S = 1 the ensemble :func:`make_wave` draws (traceable)."""
     _, grid, amp = synthesis(sc)
-    which = jnp.arange(n_members) % seas.hs.shape[0]
+    which, _ = mixture_index(n_members, int(seas.hs.shape[0]), 1)
     per_member = jax.tree.map(lambda a: a[which], seas)
     keys = jax.random.split(key, n_members)
     return jax.vmap(lambda k, s: wv.synthesize(k, s, grid, amp))(keys, per_member)

@@ -121,8 +121,8 @@ class Objective:
     # None: the scenario's [wave]
     seas: wv.SeaState | None = None
     # a mix of true plants (scn.plant_mixture, stacked): member m runs on plant (m div S) mod P
-    # (scn.mixture_index) under a controller whose model stays the scenario's plant; None: the
-    # scenario's plant
+    # (scn.mixture_index) under a controller whose model stays the scenario's ([model], else
+    # [plant]); None: the scenario's plant
     plants: pl.PlantParams | None = None
 
     @property
@@ -215,9 +215,9 @@ class Objective:
             return jnp.moveaxis(a, 0, 1).reshape((n,) + a.shape[3:])
 
         spec = dataclasses.replace(spec, batch=spec.batch * n_plants)
+        model = b.controller_model
 
         def one(plant, w, k):
-            model = b.controller_model
             return ro._ensemble(b.controller, spec, plant, cp, w, b.sensors, b.window, k, model)
 
         res = jax.vmap(one)(plants, jax.tree.map(grouped, waves), grouped(keys))
@@ -308,7 +308,7 @@ def make_objective(
     """The objective of scenario ``sc``; ``sea_states``: a list of [wave] overrides (hs, tp,
     gamma, rao) whose mix the members are drawn from, in turn (``[tune] sea_states``);
     ``plants``: a list of [plant] overrides, the true plants the members run on, in turn
-    (``[tune] plants``; the controller's model stays the scenario's plant)."""
+    (``[tune] plants``; the controller's model stays the scenario's: [model], else [plant])."""
     from .transforms import make_param_map
 
     loss = loss or LossSpec.make("rms_rope_extension")

@@ -124,16 +124,8 @@ def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[
             except ValueError:  # out of the leaf's bounds
                 continue
             members = np.asarray(heldout_losses(jnp.asarray(th, dtype), jnp.nan))
-            moved = heldout_mean(members, fail_loss)
-            row = {"factor": f} | ({"value": float(own) * f} if own.ndim == 0 else {})
-            rows.append(
-                row
-                | {
-                    "heldout_loss": moved,
-                    "ratio": _ratio(moved, loss),
-                    "failed_fraction": float(np.mean(~np.isfinite(members))),
-                }
-            )
+            value = float(own) * f if own.ndim == 0 else None
+            rows.append(_margin_row(f, value, members, loss, fail_loss))
         out[name] = rows
         near = [r for r in rows if r["factor"] in MARGIN_FACTORS[1:3]]
         worst = max(near, key=lambda r: r["ratio"], default=None)
@@ -152,6 +144,22 @@ def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[
                 + ") (result.json: margins)"
             )
     return out, warnings
+
+
+def _margin_row(factor: float, value, members, loss: float, fail_loss: float) -> dict:
+    """A row of :func:`margins` and :func:`plant_margins`: the moved value's held-out figure
+    from its per-member losses (NaN: failed, counted at ``fail_loss``) against ``loss``
+    (``value``: None for an array leaf, left out)."""
+    moved = heldout_mean(members, fail_loss)
+    return (
+        {"factor": factor}
+        | ({} if value is None else {"value": value})
+        | {
+            "heldout_loss": moved,
+            "ratio": _ratio(moved, loss),
+            "failed_fraction": float(np.mean(~np.isfinite(members))),
+        }
+    )
 
 
 def _ratio(moved: float, loss: float) -> float:
@@ -180,10 +188,9 @@ PLANT_FACTORS = (0.75, 0.9, 1.1, 1.25)
 
 def plant_margins(obj, names, seed: int, n: int, fail_loss: float):
     """θ -> (plant margins, warnings) for ``[tune] plant_margins``: the held-out members (the
-    ``n`` of ``seed``; a failed one counts ``fail_loss``) run on the scenario's plant with
-    each parameter of ``names`` scaled
-    alone by :data:`PLANT_FACTORS`, the controller's model kept as the scenario's plant (a
-    real plant is not what the model says): {"nominal_plant_heldout_loss": the same members
+    ``n`` of ``seed``; a failed one counts ``fail_loss``) run on the scenario's [plant] with
+    each parameter of ``names`` scaled alone by :data:`PLANT_FACTORS`, the controller's model
+    kept as the scenario's ([model], else [plant]: a real plant is not what the model says): {"nominal_plant_heldout_loss": the same members
     on the nominal plant, name: [{factor, value, heldout_loss, ratio, failed_fraction}]}, with
     a warning for each parameter that ±10 % makes :data:`FRAGILE` times worse. Every member
     runs on every plant in one jitted call (:attr:`Objective.plants`, the members tiled)."""
@@ -216,19 +223,11 @@ def plant_margins(obj, names, seed: int, n: int, fail_loss: float):
         out: dict = {"nominal_plant_heldout_loss": ref}
         warnings = []
         for j, name in enumerate(names):
-            rows = []
-            for k, f in enumerate(PLANT_FACTORS):
-                members = per_plant[1 + j * len(PLANT_FACTORS) + k]
-                moved = heldout_mean(members, fail_loss)
-                rows.append(
-                    {
-                        "factor": f,
-                        "value": float(getattr(b.plant, name)) * f,
-                        "heldout_loss": moved,
-                        "ratio": _ratio(moved, ref),
-                        "failed_fraction": float(np.mean(~np.isfinite(members))),
-                    }
-                )
+            value = float(getattr(b.plant, name))
+            rows = [
+                _margin_row(f, value * f, per_plant[1 + j * len(PLANT_FACTORS) + k], ref, fail_loss)
+                for k, f in enumerate(PLANT_FACTORS)
+            ]
             out[name] = rows
             near = [r for r in rows if r["factor"] in (0.9, 1.1)]
             worst = max(near, key=lambda r: r["ratio"])

@@ -153,7 +153,7 @@ class TuneConfig:
     sea_states: list | None = None
     # a mix of true plants, each a table of [plant] overrides (a robust tune over the plant's
     # uncertainty): every ensemble draws member m on plant (m div S) mod P, S the sea states
-    # (1 without), under a controller whose model stays the scenario's [plant]
+    # (1 without), under a controller whose model stays the scenario's ([model], else [plant])
     plants: list | None = None
     # plant parameters (SPEC §2 names) whose margins result.json reports: the held-out
     # members on the plant with each scaled alone (report.PLANT_FACTORS), the model nominal
@@ -917,25 +917,23 @@ def main(args) -> int:
         f"{chosen} in {res['steps_done']} steps ({res['wall_s']:.0f} s); params {res['params']}"
     )
     print(msg)
-    if "baseline" in res:
-        bl = res["baseline"]
+    bl = res.get("baseline", {})
+    who = report.METHOD_LABELS[bl["method"]] if bl else ""
+    if bl:
         print(f"[tune] {report.baseline_summary(bl)}")
     for label in report.MIXES.values():
         for row in res.get(f"heldout_by_{label}", ()):
             print(f"[tune] {report.mix_summary(row)}")
-        for row in res.get("baseline", {}).get(f"heldout_by_{label}", ()):
-            who = report.METHOD_LABELS[res["baseline"]["method"]]
+        for row in bl.get(f"heldout_by_{label}", ()):
             print(f"[tune] {report.mix_summary(row, who)}")
-    bl = res.get("baseline", {})
     for summary, key in (
         (report.margins_summary, "margins"),
         (report.plant_margins_summary, "plant_margins"),
     ):
         for line in summary(res.get(key, {})):
             print(f"[tune] {line}")
-        if bl:
-            for line in summary(bl.get(key, {}), report.METHOD_LABELS[bl["method"]]):
-                print(f"[tune] {line}")
+        for line in summary(bl.get(key, {}), who):
+            print(f"[tune] {line}")
     for w in res["warnings"]:
         print(f"[tune] warning: {w}", file=sys.stderr)
     for note in res["tuned_heldout_member0"]["notes"]:

@@ -78,8 +78,12 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     spec = dataclasses.replace(b.spec, prefilter=True, lanes=lanes)
 
     def f(s):
-        upd = {n: getattr(b.plant, n) * s[i] for i, n in enumerate(names) if n != DELAY}
-        plant = b.plant._replace(**upd)
+        def scaled(p):
+            return p._replace(
+                **{n: getattr(p, n) * s[i] for i, n in enumerate(names) if n != DELAY}
+            )
+
+        plant = scaled(b.plant)
         sens = b.sensors
         if DELAY in names:
             sd = s[names.index(DELAY)]
@@ -87,14 +91,7 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
             sens = sens._replace(frac=frac)
         # "fixed": the controller's model as the scenario sets it ([model], else [plant]);
         # "follows": that model scaled as the plant is
-        base = b.controller_model
-        ctrl_model = (
-            base
-            if model == "fixed"
-            else base._replace(
-                **{n: getattr(base, n) * s[i] for i, n in enumerate(names) if n != DELAY}
-            )
-        )
+        ctrl_model = b.controller_model if model == "fixed" else scaled(b.controller_model)
         res = ro._ensemble(
             b.controller, spec, plant, b.ctrl_params, waves, sens, b.window, keys, ctrl_model
         )
