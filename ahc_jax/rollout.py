@@ -218,8 +218,9 @@ def _ensemble(
     keys,
     model: pl.PlantParams | None = None,
 ) -> Result:
-    """n rollouts that share plant, controller and sensors; members on the leading axis of
-    ``waves`` and ``keys``.
+    """n rollouts that share the controller and sensors; members on the leading axis of
+    ``waves`` and ``keys``, and of ``plant``'s leaves where each member has its own plant
+    (leaves [n]; ``model`` is then required: the controller's model, one for all).
 
     Layout: the step is written for one member and ``vmap``-ped inside the inner scan, while
     everything per block (history, delayed readings, crane tip on the block's grid) is kept
@@ -243,13 +244,20 @@ def _ensemble(
         a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
         return a.reshape((n_chunks, size) + a.shape[1:])
 
+    # a plant per member ([n] leaves, the shared ones broadcast) is cut into the chunks too
+    per_member = any(jnp.ndim(a) > 0 for a in plant)
+    shared = plant
+    if per_member:
+        plant = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)), plant)
+
     def chunk(args):
-        w, k = args
+        w, k, p = args
+        p = p if per_member else shared
         # under reverse mode every chunk's stored rows are kept at once: the checkpoint plan
         # counts them all
-        return _run(controller, spec, plant, ctrl_params, w, sensors, win, k, model, True, n_chunks)
+        return _run(controller, spec, p, ctrl_params, w, sensors, win, k, model, True, n_chunks)
 
-    res = jax.lax.map(chunk, jax.tree.map(chunked, (waves, keys)))
+    res = jax.lax.map(chunk, jax.tree.map(chunked, (waves, keys, plant if per_member else ())))
     return jax.tree.map(lambda a: a.reshape((n_chunks * size,) + a.shape[2:])[:n], res)
 
 
@@ -287,10 +295,17 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         inner = dataclasses.replace(spec, adjoint="same")
         run = lambda *arrays: _run(controller, inner, *arrays, batched, copies)  # noqa: E731
         return adj.low_precision(run)(plant, ctrl_params, waves, sensors, win, keys, model)
+    # a plant whose leaves have the member axis ([n]): each member on its own plant (the
+    # members' step constants carry it); the controller's model is then given, one for all
+    per_member = batched and any(jnp.ndim(a) > 0 for a in plant)
+    if per_member and model is None:
+        raise ValueError("a plant per member needs the controller's model (one for all members)")
     model = plant if model is None else model
     dtype = plant.equivalent_mass.dtype
     dt = spec.dt
     mshape: tuple = (jax.tree.leaves(waves)[0].shape[0],) if batched else ()  # member axis
+    if per_member:
+        plant = jax.tree.map(lambda a: jnp.broadcast_to(a, mshape), plant)
     lay = dl.with_aux(spec.layout, controller.aux_delay())
     # blocks sized to the cache: a truncation window of k spec blocks is k·split engine blocks
     row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize * spec.batch * spec.lanes
@@ -336,8 +351,23 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         """f over the members (vmap), or f itself for one member."""
         return jax.vmap(f, out_axes=out_axes)(*args) if batched else f(*args)
 
+    def plant_in(consts):
+        """The member's plant: from its step constants when each member has its own."""
+        return consts[1] if per_member else plant
+
+    rotating = isinstance(waves, wv.SineWave)
+    if rotating:
+        # per-member constants of the step: the wave and its half-step rotation
+        rot = each(
+            lambda w: wv.phasor_at(w._replace(phases=jnp.zeros_like(w.phases)), 0.5 * dt), waves
+        )
+        wave_consts: tuple = (waves, rot)
+    else:
+        wave_consts = ()
+    consts = (wave_consts, plant if per_member else ())
+
     x0 = pl.rest_state(dtype)
-    s0 = each(lambda w: signals(plant, x0, *wv.crane_tip(w, zero)), waves)  # 9 × [n]
+    s0 = each(lambda w, c: signals(plant_in(c), x0, *wv.crane_tip(w, zero)), waves, consts)
     hist0 = tuple(jnp.broadcast_to(v, (H,) + mshape) for v in s0)
     crane_idx = tuple(range(*dl.GROUP_COLUMNS["crane"]))
     # the filter reads only the crane tip: delayed, its readings are known a block ahead
@@ -360,16 +390,6 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         members(never),
     )
 
-    rotating = isinstance(waves, wv.SineWave)
-    if isinstance(waves, wv.SineWave):
-        # per-member constants of the step: the wave and its half-step rotation
-        rot = each(
-            lambda w: wv.phasor_at(w._replace(phases=jnp.zeros_like(w.phases)), 0.5 * dt), waves
-        )
-        consts: tuple = (waves, rot)
-    else:
-        consts = ()
-
     def counted(k):
         """Whether step k counts in each set of metrics: inside the run and the evaluation
         window (and, with ``spec.startup``, inside the run and before the window)."""
@@ -378,18 +398,18 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         window = run & (t >= win.t_start) & (t <= win.t_end)
         return (window, run & (t < win.t_start)) if spec.startup else (window,)
 
-    def rope_tension(x):
-        tens = pl.tension(plant, x)
+    def rope_tension(p, x):
+        tens = pl.tension(p, x)
         return jnp.maximum(tens, 0.0) if spec.rope_model == "slack" else tens
 
-    def metric_row(x, s, w, u, u_prev, u_cmd):
-        """The metrics' record of one step of one member."""
+    def metric_row(p, x, s, w, u, u_prev, u_cmd):
+        """The metrics' record of one step of one member on plant p."""
         return mt.StepRows(
             dl=x[0],
             z=s[0],
             w=w,
-            winch_speed=plant.winch_radius * jnp.abs(x[3]),
-            tension=rope_tension(x),
+            winch_speed=p.winch_radius * jnp.abs(x[3]),
+            tension=rope_tension(p, x),
             u=u,
             du=jnp.abs(u - u_prev),
             saturated=jnp.abs(u_cmd) > sensors.u_max,
@@ -400,20 +420,20 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         """Crane tip at t, t+dt/2, t+dt for the step, and the phasor for the next step."""
         if not rotating:
             return ph, wave_xs
-        wave, rot = consts
+        wave, rot = consts[0]
         p1 = wv.phasor_rotate(ph, rot)
         p2 = wv.phasor_rotate(p1, rot)
         e0, e1, e2 = (wv.phasor_eval(wave, q) for q in (ph, p1, p2))
         return p2, (e0[0], ((e0[1], e0[2]), (e1[1], e1[2]), (e2[1], e2[2])))
 
-    def control(c, xs, k, crane):
-        """The control law at step k for one member, from the crane tip at the step's start
-        (of :func:`crane_in_step`): (command, controller state, filter state), before holding
-        and limits."""
+    def control(c, xs, k, crane, p):
+        """The control law at step k for one member on plant p, from the crane tip at the
+        step's start (of :func:`crane_in_step`): (command, controller state, filter state),
+        before holding and limits."""
         x, cs, _, s_prev, fs, _, _ = c
         _, delayed, aux_in, noise, filtered = xs
         _, (w0, wave3) = crane
-        s_now = signals(plant, x, w0, *wave3[0])
+        s_now = signals(p, x, w0, *wave3[0])
         reading = dl.fill_undelayed(
             delayed, s_now, s_prev if keep_prev else s_now, lay, sensors.frac
         )
@@ -435,14 +455,14 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
         return u
 
-    def advance(p, k, crane, u, u_cmd):
-        """The plant's step k for one member under input u: its part of the carry
+    def advance(p, k, crane, u, u_cmd, pp):
+        """The plant's (pp) step k for one member under input u: its part of the carry
         (x, u_prev, s_prev, ph, acc) with the step's metrics, and its readings and input."""
         x, u_prev, _, _, acc = p
         ph, (w0, wave3) = crane
-        s_now = signals(plant, x, w0, *wave3[0])
-        x_new = pl.rk4_step(plant, x, u, wave3, dt, spec.rope_model)
-        row = metric_row(x, s_now, w0, u, u_prev, u_cmd)
+        s_now = signals(pp, x, w0, *wave3[0])
+        x_new = pl.rk4_step(pp, x, u, wave3, dt, spec.rope_model)
+        row = metric_row(pp, x, s_now, w0, u, u_prev, u_cmd)
         acc = tuple(mt.accumulate(a, row, c) for a, c in zip(acc, counted(k), strict=True))
         # the step's readings (9 signals at t_k) are its outputs for the history: only those
         # of delayed groups that something reads survive dead-code elimination (PD: 2 of 9)
@@ -453,11 +473,12 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         x, cs, u_prev, s_prev, fs, ph, acc = c
         sample = sampled(k)
         crane = crane_in_step(ph, xs[0], consts)
-        u_cmd, cs_new, fs_new = control(c, xs, k, crane)
+        pp = plant_in(consts)
+        u_cmd, cs_new, fs_new = control(c, xs, k, crane, pp)
         u_cmd = _held(sample, u_cmd, u_prev)
         cs_new = _held(sample, cs_new, cs)
         p, (s_now, u) = advance(
-            (x, u_prev, s_prev, ph, acc), k, crane, limited(u_cmd, u_prev), u_cmd
+            (x, u_prev, s_prev, ph, acc), k, crane, limited(u_cmd, u_prev), u_cmd, pp
         )
         x, u, s_prev, ph, acc = p
         return (x, cs_new, u, s_prev, fs_new, ph, acc), (s_now, u, controller.aux(cs))
@@ -470,14 +491,15 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         """The controller's update at sample step k for one member: (input, command,
         controller state, filter state), held over the period."""
         # (the phasor's rotation to the step's end is dead code here, removed by XLA)
-        u_cmd, cs_new, fs_new = control(c, xs, k, crane_in_step(c[5], xs[0], consts))
+        crane = crane_in_step(c[5], xs[0], consts)
+        u_cmd, cs_new, fs_new = control(c, xs, k, crane, plant_in(consts))
         return limited(u_cmd, c[2]), u_cmd, cs_new, fs_new
 
     def held_step(p, xs, consts, u, u_cmd, k, first):
         """A step of the period under the held input (its command counts at the first step;
         after it the command is the held input, as in :func:`step`)."""
         crane = crane_in_step(p[3], xs[0], consts)
-        return advance(p, k, crane, u, jnp.where(first, u_cmd, u))
+        return advance(p, k, crane, u, jnp.where(first, u_cmd, u), plant_in(consts))
 
     def period(c, xs):
         """One control period of m steps (leaves [m, ...]): the controller once, at its first
@@ -622,7 +644,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
                 a = mt.update_smooth(a, s[2], s[0], in_block, fail == 0, win.softmax_temp)
             merged.append(a)
         acc = tuple(merged)
-        out = (jnp.stack(s, -1), u, rope_tension(s[2:6])) if spec.record else None
+        out = (jnp.stack(s, -1), u, rope_tension(plant, s[2:6])) if spec.record else None
         return (inner, fstate, acc, fail, k_fail), (s, aux_rows, out)
 
     # the delayed rows a block stores under reverse mode: those of the signals the controller

@@ -163,7 +163,8 @@ class Objective:
 
     def _sharded(self, n: int) -> bool:
         """Whether n members are split over the mesh: with a mix of plants each device's share
-        must hold whole cycles of the mixes (:attr:`mix`), as the plants are grouped per share."""
+        must hold whole cycles of the mixes (:attr:`mix`): a share's members get their plants
+        by their index within it."""
         if not sh.splits(self.mesh, n):
             return False
         assert self.mesh is not None
@@ -196,32 +197,20 @@ class Objective:
         return self.loss.member(res.metrics, res.status, fail_loss), res
 
     def _over_plants(self, spec, cp, waves, keys) -> ro.Result:
-        """The members' rollouts on their plants of :attr:`plants` (those of plant p as one
-        ensemble, vmapped over p, the controller's model the scenario's: [model], else
-        [plant]), in the members' order."""
+        """The members' rollouts on their plants of :attr:`plants`, member m on plant
+        (m div S) mod P (:func:`scenario.mixture_index`; a device's share holds whole cycles of
+        the mixes, see :meth:`_sharded`), as one ensemble with a plant per member, the
+        controller's model the scenario's ([model], else [plant])."""
         b, plants = self.built, self.plants
         assert plants is not None
-        n_plants = int(plants.winch_gain.shape[0])
-        n_seas = self.mix // n_plants
         n = keys.shape[0]
         assert n % self.mix == 0, (n, self.mix)
-
-        def grouped(a):  # [n, ...] -> [P, n/P, ...]: member m = (i·P + p)·S + s
-            a = a.reshape((n // self.mix, n_plants, n_seas) + a.shape[1:])
-            return jnp.moveaxis(a, 1, 0).reshape((n_plants, n // n_plants) + a.shape[3:])
-
-        def ungrouped(a):  # the inverse
-            a = a.reshape((n_plants, n // self.mix, n_seas) + a.shape[2:])
-            return jnp.moveaxis(a, 0, 1).reshape((n,) + a.shape[3:])
-
-        spec = dataclasses.replace(spec, batch=spec.batch * n_plants)
-        model = b.controller_model
-
-        def one(plant, w, k):
-            return ro._ensemble(b.controller, spec, plant, cp, w, b.sensors, b.window, k, model)
-
-        res = jax.vmap(one)(plants, jax.tree.map(grouped, waves), grouped(keys))
-        return jax.tree.map(ungrouped, res)
+        n_plants = int(plants.winch_gain.shape[0])
+        _, which = scn.mixture_index(n, self.mix // n_plants, n_plants)
+        mine = jax.tree.map(lambda a: a[which], plants)
+        return ro._ensemble(
+            b.controller, spec, mine, cp, waves, b.sensors, b.window, keys, b.controller_model
+        )
 
     def _sums(self, theta, fail_loss, waves, keys, differentiated=False, lanes=1):
         """(Σ loss, Σ aux) over the given members."""

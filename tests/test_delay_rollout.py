@@ -212,6 +212,52 @@ def test_grid_over_parameter_sets():
     )
 
 
+def test_a_plant_per_member():
+    """Plant leaves with the member axis: each member runs on its own plant (in one piece and
+    in chunks), the controller's model one for all; the same as each member run alone."""
+    plant = pl.make_params()
+    n = 5
+    masses = jnp.linspace(3.0e3, 5.0e3, n)
+    gains = jnp.linspace(0.8, 1.2, n)
+    mine = plant._replace(equivalent_mass=masses, winch_gain=gains)
+    spec, frac = A.make_spec(1e-3, 1.5, {g: 0.2 for g in dl.GROUPS}, record=True)
+    ctrl = PD(output="payload")
+    cp = ctrl.default_params(plant, 1e-3)
+    waves = wv.SineWave(
+        jnp.linspace(0.4, 0.6, n)[:, None],
+        jnp.linspace(4.5, 5.5, n)[:, None],
+        jnp.linspace(0.0, 6.0, n)[:, None],
+    )
+    keys = jax.random.split(jax.random.key(1), n)
+    sens, win = A.sensor_params(frac), A.metrics.window()
+    chunks = dataclasses.replace(spec, member_bytes=2 * 8, member_min=1)  # 3 chunks of 2
+    assert ro._member_chunks(n, 8, chunks.member_bytes, 1) == (3, 2)
+    got = [
+        A.simulate_ensemble(ctrl, s, mine, cp, waves, sens, win, keys, plant)
+        for s in (spec, chunks)
+    ]
+    for i in range(n):
+        alone = A.simulate(
+            ctrl,
+            spec,
+            plant._replace(equivalent_mass=masses[i], winch_gain=gains[i]),
+            cp,
+            jax.tree.map(lambda a, i=i: a[i], waves),
+            sens,
+            win,
+            keys[i],
+            plant,
+        )
+        for res in got:
+            for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(res), strict=True):
+                np.testing.assert_allclose(np.asarray(b)[i], np.asarray(a), rtol=1e-10, atol=1e-14)
+    # the members differ by their plants: the heavier, faster ones move otherwise
+    rms = np.asarray(got[0].metrics["rms_rope_extension"])
+    assert np.all(np.abs(np.diff(rms)) > 1e-6 * rms[0])
+    with pytest.raises(ValueError, match="a plant per member needs the controller's model"):
+        A.simulate_ensemble(ctrl, spec, mine, cp, waves, sens, win, keys)
+
+
 def test_float32_close_to_float64():
     """Tolerance table: float32 metrics within 1e-3 relative (state rounding over 5000 steps)."""
     r64 = run(PD(), 5.0, delays={g: 0.5 for g in dl.GROUPS}, dtype=jnp.float64)
