@@ -18,7 +18,8 @@ Entry points (each jitted once; the controller and :class:`SimSpec` are static, 
 numeric is an argument, so new parameter values never recompile):
 
 - :func:`simulate` — one trajectory, with the time history if ``spec.record``.
-- :func:`simulate_ensemble` — ``vmap`` over members (wave, key) for shared plant/controller.
+- :func:`simulate_ensemble` — ``vmap`` over members (wave, key) for a shared controller and
+  plant, or a plant per member (its leaves [n], with the controller's model given).
 - :func:`simulate_grid` — ``vmap`` over members and over a batch of parameter sets.
 """
 
