@@ -34,6 +34,20 @@ def member_keys(seed: int, n: int) -> np.ndarray:
     return np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed), n)))
 
 
+def member_plant(key, plant, spread: tuple = ()):
+    """The member's true plant under ``[sweep] plant_spread`` (pairs (name, s)): each named
+    parameter times 1 + s·u, u uniform in [-1, 1] drawn from ``fold_in(key, 2)`` (in float64,
+    so float32 and float64 runs draw the same plants), the same in every cell; ``plant`` itself
+    without a spread."""
+    if not spread:
+        return plant
+    u = jax.random.uniform(jax.random.fold_in(key, 2), (len(spread),), jnp.float64, -1.0, 1.0)
+    u = u.astype(plant.equivalent_mass.dtype)
+    return plant._replace(
+        **{name: getattr(plant, name) * (1 + s * u[i]) for i, (name, s) in enumerate(spread)}
+    )
+
+
 def member_inputs(key, sea, grid: wv.SynthesisGrid, amplitudes: str):
     """(crane-tip wave, noise key) of the member with PRNG key ``key``: how every sweep and
     sensitivity member is drawn (its sea phases from the key, its sensor noise from
@@ -48,10 +62,14 @@ class Runner:
     built: scn.Built
     grid: wv.SynthesisGrid
     amplitudes: str
+    spread: tuple = ()
 
 
-def make_runner(sc: scn.Scenario, devices=None) -> Runner:
-    """A sharded ensemble function for the scenario's controller, spec and sensors."""
+def make_runner(sc: scn.Scenario, devices=None, spread: tuple = ()) -> Runner:
+    """A sharded ensemble function for the scenario's controller, spec and sensors; with a
+    ``spread`` (:func:`member_plant`) each member runs on its own true plant, drawn about the
+    plant argument, while the controller's model stays that plant ([model] where given), and
+    the outputs add each member's drawn values as ``plant_<name>``."""
     b = scn.build(sc, record=False)
     typ = sc.section("wave").get("type", "regular")
     if typ not in ("jonswap", "pm"):
@@ -65,15 +83,20 @@ def make_runner(sc: scn.Scenario, devices=None) -> Runner:
     def local(plant, cp, sea, key_data):
         keys = jax.vmap(jax.random.wrap_key_data)(key_data)
         waves, noise = jax.vmap(lambda k: member_inputs(k, sea, grid, amp))(keys)
+        model = b.model
+        if spread:
+            model = plant if model is None else model
+            plant = jax.vmap(lambda k: member_plant(k, plant, spread))(keys)
         res = ro._ensemble(
-            b.controller, b.spec, plant, cp, waves, b.sensors, b.window, noise, b.model
+            b.controller, b.spec, plant, cp, waves, b.sensors, b.window, noise, model
         )
         out = {k: res.metrics[k] for k in KEEP}
         out["status"] = res.status
+        out.update({f"plant_{name}": getattr(plant, name) for name, _ in spread})
         return out
 
     sharded = sh.over_members(local, mesh, 3, 1)
-    return Runner(jax.jit(sharded), mesh.size, b, grid, amp)
+    return Runner(jax.jit(sharded), mesh.size, b, grid, amp, tuple(spread))
 
 
 def run_members(

@@ -10,6 +10,7 @@ CONFIG is a scenario (SPEC §9) plus::
     delay = [0.1, 1.0]            # s, every feedback channel; default: [sensors] delay
     controllers = ["feedforward", { type = "smc+ngpc", output = "payload", predict = "harmonic" }]
     plant_sets = [{ name = "nominal" }, { name = "heavy", equivalent_mass = 1.2e5 }]  # optional
+    plant_spread = { winch_gain = 0.1 }  # optional: each member's true plant drawn about the set
     n_members = 64                # per cell (member i: the same sea phases in every cell)
     seed = 0
     chunk = 256                   # members per vmapped call (memory is flat in n_members)
@@ -17,7 +18,11 @@ CONFIG is a scenario (SPEC §9) plus::
     reference = true              # the uncontrolled plant on each sea state (default true)
 
 A controller given by name alone uses the [controller] table when the type matches, else that
-controller's defaults. Writes ``DIR/cells.csv``, ``DIR/cells/cell_NNNN.npz`` (every member's
+controller's defaults. With ``plant_spread`` every member runs on its own true plant: each named
+parameter of the cell's plant set times 1 + s·u, u uniform in [-1, 1] from the member's key
+(the same member, the same plant in every cell and in the reference run), while the
+controller's model stays the plant set ([model] where the scenario has one); the cells' files
+hold each member's drawn values (``plant_<name>``), and ``--member`` runs that member's plant. Writes ``DIR/cells.csv``, ``DIR/cells/cell_NNNN.npz`` (every member's
 metrics; a finished cell is never recomputed, so a killed sweep resumes where it stopped),
 ``DIR/operability_<controller>.png`` and ``DIR/meta.json``.
 
@@ -46,6 +51,7 @@ import numpy as np
 
 from ahc_jax import oscillation as osc
 from ahc_jax import outputs as io
+from ahc_jax import plant as pl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax import simulate_cmd as sim
@@ -53,7 +59,7 @@ from ahc_jax.controllers import REGISTRY
 from ahc_jax.controllers.base import ROPE_OUTPUT_DRIFT
 from ahc_jax.progress import Progress
 
-from .engine import KEEP, Runner, make_runner, member_inputs, member_keys, run_members
+from .engine import KEEP, Runner, make_runner, member_inputs, member_keys, member_plant, run_members
 
 SWEEP_KEYS = {
     "hs",
@@ -62,6 +68,7 @@ SWEEP_KEYS = {
     "delay",
     "controllers",
     "plant_sets",
+    "plant_spread",
     "n_members",
     "seed",
     "chunk",
@@ -160,6 +167,7 @@ def parse(sc: scn.Scenario) -> dict:
     if len(set(names)) != len(names):
         raise scn.ScenarioError(f"[sweep] plant_sets: names {names} repeat; give each its own")
     cfg["plant_sets"] = sets
+    cfg["plant_spread"] = _spread(sw.get("plant_spread", {}))
     crit = sw.get(
         "criterion", {"metric": "max_abs_payload_heave", "limit": 0.2, "probability": 0.95}
     )
@@ -187,6 +195,29 @@ def parse(sc: scn.Scenario) -> dict:
     for cell in cells(cfg):
         cell_scenario(sc, cfg, cell)
     return cfg
+
+
+def _spread(spread) -> tuple:
+    """``[sweep] plant_spread`` validated: ((plant parameter, relative half-width in [0, 1)), ...)."""
+    if not isinstance(spread, dict):
+        raise scn.ScenarioError(
+            f"[sweep] plant_spread = {spread!r}: a table of plant parameters and relative "
+            "half-widths, e.g. { winch_gain = 0.1 }"
+        )
+    out = []
+    for name, v in spread.items():
+        if name not in pl.PARAM_NAMES:
+            raise scn.ScenarioError(
+                f"[sweep] plant_spread: {name!r} is not a plant parameter (use "
+                f"{', '.join(pl.PARAM_NAMES)})"
+            )
+        v = scn._num("sweep", f"plant_spread.{name}", v, positive=False, nonneg=True)
+        if not v < 1:
+            raise scn.ScenarioError(
+                f"[sweep] plant_spread.{name} = {v}: a relative half-width must be below 1"
+            )
+        out.append((name, v))
+    return tuple(out)
 
 
 def cells(cfg) -> list[dict]:
@@ -324,7 +355,7 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
         b = scn.build(csc, record=False)
         rk = _runner_key(csc, b.controller)
         if rk not in runners:
-            runners[rk] = make_runner(csc)
+            runners[rk] = make_runner(csc, spread=cfg["plant_spread"])
         sea = scn.sea_state(csc)
         tc = time.perf_counter()
         bar = Progress(cfg["n_members"], f"sweep {name}") if progress else None
@@ -479,18 +510,23 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
     cell = all_cells[ci]
     key = jax.random.wrap_key_data(jnp.asarray(member_keys(cfg["seed"], cfg["n_members"])[mi]))
 
+    spread = cfg["plant_spread"]
+
     def run_one(csc, held):
-        # the member's sea and noise keys, as the sweep's engine draws them
+        # the member's sea, noise keys and plant, as the sweep's engine draws them
         sim.check_record_fits(csc, held=held)
         b = scn.build(csc)
         _, grid, amp = scn.synthesis(csc)
         wave, noise = member_inputs(key, scn.sea_state(csc), grid, amp)
-        return b, ro.simulate(
-            b.controller, b.spec, b.plant, b.ctrl_params, wave, b.sensors, b.window, noise, b.model
+        plant = member_plant(key, b.plant, spread)
+        model = b.model if b.model is not None or not spread else b.plant
+        res = ro.simulate(
+            b.controller, b.spec, plant, b.ctrl_params, wave, b.sensors, b.window, noise, model
         )
+        return b, res, {f"plant_{name}": float(getattr(plant, name)) for name, _ in spread}
 
     csc = cell_scenario(sc, cfg, cell)
-    b, res = run_one(csc, 0)
+    b, res, drawn = run_one(csc, 0)
     reference = sim.trajectory_arrays(run_one(reference_scenario(sc, cfg, cell), 1)[1])
     label = cfg["controllers"][cell["controller"]][0]
     where = out / f"member_{ci:04d}_{mi:04d}"
@@ -500,7 +536,7 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
         b,
         res,
         reference=reference,
-        extra_metrics={"sweep_cell": ci, "sweep_member": mi, "sweep_seed": cfg["seed"]},
+        extra_metrics={"sweep_cell": ci, "sweep_member": mi, "sweep_seed": cfg["seed"], **drawn},
         title=f"{label}, Hs {cell['hs']:g} Tp {cell['tp']:g} delay {cell['delay_s']:g} s, "
         f"member {mi}",
     )

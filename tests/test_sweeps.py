@@ -146,6 +146,61 @@ def test_a_loop_unstable_with_its_delay_is_noted_in_a_sweep(tmp_path, capsys):
         assert needle in capsys.readouterr().err
 
 
+def test_a_plant_spread_gives_each_member_its_own_plant(tmp_path, capsys):
+    """``[sweep] plant_spread``: each member on a true plant drawn about the plant set (the same
+    one in the reference run), the controller's model the set itself; a member equals a single
+    run on its drawn plant under the nominal model (and not one whose model is that plant), and
+    ``--member`` runs it again; a spread of 0 is no spread."""
+    from ahc_jax import rollout as ro
+    from sweeps import engine
+
+    spread = {"winch_gain": 0.3, "equivalent_mass": 0.2}
+    # a law that uses its model (the equivalent control and the Smith predictor)
+    smc = {"type": "smc", "output": "payload", "predict": "harmonic", "name": "smc"}
+    sweep = {**SWEEP, "hs": [3.0], "controllers": [smc], "n_members": 3}
+    out = tmp_path / "o"
+    cfg = _write(tmp_path, {**sweep, "plant_spread": spread})
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
+    cell = np.load(out / "cells" / "cell_0000.npz")
+    ref = np.load(out / "cells" / "reference_0000.npz")
+    gains, masses = cell["plant_winch_gain"], cell["plant_equivalent_mass"]
+    np.testing.assert_array_equal(ref["plant_winch_gain"], gains)
+    assert np.all(np.abs(gains - 1.0) <= 0.3) and len(set(gains.tolist())) == 3
+    assert np.all(np.abs(masses / 3.8e3 - 1.0) <= 0.2) and len(set(masses.tolist())) == 3
+    sc = scn.load(cfg)
+    csc = sw.cell_scenario(sc, sw.parse(sc), sw.cells(sw.parse(sc))[0])
+    b = scn.build(csc, record=False)
+    _, grid, amp = scn.synthesis(csc)
+    for i, key in enumerate(jax.vmap(jax.random.wrap_key_data)(jnp.asarray(sw.member_keys(0, 3)))):
+        wave, noise = engine.member_inputs(key, scn.sea_state(csc), grid, amp)
+        drawn = b.plant._replace(
+            winch_gain=jnp.asarray(gains[i]), equivalent_mass=jnp.asarray(masses[i])
+        )
+        args = (b.controller, b.spec, drawn, b.ctrl_params, wave, b.sensors, b.window, noise)
+        nominal_model = ro.simulate(*args, b.plant).metrics["rms_rope_extension"]
+        known = ro.simulate(*args, drawn).metrics["rms_rope_extension"]
+        got = cell["rms_rope_extension"][i]
+        assert float(nominal_model) == pytest.approx(float(got), rel=1e-9)
+        assert abs(float(known) / float(got) - 1) > 1e-6
+    assert cli.main(["sweep", str(cfg), "--out", str(out), "--member", "0,2"]) == 0
+    m = json.loads((out / "member_0000_0002" / "metrics.json").read_text())
+    assert m["plant_winch_gain"] == pytest.approx(float(gains[2]), rel=1e-12)
+    assert m["rms_rope_extension"] == pytest.approx(float(cell["rms_rope_extension"][2]), rel=1e-9)
+    capsys.readouterr()
+    # a spread of zero: the plain sweep's members
+    zero = tmp_path / "z"
+    zero.mkdir()
+    plain = tmp_path / "p"
+    plain.mkdir()
+    for where, extra in ((zero, {"plant_spread": {"winch_gain": 0.0}}), (plain, {})):
+        path = _write(where, {**sweep, **extra})
+        assert cli.main(["sweep", str(path), "--out", str(where / "o")]) == 0
+    a = np.load(zero / "o" / "cells" / "cell_0000.npz")
+    c = np.load(plain / "o" / "cells" / "cell_0000.npz")
+    for k in sw.KEEP:
+        np.testing.assert_allclose(a[k], c[k], rtol=1e-12, atol=1e-15)
+
+
 def test_summarise_counts_failures_as_failing():
     m = {k: np.array([0.1, 0.3, 0.2, 0.0]) for k in sw.KEEP}
     m["compensation_efficiency"] = np.array([0.9, 0.8, 0.7, 0.0])
@@ -189,6 +244,17 @@ def test_summarise_counts_failures_as_failing():
             JS,
             "[sweep] plant_sets: names ['a', 'a'] repeat",
         ),
+        (
+            {**SWEEP, "plant_spread": {"winch_speed": 0.1}},
+            JS,
+            "[sweep] plant_spread: 'winch_speed' is not a plant parameter",
+        ),
+        (
+            {**SWEEP, "plant_spread": {"winch_gain": 1.0}},
+            JS,
+            "[sweep] plant_spread.winch_gain = 1.0: a relative half-width must be below 1",
+        ),
+        ({**SWEEP, "plant_spread": 0.1}, JS, "[sweep] plant_spread = 0.1: a table"),
     ],
 )
 def test_bad_sweep_input_one_line(tmp_path, capsys, sweep, wave, needle):
