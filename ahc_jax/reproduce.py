@@ -78,8 +78,8 @@ CASES: list[tuple[str, dict, Any, Any, float | None, str]] = [
     # the same law tuned robustly, over four true plants (winch gain ±15 %, mass ±20 %) under
     # the nominal model (jonswap-tp9-delay-robust.toml), run on the nominal plant
     ("smc-robust-js9-delay", _js(9.0), 1.0, "smc-payload-harmonic-js9-delay-robust", None, "-"),
-    # and over a wider spread (winch gain ±25 %, winch time constant ±25 %;
-    # jonswap-tp9-delay-wide.toml), off the delay's λ edge, run on the nominal plant
+    # and over a wider spread (the four corners of winch gain ±25 % × winch time constant
+    # ±25 %; jonswap-tp9-delay-wide.toml), off the delay's λ edge, run on the nominal plant
     ("smc-wide-js9-delay", _js(9.0), 1.0, "smc-payload-harmonic-js9-delay-wide", None, "-"),
     ("smc-tuned-wiener-js9-delay", _js(9.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     ("smc-tuned-wiener-js6-delay", _js(6.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),

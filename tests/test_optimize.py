@@ -1284,10 +1284,9 @@ def test_shipped_tuned_gains_are_valid_scenarios():
                 "over the true plants winch_gain 0.85; winch_gain 1.15; equivalent_mass" in source
             )
             assert "the model nominal;" in source
-        if n == "smc-payload-harmonic-js9-delay-wide":  # over a wider spread of the winch
-            assert (
-                "over the true plants winch_gain 0.75; winch_gain 1.25; winch_time_cons" in source
-            )
+        if n == "smc-payload-harmonic-js9-delay-wide":  # the corners of a box of two
+            corner = "winch_gain 1.25, winch_time_constant 0.0525; winch_gain 1.25, winch_time"
+            assert corner in source
         sc = rp._scenario(rp.W1, 1.0, ctrl, plant)
         b = scn.build(sc, record=False)
         assert plant["max_winch_speed"] == 4.0 and "ahc tune" in source
