@@ -89,6 +89,19 @@ def make_params(preset: str = "thesis", dtype=jnp.float64, **overrides: float) -
     return PlantParams(**{k: jnp.asarray(values[k], dtype) for k in PARAM_NAMES})
 
 
+def drawn(p: PlantParams, key, spread: tuple = ()) -> PlantParams:
+    """A true plant drawn about ``p``: each parameter named in ``spread`` (pairs (name, s), s in
+    [0, 1)) times 1 + s·u, u uniform in [-1, 1] from ``key`` (in float64, so float32 and
+    float64 runs draw the same plants); ``p`` itself without a spread."""
+    if not spread:
+        return p
+    u = jax.random.uniform(key, (len(spread),), jnp.float64, -1.0, 1.0)
+    u = u.astype(p.equivalent_mass.dtype)
+    return p._replace(
+        **{name: getattr(p, name) * (1 + s * u[i]) for i, (name, s) in enumerate(spread)}
+    )
+
+
 def composite_mass(payload_mass, added_mass, rope_mass_per_length, rope_length):
     """M10: m_eq = m_p + A33 + m_lr l / 3 [kg] (a third of the rope mass moves with the payload)."""
     return payload_mass + added_mass + rope_mass_per_length * rope_length / 3.0

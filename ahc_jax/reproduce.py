@@ -111,6 +111,7 @@ def tuned(name: str) -> tuple[dict, dict, str]:
 
     d = gain_sets()[name]
     terms = [d["loss"]] + [f"{w:g}·{k}" for k, w in d.get("weights", {}).items()]
+    spread = ", ".join(f"±{s:g} of {k}" for k, s in d.get("plant_spread", {}).items())
     seas, plants = (
         "; ".join(", ".join(f"{k} {v}" for k, v in s.items()) or "as [plant]" for s in d.get(m, []))
         for m in ("sea_states", "plants")
@@ -119,6 +120,7 @@ def tuned(name: str) -> tuple[dict, dict, str]:
         f"tuned by `ahc tune {d['config']}` ({d['steps']} steps; loss {' + '.join(terms)}; "
         + (f"over a mix of the sea states {seas}; " if seas else "")
         + (f"over the true plants {plants}, the model nominal; " if plants else "")
+        + (f"over true plants drawn within {spread}, the model nominal; " if spread else "")
         + "held-out loss "
         f"{d['heldout_initial_loss']:.4g} from poor gains, {d['heldout_package_default_loss']:.4g} "
         f"with the package defaults, {d['heldout_final_loss']:.4g} tuned)"

@@ -491,6 +491,29 @@ def plant_mixture(sc: Scenario, variants, where: str) -> pl.PlantParams:
     return _mixture(where, variants, pl.PARAM_NAMES, "{winch_gain = 0.9}", "plant", one)
 
 
+def plant_spread(spread, where: str) -> tuple:
+    """A plant spread (``[sweep] plant_spread``, ``[tune] plant_spread``) validated: a table of
+    plant parameters and relative half-widths in [0, 1), as ((name, s), ...) for
+    :func:`ahc_jax.plant.drawn`; ``where`` names the setting in the errors."""
+    if not isinstance(spread, dict):
+        raise ScenarioError(
+            f"{where} = {spread!r}: a table of plant parameters and relative half-widths, "
+            "e.g. { winch_gain = 0.1 }"
+        )
+    section, _, setting = where.strip("[").partition("] ")  # "[tune] plant_spread"
+    out = []
+    for name, v in spread.items():
+        if name not in pl.PARAM_NAMES:
+            raise ScenarioError(
+                f"{where}: {name!r} is not a plant parameter (use {', '.join(pl.PARAM_NAMES)})"
+            )
+        v = _num(section, f"{setting}.{name}", v, nonneg=True)
+        if not v < 1:
+            raise ScenarioError(f"{where}.{name} = {v}: a relative half-width must be below 1")
+        out.append((name, v))
+    return tuple(out)
+
+
 def mixture_index(n_members: int, n_seas: int, n_plants: int):
     """(sea state, plant) of each of ``n_members`` members of a mixed ensemble: member m is in
     sea state m mod S and plant (m div S) mod P, so that every S·P members hold each pair once."""

@@ -26,7 +26,7 @@ def entry(result_dir: Path) -> dict:
     ctrl = {k: v for k, v in sc.section("controller").items()}
     ctrl.update(r["params"])
     plant = {k: v for k, v in sc.section("plant").items() if k != "preset"}
-    mix = {k: r[k] for k in ("sea_states", "plants") if r.get(k)}
+    mix = {k: r[k] for k in ("sea_states", "plants", "plant_spread") if r.get(k)}
     return {
         "config": r["meta"]["command"].split("tune", 1)[-1].split("--out")[0].strip(),
         # the seas and true plants its ensembles were drawn from (else the config's [wave]

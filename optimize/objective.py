@@ -124,6 +124,9 @@ class Objective:
     # (scn.mixture_index) under a controller whose model stays the scenario's ([model], else
     # [plant]); None: the scenario's plant
     plants: pl.PlantParams | None = None
+    # a plant spread (scn.plant_spread): each member's true plant drawn about its plant (of the
+    # mix, else [plant]) by pl.drawn from its noise key, under the same model
+    spread: tuple = ()
 
     @property
     def mix(self) -> int:
@@ -188,29 +191,35 @@ class Objective:
         spec = b.spec
         if differentiated:
             spec = dataclasses.replace(spec, prefilter=True, lanes=lanes)
-        if self.plants is None:
+        if self.plants is None and not self.spread:
             res = ro._ensemble(
                 b.controller, spec, b.plant, cp, waves, b.sensors, b.window, keys, b.model
             )
         else:
-            res = self._over_plants(spec, cp, waves, keys)
+            mine = self.member_plants(keys)
+            res = ro._ensemble(
+                b.controller, spec, mine, cp, waves, b.sensors, b.window, keys, b.controller_model
+            )
         return self.loss.member(res.metrics, res.status, fail_loss), res
 
-    def _over_plants(self, spec, cp, waves, keys) -> ro.Result:
-        """The members' rollouts on their plants of :attr:`plants`, member m on plant
-        (m div S) mod P (:func:`scenario.mixture_index`; a device's share holds whole cycles of
-        the mixes, see :meth:`_sharded`), as one ensemble with a plant per member, the
-        controller's model the scenario's ([model], else [plant])."""
-        b, plants = self.built, self.plants
-        assert plants is not None
-        n = keys.shape[0]
-        assert n % self.mix == 0, (n, self.mix)
-        n_plants = int(plants.winch_gain.shape[0])
-        _, which = scn.mixture_index(n, self.mix // n_plants, n_plants)
-        mine = jax.tree.map(lambda a: a[which], plants)
-        return ro._ensemble(
-            b.controller, spec, mine, cp, waves, b.sensors, b.window, keys, b.controller_model
-        )
+    def member_plants(self, keys) -> pl.PlantParams:
+        """The true plant of each member (leaves [n]; ``keys``: the members' noise keys): member
+        m on plant (m div S) mod P of :attr:`plants` (:func:`scenario.mixture_index`; a device's
+        share holds whole cycles of the mixes, see :meth:`_sharded`), else on [plant]; drawn
+        about it under :attr:`spread` (``pl.drawn`` from ``fold_in(key, 2)``). The controller's
+        model stays the scenario's ([model], else [plant])."""
+        b, n = self.built, keys.shape[0]
+        if self.plants is None:
+            mine = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)), b.plant)
+        else:
+            assert n % self.mix == 0, (n, self.mix)
+            n_plants = int(self.plants.winch_gain.shape[0])
+            _, which = scn.mixture_index(n, self.mix // n_plants, n_plants)
+            mine = jax.tree.map(lambda a: a[which], self.plants)
+        if self.spread:
+            draw = lambda p, k: pl.drawn(p, jax.random.fold_in(k, 2), self.spread)  # noqa: E731
+            mine = jax.vmap(draw)(mine, keys)
+        return mine
 
     def _sums(self, theta, fail_loss, waves, keys, differentiated=False, lanes=1):
         """(Σ loss, Σ aux) over the given members."""
@@ -293,11 +302,14 @@ def make_objective(
     devices=None,
     sea_states=None,
     plants=None,
+    plant_spread: tuple = (),
 ) -> Objective:
     """The objective of scenario ``sc``; ``sea_states``: a list of [wave] overrides (hs, tp,
     gamma, rao) whose mix the members are drawn from, in turn (``[tune] sea_states``);
     ``plants``: a list of [plant] overrides, the true plants the members run on, in turn
-    (``[tune] plants``; the controller's model stays the scenario's: [model], else [plant])."""
+    (``[tune] plants``; the controller's model stays the scenario's: [model], else [plant]);
+    ``plant_spread``: each member's true plant drawn about that (``[tune] plant_spread``,
+    validated by scn.plant_spread)."""
     from .transforms import make_param_map
 
     loss = loss or LossSpec.make("rms_rope_extension")
@@ -315,7 +327,7 @@ def make_objective(
     mesh = sh.member_mesh(devices) if devices is not None and len(devices) > 1 else None
     seas = scn.sea_mixture(sc, sea_states, "[tune] sea_states") if sea_states is not None else None
     plant_mix = scn.plant_mixture(sc, plants, "[tune] plants") if plants is not None else None
-    return Objective(sc, b, pm, loss, int(n_members), mesh, seas, plant_mix)
+    return Objective(sc, b, pm, loss, int(n_members), mesh, seas, plant_mix, tuple(plant_spread))
 
 
 #: ``gradient = "auto"``: forward mode for at most this many parameters, reverse beyond. A rule

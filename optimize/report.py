@@ -201,7 +201,9 @@ def plant_margins(obj, names, seed: int, n: int, fail_loss: float):
         for f in PLANT_FACTORS
     ]
     v = len(variants)
-    probe = dataclasses.replace(obj, plants=jax.tree.map(lambda *a: jnp.stack(a), *variants))
+    # (exactly these plants: a [tune] plant_spread does not apply)
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *variants)
+    probe = dataclasses.replace(obj, plants=stacked, spread=())
     seas = probe.mix // v
     waves, keys = obj.members(jax.random.key(seed), n)
 

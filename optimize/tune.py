@@ -108,6 +108,7 @@ TUNE_KEYS = {
     "gradient_cost",
     "sea_states",
     "plants",
+    "plant_spread",
     "plant_margins",
 }
 
@@ -155,6 +156,10 @@ class TuneConfig:
     # uncertainty): every ensemble draws member m on plant (m div S) mod P, S the sea states
     # (1 without), under a controller whose model stays the scenario's ([model], else [plant])
     plants: list | None = None
+    # a plant spread ({name: s}, scn.plant_spread): each member of every ensemble on a true plant
+    # drawn about its plant, each named parameter times 1 + s·u, u uniform in [-1, 1] (fresh
+    # draws with the training members each step, the held-out's from their seed)
+    plant_spread: tuple = ()
     # plant parameters (SPEC §2 names) whose margins result.json reports: the held-out
     # members on the plant with each scaled alone (report.PLANT_FACTORS), the model nominal
     plant_margins: list | None = None
@@ -252,6 +257,7 @@ class TuneConfig:
         # their tables are checked by scn.sea_mixture and scn.plant_mixture
         c.sea_states = t.get("sea_states")
         c.plants = t.get("plants")
+        c.plant_spread = scn.plant_spread(t.get("plant_spread", {}), "[tune] plant_spread")
         mixes = [
             (len(v), k) for k in ("sea_states", "plants") if isinstance(v := t.get(k), list) and v
         ]
@@ -801,6 +807,8 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
     for mix in report.MIXES:
         if getattr(c, mix):
             result[mix] = getattr(c, mix)
+    if c.plant_spread:
+        result["plant_spread"] = dict(c.plant_spread)
     result.update(_by_mixes(f, initial=state["heldout0_members"], final=final_members))
     if validating:
         result["selected"] = selected
@@ -842,7 +850,7 @@ def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
     rest = scn.Scenario(sc.name, {k: v for k, v in sc.raw.items() if k != "tune"}, sc.base_dir)
     key = repr(
         (scn.digest(rest), str(sc.base_dir), c.params, c.loss, c.weights, c.n_members)
-        + (c.bounds, c.truncate_s, jax.devices(), c.sea_states, c.plants)
+        + (c.bounds, c.truncate_s, jax.devices(), c.sea_states, c.plants, c.plant_spread)
     )
     if key not in _RECENT:
         loss = LossSpec.make(c.loss, c.weights)
@@ -856,6 +864,7 @@ def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
             jax.devices(),
             c.sea_states,
             c.plants,
+            c.plant_spread,
         )
         _RECENT[key] = (obj, {})
         while len(_RECENT) > RECENT_KEPT:

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ahc_jax import metrics as mt
+from ahc_jax import plant as pl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax import sharding as sh
@@ -35,17 +36,9 @@ def member_keys(seed: int, n: int) -> np.ndarray:
 
 
 def member_plant(key, plant, spread: tuple = ()):
-    """The member's true plant under ``[sweep] plant_spread`` (pairs (name, s)): each named
-    parameter times 1 + s·u, u uniform in [-1, 1] drawn from ``fold_in(key, 2)`` (in float64,
-    so float32 and float64 runs draw the same plants), the same in every cell; ``plant`` itself
-    without a spread."""
-    if not spread:
-        return plant
-    u = jax.random.uniform(jax.random.fold_in(key, 2), (len(spread),), jnp.float64, -1.0, 1.0)
-    u = u.astype(plant.equivalent_mass.dtype)
-    return plant._replace(
-        **{name: getattr(plant, name) * (1 + s * u[i]) for i, (name, s) in enumerate(spread)}
-    )
+    """The member's true plant under ``[sweep] plant_spread`` (:func:`ahc_jax.plant.drawn`
+    from ``fold_in(key, 2)``: the same in every cell); ``plant`` itself without a spread."""
+    return pl.drawn(plant, jax.random.fold_in(key, 2), spread)
 
 
 def member_inputs(key, sea, grid: wv.SynthesisGrid, amplitudes: str):

@@ -51,7 +51,6 @@ import numpy as np
 
 from ahc_jax import oscillation as osc
 from ahc_jax import outputs as io
-from ahc_jax import plant as pl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax import simulate_cmd as sim
@@ -167,7 +166,7 @@ def parse(sc: scn.Scenario) -> dict:
     if len(set(names)) != len(names):
         raise scn.ScenarioError(f"[sweep] plant_sets: names {names} repeat; give each its own")
     cfg["plant_sets"] = sets
-    cfg["plant_spread"] = _spread(sw.get("plant_spread", {}))
+    cfg["plant_spread"] = scn.plant_spread(sw.get("plant_spread", {}), "[sweep] plant_spread")
     crit = sw.get(
         "criterion", {"metric": "max_abs_payload_heave", "limit": 0.2, "probability": 0.95}
     )
@@ -195,29 +194,6 @@ def parse(sc: scn.Scenario) -> dict:
     for cell in cells(cfg):
         cell_scenario(sc, cfg, cell)
     return cfg
-
-
-def _spread(spread) -> tuple:
-    """``[sweep] plant_spread`` validated: ((plant parameter, relative half-width in [0, 1)), ...)."""
-    if not isinstance(spread, dict):
-        raise scn.ScenarioError(
-            f"[sweep] plant_spread = {spread!r}: a table of plant parameters and relative "
-            "half-widths, e.g. { winch_gain = 0.1 }"
-        )
-    out = []
-    for name, v in spread.items():
-        if name not in pl.PARAM_NAMES:
-            raise scn.ScenarioError(
-                f"[sweep] plant_spread: {name!r} is not a plant parameter (use "
-                f"{', '.join(pl.PARAM_NAMES)})"
-            )
-        v = scn._num("sweep", f"plant_spread.{name}", v, positive=False, nonneg=True)
-        if not v < 1:
-            raise scn.ScenarioError(
-                f"[sweep] plant_spread.{name} = {v}: a relative half-width must be below 1"
-            )
-        out.append((name, v))
-    return tuple(out)
 
 
 def cells(cfg) -> list[dict]:

@@ -263,6 +263,54 @@ def test_a_mix_of_plants_runs_each_member_on_its_own_plant_under_the_nominal_mod
             make_objective(sc, None, None, 2, plants=bad)
 
 
+def test_a_plant_spread_draws_each_members_plant_from_its_key():
+    """``[tune] plant_spread``: each member on a true plant drawn about its plant (of a mix of
+    plants too) from its own noise key, the model the scenario's; each member's loss is that of
+    its own rollout on that plant; another ensemble key draws other plants; a spread of 0 is
+    the plain objective; bad spreads are refused by name."""
+    sc = _sc(SMC, t_final=2.0)
+    spread = scn.plant_spread({"winch_gain": 0.3, "winch_time_constant": 0.2}, "[tune] x")
+    plants = [{}, {"equivalent_mass": 4500.0}]
+    obj = make_objective(sc, None, None, 4, plants=plants, plant_spread=spread)
+    theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+    key = jax.random.key(5)
+    losses = np.asarray(jax.jit(lambda th: obj.per_member(th, key, 10.0)[0])(theta))
+    b = obj.built
+    waves, keys = obj.members(key, 4)
+    mine = obj.member_plants(keys)
+    gains = np.asarray(mine.winch_gain)
+    assert np.all(np.abs(gains - 1.0) <= 0.3) and len(set(gains.tolist())) == 4
+    np.testing.assert_array_equal(np.asarray(mine.equivalent_mass)[[1, 3]], 4500.0)
+    assert np.all(np.abs(np.asarray(mine.winch_time_constant) / 0.07 - 1) <= 0.2)
+    other = obj.member_plants(obj.members(jax.random.key(6), 4)[1])
+    assert not np.allclose(np.asarray(other.winch_gain), gains)
+
+    @jax.jit
+    def alone(plant, model, w, k):
+        res = ro._ensemble(
+            b.controller, b.spec, plant, b.ctrl_params, w, b.sensors, b.window, k, model
+        )
+        return obj.loss.member(res.metrics, res.status, 10.0)
+
+    for m in range(4):
+        true = jax.tree.map(lambda a, m=m: a[m : m + 1], mine)
+        w = jax.tree.map(lambda a, m=m: a[m : m + 1], waves)
+        got = alone(jax.tree.map(lambda a: a[0], true), b.plant, w, keys[m : m + 1])
+        np.testing.assert_allclose(losses[m], got[0], rtol=1e-10)
+    zero = make_objective(sc, None, None, 2, plant_spread=(("winch_gain", 0.0),))
+    plain = make_objective(sc, None, None, 2)
+    f = jax.jit(lambda th: [o(th, key, 10.0)[0] for o in (zero, plain)])  # noqa: B023
+    v_zero, v_plain = (float(v) for v in f(theta))
+    assert v_zero == pytest.approx(v_plain, rel=1e-12)
+    for bad, needle in (
+        ({"winch_speed": 0.1}, r"\[tune\] plant_spread: 'winch_speed' is not a plant parameter"),
+        ({"winch_gain": 1.5}, r"\[tune\] plant_spread.winch_gain = 1.5: a relative half-width"),
+        ({"winch_gain": -0.1}, r"\[tune\] plant_spread.winch_gain = -0.1: must be >= 0"),
+    ):
+        with pytest.raises(scn.ScenarioError, match=needle):
+            tn.TuneConfig.from_scenario(_sc(SMC, t_final=2.0, tune={**TUNE, "plant_spread": bad}))
+
+
 def test_plant_margins_run_every_heldout_member_on_every_scaled_plant():
     """report.plant_margins: each row is the held-out figure of the same members on the plant
     with that parameter scaled, the model nominal, as an objective over that one plant gives
@@ -1117,9 +1165,11 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
 
 
 def test_a_tune_over_plants_reports_the_heldout_loss_on_each(tmp_path, capsys):
-    """`ahc tune` with [tune] plants: result.json records the plants and splits the held-out
-    figure by plant (the rows' mean is that figure), and the split is printed."""
+    """`ahc tune` with [tune] plants (and a plant spread about them): result.json records the
+    plants and the spread and splits the held-out figure by plant (the rows' mean is that
+    figure), and the split is printed."""
     tune = {**TUNE, "plants": [{}, {"winch_gain": 0.7}], "steps": 2, "eval_every": 1}
+    tune["plant_spread"] = {"winch_time_constant": 0.2}
     tune["plant_margins"] = ["winch_gain"]
     raw = {"controller": PD_POOR, "sim": {"t_final": 2.0}, "tune": tune}
     from ahc_jax.outputs import toml_dumps
@@ -1130,6 +1180,7 @@ def test_a_tune_over_plants_reports_the_heldout_loss_on_each(tmp_path, capsys):
     res = json.loads((tmp_path / "o" / "result.json").read_text())
     rows = res["heldout_by_plant"]
     assert res["plants"] == tune["plants"] and "heldout_by_sea_state" not in res
+    assert res["plant_spread"] == tune["plant_spread"]
     assert [r["plant"] for r in rows] == tune["plants"] and rows[1]["members"] == 1
     for when in ("initial", "final"):
         mean = np.mean([r[f"heldout_{when}_loss"] for r in rows])
