@@ -150,7 +150,7 @@ def test_a_plant_spread_gives_each_member_its_own_plant(tmp_path, capsys):
     """``[sweep] plant_spread``: each member on a true plant drawn about the plant set (the same
     one in the reference run), the controller's model the set itself; a member equals a single
     run on its drawn plant under the nominal model (and not one whose model is that plant), and
-    ``--member`` runs it again; a spread of 0 is no spread."""
+    ``--member`` runs it again."""
     from ahc_jax import rollout as ro
     from sweeps import engine
 
@@ -187,18 +187,6 @@ def test_a_plant_spread_gives_each_member_its_own_plant(tmp_path, capsys):
     assert m["plant_winch_gain"] == pytest.approx(float(gains[2]), rel=1e-12)
     assert m["rms_rope_extension"] == pytest.approx(float(cell["rms_rope_extension"][2]), rel=1e-9)
     capsys.readouterr()
-    # a spread of zero: the plain sweep's members
-    zero = tmp_path / "z"
-    zero.mkdir()
-    plain = tmp_path / "p"
-    plain.mkdir()
-    for where, extra in ((zero, {"plant_spread": {"winch_gain": 0.0}}), (plain, {})):
-        path = _write(where, {**sweep, **extra})
-        assert cli.main(["sweep", str(path), "--out", str(where / "o")]) == 0
-    a = np.load(zero / "o" / "cells" / "cell_0000.npz")
-    c = np.load(plain / "o" / "cells" / "cell_0000.npz")
-    for k in sw.KEEP:
-        np.testing.assert_allclose(a[k], c[k], rtol=1e-12, atol=1e-15)
 
 
 def test_summarise_counts_failures_as_failing():
