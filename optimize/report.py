@@ -344,7 +344,8 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
     # before/after on the first held-out member, recorded; the tuned run's notes (slack rope,
     # saturation, amplified heave, a loop oscillating by itself, as `ahc simulate` prints
     # them) go into result.json. Its wave runs on the scenario's [plant], as tuned.toml runs
-    # it, also under [tune] plants (where held-out member 0 ran on the first plant)
+    # it, also under [tune] plants (where held-out member 0 ran on the first plant) and
+    # plant_spread (where it ran on a drawn one)
     b = scn.build(sc, record=True, n_members=None, key=jax.random.key(c.heldout_seed))
     wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
     wave = jax.tree.map(lambda a: a[0], wave)

@@ -55,7 +55,6 @@ class Runner:
     built: scn.Built
     grid: wv.SynthesisGrid
     amplitudes: str
-    spread: tuple = ()
 
 
 def make_runner(sc: scn.Scenario, devices=None, spread: tuple = ()) -> Runner:
@@ -89,7 +88,7 @@ def make_runner(sc: scn.Scenario, devices=None, spread: tuple = ()) -> Runner:
         return out
 
     sharded = sh.over_members(local, mesh, 3, 1)
-    return Runner(jax.jit(sharded), mesh.size, b, grid, amp, tuple(spread))
+    return Runner(jax.jit(sharded), mesh.size, b, grid, amp)
 
 
 def run_members(

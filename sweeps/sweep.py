@@ -22,7 +22,8 @@ controller's defaults. With ``plant_spread`` every member runs on its own true p
 parameter of the cell's plant set times 1 + s·u, u uniform in [-1, 1] from the member's key
 (the same member, the same plant in every cell and in the reference run), while the
 controller's model stays the plant set ([model] where the scenario has one); the cells' files
-hold each member's drawn values (``plant_<name>``), and ``--member`` runs that member's plant. Writes ``DIR/cells.csv``, ``DIR/cells/cell_NNNN.npz`` (every member's
+hold each member's drawn values (``plant_<name>``), and ``--member`` runs that member's plant.
+Writes ``DIR/cells.csv``, ``DIR/cells/cell_NNNN.npz`` (every member's
 metrics; a finished cell is never recomputed, so a killed sweep resumes where it stopped),
 ``DIR/operability_<controller>.png`` and ``DIR/meta.json``.
 
@@ -495,7 +496,7 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
         _, grid, amp = scn.synthesis(csc)
         wave, noise = member_inputs(key, scn.sea_state(csc), grid, amp)
         plant = member_plant(key, b.plant, spread)
-        model = b.model if b.model is not None or not spread else b.plant
+        model = b.controller_model if spread else b.model  # (a plant per member needs one)
         res = ro.simulate(
             b.controller, b.spec, plant, b.ctrl_params, wave, b.sensors, b.window, noise, model
         )
