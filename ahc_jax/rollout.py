@@ -232,6 +232,10 @@ def _ensemble(
     other (:func:`_member_chunks`).
     """
     n = keys.shape[0]
+    # a plant per member: every leaf [n] (the shared ones broadcast), cut into the chunks too
+    per_member = any(jnp.ndim(a) > 0 for a in plant)
+    if per_member:
+        plant = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)), plant)
     itemsize = jnp.dtype(plant.equivalent_mass.dtype).itemsize
     # not under an outer vmap (spec.batch > 1): there chunks of 32 and 64 members ran 1.13x
     # faster at 8 sets x 512 members and 1.10x slower at 4 x 256 (PD, 10 s, wall time)
@@ -245,15 +249,9 @@ def _ensemble(
         a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
         return a.reshape((n_chunks, size) + a.shape[1:])
 
-    # a plant per member ([n] leaves, the shared ones broadcast) is cut into the chunks too
-    per_member = any(jnp.ndim(a) > 0 for a in plant)
-    shared = plant
-    if per_member:
-        plant = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)), plant)
-
     def chunk(args):
         w, k, p = args
-        p = p if per_member else shared
+        p = p if per_member else plant
         # under reverse mode every chunk's stored rows are kept at once: the checkpoint plan
         # counts them all
         return _run(controller, spec, p, ctrl_params, w, sensors, win, k, model, True, n_chunks)
@@ -296,8 +294,9 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         inner = dataclasses.replace(spec, adjoint="same")
         run = lambda *arrays: _run(controller, inner, *arrays, batched, copies)  # noqa: E731
         return adj.low_precision(run)(plant, ctrl_params, waves, sensors, win, keys, model)
-    # a plant whose leaves have the member axis ([n]): each member on its own plant (the
-    # members' step constants carry it); the controller's model is then given, one for all
+    # a plant whose leaves have the member axis ([n], as _ensemble passes it): each member on
+    # its own plant (the members' step constants carry it); the controller's model is then
+    # given, one for all
     per_member = batched and any(jnp.ndim(a) > 0 for a in plant)
     if per_member and model is None:
         raise ValueError("a plant per member needs the controller's model (one for all members)")
@@ -305,8 +304,6 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     dtype = plant.equivalent_mass.dtype
     dt = spec.dt
     mshape: tuple = (jax.tree.leaves(waves)[0].shape[0],) if batched else ()  # member axis
-    if per_member:
-        plant = jax.tree.map(lambda a: jnp.broadcast_to(a, mshape), plant)
     lay = dl.with_aux(spec.layout, controller.aux_delay())
     # blocks sized to the cache: a truncation window of k spec blocks is k·split engine blocks
     row_bytes = math.prod(mshape) * jnp.dtype(dtype).itemsize * spec.batch * spec.lanes

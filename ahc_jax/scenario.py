@@ -491,6 +491,14 @@ def plant_mixture(sc: Scenario, variants, where: str) -> pl.PlantParams:
     return _mixture(where, variants, pl.PARAM_NAMES, "{winch_gain = 0.9}", "plant", one)
 
 
+def check_plant_name(where: str, name) -> None:
+    """Refuses, in one line naming ``where``, a name that is not a plant parameter."""
+    if name not in pl.PARAM_NAMES:
+        raise ScenarioError(
+            f"{where}: {name!r} is not a plant parameter (use {', '.join(pl.PARAM_NAMES)})"
+        )
+
+
 def plant_spread(spread, where: str) -> tuple:
     """A plant spread (``[sweep] plant_spread``, ``[tune] plant_spread``) validated: a table of
     plant parameters and relative half-widths in [0, 1), as ((name, s), ...) for
@@ -503,10 +511,7 @@ def plant_spread(spread, where: str) -> tuple:
     section, _, setting = where.strip("[").partition("] ")  # "[tune] plant_spread"
     out = []
     for name, v in spread.items():
-        if name not in pl.PARAM_NAMES:
-            raise ScenarioError(
-                f"{where}: {name!r} is not a plant parameter (use {', '.join(pl.PARAM_NAMES)})"
-            )
+        check_plant_name(where, name)
         v = _num(section, f"{setting}.{name}", v, nonneg=True)
         if not v < 1:
             raise ScenarioError(f"{where}.{name} = {v}: a relative half-width must be below 1")

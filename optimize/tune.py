@@ -66,7 +66,6 @@ import numpy as np
 import optax
 
 from ahc_jax import outputs as io
-from ahc_jax import plant as pl
 from ahc_jax import scenario as scn
 from ahc_jax.bench import fastest_in_turn
 from ahc_jax.progress import Progress
@@ -248,11 +247,7 @@ class TuneConfig:
                     "parameter names, e.g. ['winch_gain', 'equivalent_mass']"
                 )
             for n in names:
-                if n not in pl.PARAM_NAMES:
-                    raise scn.ScenarioError(
-                        f"[tune] plant_margins: {n!r} is not a plant parameter (use "
-                        f"{', '.join(pl.PARAM_NAMES)})"
-                    )
+                scn.check_plant_name("[tune] plant_margins", n)
             c.plant_margins = list(dict.fromkeys(names))
         # their tables are checked by scn.sea_mixture and scn.plant_mixture
         c.sea_states = t.get("sea_states")
