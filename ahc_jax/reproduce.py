@@ -81,6 +81,9 @@ CASES: list[tuple[str, dict, Any, Any, float | None, str]] = [
     # and over a wider spread (the four corners of winch gain ±25 % × winch time constant
     # ±25 %; jonswap-tp9-delay-wide.toml), off the delay's λ edge, run on the nominal plant
     ("smc-wide-js9-delay", _js(9.0), 1.0, "smc-payload-harmonic-js9-delay-wide", None, "-"),
+    # SMC with the tunable FIR crane-tip predictor, its gains and 32 taps tuned together
+    # (jonswap-tp9-delay-smc-fir.toml)
+    ("smc-fir-tuned-js9-delay", _js(9.0), 1.0, "smc-payload-fir-js9-delay", None, "-"),
     ("smc-tuned-wiener-js9-delay", _js(9.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     ("smc-tuned-wiener-js6-delay", _js(6.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     # crane-tip feedforward through a 32-tap FIR predictor: the spectrum's optimal predictor
@@ -146,11 +149,17 @@ def _gains(b, source=None) -> str:
     parts = [
         f"{k}={float(v) if getattr(v, 'ndim', 0) == 0 else [round(float(x), 4) for x in v]}"
         for k, v in zip(p._fields, p, strict=True)
+        if getattr(v, "size", 1)  # an empty leaf (the taps of a predictor without them)
     ]
     c = b.controller
-    # the predictors' tables are not printed, nor the Wiener sampling of a controller without it
-    unused = getattr(c, "predict", "wiener") != "wiener"
-    skip = {"wiener", "basis"} | ({"history_s", "sample_s"} if unused else set())
+    # the predictors' tables are not printed, nor the sampled history's settings of a
+    # model-based controller without one
+    pred = getattr(c, "predict", None)
+    skip = {"wiener", "basis"}
+    if pred not in (None, "wiener", "fir"):
+        skip |= {"history_s", "sample_s"}
+    if pred not in (None, "fir"):
+        skip.add("tune_basis")
     static = {
         k: v
         for k, v in vars(c).items()

@@ -616,6 +616,16 @@ def design(sc: Scenario) -> Design:
     )
 
 
+def _controller_call(fn, *args):
+    """``fn(*args)``, a controller's own ValueError or TypeError as one [controller] line."""
+    try:
+        return fn(*args)
+    except ScenarioError:
+        raise
+    except (ValueError, TypeError) as e:
+        raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
+
+
 def make_controller(sc: Scenario, override: str | None = None):
     """(controller, params) from [controller]: ``type``, static options, and params leaves."""
     c = sc.section("controller")
@@ -654,18 +664,13 @@ def make_controller(sc: Scenario, override: str | None = None):
     u_max = sc.section("plant").get("max_winch_speed")
     if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
         static["u_limit"] = float(u_max)  # the controller knows its actuator's limit
-    try:
-        ctrl = cls(**static).designed(dsg)
-    except ScenarioError:
-        raise
-    except (ValueError, TypeError) as e:
-        raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
+    ctrl = _controller_call(lambda: cls(**static).designed(dsg))
     # the defaults are designed on what the controller knows: its model of the plant
     plant = model_params(sc) or pl.make_params("thesis", sc.dtype, **plant_values(sc))
     params = ctrl.default_params(plant, sc.dt)
     updates = {}
     for k in param_names & set(c):
-        v = ctrl.design_value(k, c[k], dsg)
+        v = _controller_call(ctrl.design_value, k, c[k], dsg)
         ref = np.asarray(getattr(params, k))
         try:
             arr = np.asarray(v, dtype=float)

@@ -452,6 +452,15 @@ def test_fir_starts_from_the_plain_feedforward_while_its_history_fills():
         ),
         ({"n_taps": 0}, r"\[controller\] n_taps = 0: must be an integer >= 1"),
         ({"taps": [1.0, 0.0]}, r"\[controller\] taps: must be an array of shape \[32\]"),
+        (
+            {"type": "smc", "predict": "harmonic", "taps": "wiener"},
+            r"\[controller\] taps: a setting of predict = 'fir' only",
+        ),
+        ({"tune_basis": "white"}, r"\[controller\] tune_basis = 'white': use 'taps' or"),
+        (
+            {"type": "smc", "predict": "fir", "sample_s": 0.2505},
+            r"\[controller\] sample_s = 0.2505: must be a multiple of the control period",
+        ),
     ],
 )
 def test_fir_and_sampled_history_bad_settings_are_refused_by_name(bad, needle):
@@ -519,6 +528,77 @@ def test_designed_by_hand_equals_the_scenario_and_names_what_is_missing():
     with pytest.raises(ValueError, match=r"controller.taps = 'wiener': needs a design sea"):
         by_hand.design_value("taps", "wiener", Design(0.001))
     assert FIRFeedforward().designed(Design(0.001)) == FIRFeedforward()  # nothing to design
+
+
+def _crane_predicted(ctrl, cp, plant, t, w, wd, wdd, dt):
+    """A model-based controller's predicted crane tip (w, ẇ, ẅ, w⃛) and ω̂² at times ``t``
+    from the readings ``w``, ``wd``, ``wdd``."""
+
+    def body(fs, x):
+        ti, a, b, c = x
+        (crane, om2), fs = ctrl.crane_filter(cp, fs, ro.CraneReading(a, b, c), ti, dt)
+        return fs, (*crane, om2)
+
+    fs = ctrl.crane_init(cp, plant, dt)
+    xs = tuple(jnp.asarray(v) for v in (t, w, wd, wdd))
+    return [np.asarray(o) for o in jax.lax.scan(body, fs, xs)[1]]
+
+
+def test_fir_crane_predictor_taps_are_exact_delays_and_start_from_the_harmonic():
+    """predict = "fir" (model_based.py): tap j reads w, ẇ and ẅ of t − (j + 1)Δ, exactly for
+    readings linear in time, once the history holds readings and the blend is over; w⃛ is
+    −ω̂² ẇ̂; before the history holds readings (t < τ + (p + 1)Δ) the prediction is the
+    harmonic predictor's, whatever the taps."""
+    from ahc_jax.controllers.model_based import FIR_BLEND_S
+
+    plant = pl.make_params()
+    dt, d, p, n = 1e-3, 0.02, 4, 20
+    ctrl = SMC(output="payload", predict="fir", history_s=p * d, sample_s=d, delay_steps=n)
+    cp = ctrl.default_params(plant, dt)
+    assert cp.taps.shape == (p,) and ctrl.tunable()[-1] == "taps"
+    t = np.arange(2600) * dt
+    reads = (0.2 + 0.5 * t, 0.3 + 0.7 * t, -1.0 + 2.0 * t)
+    harm = SMC(output="payload", predict="harmonic", delay_steps=n)
+    ref = _crane_predicted(harm, harm.default_params(plant, dt), plant, t, *reads, dt)
+    full = n * dt + (p + 1) * d
+    for j in range(p):
+        taps = jnp.zeros(p).at[j].set(1.0)
+        out = _crane_predicted(ctrl, cp._replace(taps=taps), plant, t, *reads, dt)
+        for got, want in zip(out, ref, strict=True):
+            np.testing.assert_array_equal(got[t < full], want[t < full])
+        on = t >= full + FIR_BLEND_S
+        for got, (c0, c1) in zip(out[:3], ((0.2, 0.5), (0.3, 0.7), (-1.0, 2.0)), strict=True):
+            np.testing.assert_allclose(got[on], (c0 + c1 * (t - (j + 1) * d))[on], atol=1e-12)
+        np.testing.assert_allclose(out[3][on], -out[4][on] * out[1][on], rtol=1e-12)
+
+
+def test_fir_crane_predictor_with_wiener_taps_beats_the_harmonic_one():
+    """SMC on payload heave, JONSWAP Hs 3 / Tp 9 through the RAO, 1 s delay on every channel:
+    the fir predictor started at the design sea's Wiener taps (8 s of history every 0.25 s)
+    leaves less payload heave than the harmonic predictor, under the prediction bound, and
+    with the plain taps (1, 0, …: the crane tip 1.25 s late, no prediction) far more."""
+    from ahc_jax import scenario as scn
+    from ahc_jax import simulate_cmd as simc
+
+    fir = {"predict": "fir", "history_s": 8.0, "sample_s": 0.25}
+    eta = {}
+    for name, pred in (
+        ("harmonic", {"predict": "harmonic"}),
+        ("wiener taps", {**fir, "taps": "wiener"}),
+        ("plain taps", fir),
+    ):
+        raw = {
+            "plant": {"max_winch_speed": 4.0},
+            "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0, "seed": 2, "rao": {}},
+            "sensors": {"delay": 1.0},
+            "controller": {"type": "smc", "output": "payload", **pred},
+            "sim": {"t_final": 60.0, "t_eval_start": 15.0},
+        }
+        _, res = simc.run_scenario(scn.Scenario(name, raw))
+        assert int(res.status) == 0
+        eta[name] = float(res.metrics["compensation_efficiency"])
+    bound = simc.efficiency_bound_for(scn.Scenario("b", raw))
+    assert eta["plain taps"] + 0.3 < eta["harmonic"] + 0.03 < eta["wiener taps"] < bound, eta
 
 
 def test_saturation_metrics_see_a_model_based_command_beyond_the_winch_limit():

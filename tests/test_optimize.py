@@ -97,6 +97,20 @@ def test_fir_taps_gradient_matches_finite_differences():
     np.testing.assert_allclose(g_rev, fd, rtol=1e-5, atol=1e-10)
 
 
+def test_smc_with_the_fir_crane_predictor_gradient_matches_finite_differences():
+    """SMC with the tunable FIR crane-tip predictor: the gradients w.r.t. λ and the 4 taps
+    (which act from t = τ + 5Δ on, blended in over 2 s) agree between the modes and with
+    central differences."""
+    fir = {**SMC, "predict": "fir", "history_s": 0.4, "sample_s": 0.1, "taps": "wiener"}
+    loss = LossSpec.make("rms_payload_heave")
+    obj = make_objective(_sc(fir, t_final=3.5), ["lam", "taps"], loss, n_members=2)
+    assert obj.param_map.size == 5
+    g_fwd, g_rev, fd = _gradients_three_ways(obj, jax.random.key(5), 1e-5)
+    np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-9, atol=1e-14)
+    assert np.all(np.abs(g_rev) > 1e-6)
+    np.testing.assert_allclose(g_rev, fd, rtol=1e-5, atol=1e-10)
+
+
 def test_startup_metrics_are_those_of_the_run_before_the_window():
     """``startup_*`` metrics (SimSpec.startup, a second set of accumulators) equal those of a
     run whose window is [0, t_eval_start), and leave the window's own unchanged; a loss that

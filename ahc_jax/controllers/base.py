@@ -235,6 +235,16 @@ def shift_in(register, now, phase):
     return jnp.where(phase == 0, jnp.concatenate([now[None], register[:-1]]), register)
 
 
+def tap_line(register, now, phase, m: int):
+    """(the register with ``now`` shifted in, the signal at t − jΔ for j = 0 … p−1): tap 0 is
+    ``now`` and tap j ≥ 1 lies between the samples register[j] and register[j − 1], phase/m of
+    the way to the newer, so a filter of them is continuous in time (the FIR predictors)."""
+    register = shift_in(register, now, phase)
+    alpha = phase.astype(now.dtype) / m  # fraction of Δ since the last sample
+    at = (1.0 - alpha) * register[1:] + alpha * register[:-1]
+    return register, jnp.concatenate([now[None], at])
+
+
 class StaticTable:
     """A constant array held as a static controller setting (hashed by its bytes, so the
     controller stays a valid static jit argument); it enters the graph as a constant."""

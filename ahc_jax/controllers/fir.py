@@ -44,9 +44,57 @@ from .base import (
     check_positive,
     sample_phase,
     sample_steps,
-    shift_in,
+    tap_line,
 )
 from .basic import cancel_crane_tip
+
+TUNE_BASES = ("taps", "whitened")
+
+
+def check_tune_basis(v) -> None:
+    if v not in TUNE_BASES:
+        raise ValueError(f"controller.tune_basis = {v!r}: use 'taps' or 'whitened'")
+
+
+def plain_taps(n_taps: int, dtype):
+    """Taps (1, 0, …): the filter that passes the present reading (no prediction); none
+    when ``n_taps`` is 0."""
+    return (jnp.arange(n_taps) == 0).astype(dtype)
+
+
+def is_wiener(value) -> bool:
+    """Whether a ``taps`` value given in a scenario asks for the designed predictor."""
+    return isinstance(value, str) and value == "wiener"
+
+
+def wiener_taps(design: Design, tau: float, n_taps: int, sample_s: float):
+    """``taps = "wiener"``: the optimal linear predictor of the crane-tip rate over ``tau``
+    for the design sea state (:func:`ahc_jax.prediction.fir_taps`)."""
+    from .. import prediction
+
+    sea = design.sea("taps = 'wiener'")
+    return prediction.fir_taps(sea, tau, n_taps, sample_s, design.omega_max)
+
+
+def whitening(design: Design, n_taps: int, sample_s: float) -> StaticTable:
+    """``tune_basis = "whitened"``: the basis W (taps = W θ) of the design sea state's crane-tip
+    rate (:func:`ahc_jax.prediction.fir_whitening`)."""
+    from .. import prediction
+
+    sea = design.sea("tune_basis = 'whitened'")
+    return StaticTable(prediction.fir_whitening(sea, n_taps, sample_s, design.omega_max))
+
+
+def taps_transform(tune_basis: str, basis: StaticTable | None):
+    """How a tuner moves the taps: as they are, or in the whitened coordinates θ."""
+    if tune_basis == "taps":
+        return "identity"
+    if basis is None:
+        raise ValueError(
+            "controller.tune_basis = 'whitened': needs its basis (ahc_jax.prediction."
+            "fir_whitening of a design sea state; the scenario builds it from [wave])"
+        )
+    return ("linear", basis)
 
 
 class FIRParams(NamedTuple):
@@ -79,10 +127,7 @@ class FIRFeedforward(Controller):
         if isinstance(self.n_taps, bool) or not isinstance(self.n_taps, int) or self.n_taps < 1:
             raise ValueError(f"controller.n_taps = {self.n_taps!r}: must be an integer >= 1")
         check_positive("sample_s", self.sample_s)
-        if self.tune_basis not in ("taps", "whitened"):
-            raise ValueError(
-                f"controller.tune_basis = {self.tune_basis!r}: use 'taps' or 'whitened'"
-            )
+        check_tune_basis(self.tune_basis)
         check_control_every(self.control_every)
 
     def designed(self, design: Design) -> FIRFeedforward:
@@ -91,37 +136,21 @@ class FIRFeedforward(Controller):
         sample_steps(self.sample_s, design.dt, self.control_every)
         if self.tune_basis != "whitened":
             return self
-        from .. import prediction
-
-        sea = design.sea("tune_basis = 'whitened'")
-        w = prediction.fir_whitening(sea, self.n_taps, self.sample_s, design.omega_max)
-        return dataclasses.replace(self, basis=StaticTable(w))
+        return dataclasses.replace(self, basis=whitening(design, self.n_taps, self.sample_s))
 
     def design_value(self, name, value, design: Design):
         """``taps = "wiener"``: the optimal linear predictor of the crane-tip rate over the
         crane channel's delay for the design sea state (:func:`ahc_jax.prediction.fir_taps`)."""
-        if name != "taps" or not (isinstance(value, str) and value == "wiener"):
+        if name != "taps" or not is_wiener(value):
             return value
-        from .. import prediction
-
-        sea = design.sea("taps = 'wiener'")
-        tau = design.delay("crane")
-        return prediction.fir_taps(sea, tau, self.n_taps, self.sample_s, design.omega_max)
+        return wiener_taps(design, design.delay("crane"), self.n_taps, self.sample_s)
 
     def default_params(self, plant, dt):
         dtype = plant.equivalent_mass.dtype
-        taps = jnp.zeros(self.n_taps, dtype).at[0].set(1.0)
-        return FIRParams(taps, jnp.asarray(0.2, dtype))
+        return FIRParams(plain_taps(self.n_taps, dtype), jnp.asarray(0.2, dtype))
 
     def transforms(self):
-        if self.tune_basis == "taps":
-            return {"taps": "identity"}
-        if self.basis is None:
-            raise ValueError(
-                "controller.tune_basis = 'whitened': needs its basis (ahc_jax.prediction."
-                "fir_whitening of a design sea state; the scenario builds it from [wave])"
-            )
-        return {"taps": ("linear", self.basis)}
+        return {"taps": taps_transform(self.tune_basis, self.basis)}
 
     def crane_init(self, params, plant, dt):
         z = jnp.zeros(self.n_taps, plant.equivalent_mass.dtype)
@@ -132,16 +161,8 @@ class FIRFeedforward(Controller):
         the plain feedforward's until the history is full (the module doc's start-up)."""
         m = sample_steps(self.sample_s, dt, self.control_every)
         i = sample_phase(t, dt, m)
-        alpha = i.astype(meas.wd.dtype) / m  # fraction of Δ since the last sample
-
-        def line(hist, now):
-            hist = shift_in(hist, now, i)
-            # t − jΔ lies between the samples hist[j] and hist[j − 1], α of the way to the newer
-            at = (1.0 - alpha) * hist[1:] + alpha * hist[:-1]
-            return hist, jnp.concatenate([now[None], at])  # ≈ signal(t − jΔ), j = 0 … p−1
-
-        wd_hist, wd_at = line(state.wd, meas.wd)
-        wdd_hist, wdd_at = line(state.wdd, meas.wdd)
+        wd_hist, wd_at = tap_line(state.wd, meas.wd, i, m)
+        wdd_hist, wdd_at = tap_line(state.wdd, meas.wdd, i, m)
         beta = jnp.minimum(t / (self.n_taps * self.sample_s), 1.0)  # the history filled
         v = beta * (params.taps @ wd_at) + (1.0 - beta) * meas.wd
         a = beta * (params.taps @ wdd_at) + (1.0 - beta) * meas.wdd

@@ -44,6 +44,15 @@ from .base import (
     sample_phase,
     sample_steps,
     shift_in,
+    tap_line,
+)
+from .fir import (
+    check_tune_basis,
+    is_wiener,
+    plain_taps,
+    taps_transform,
+    whitening,
+    wiener_taps,
 )
 
 SWITCHING = ("sgn", "sat", "tanh")
@@ -92,7 +101,8 @@ def switch(s, phi, kind: str):
     raise ValueError(f"controller.switching = {kind!r}: use one of {SWITCHING}")
 
 
-PREDICTORS = ("none", "taylor", "harmonic", "wiener")
+PREDICTORS = ("none", "taylor", "harmonic", "wiener", "fir")
+FIR_BLEND_S = 2.0  # s: the fir predictor takes over from the harmonic one over this time
 
 
 class ModelState(NamedTuple):
@@ -108,6 +118,7 @@ class CraneFilterState(NamedTuple):
     s_ww: jax.Array  # running Σ w² (harmonic predictor's frequency estimate)
     s_wa: jax.Array  # running Σ w ẅ
     taps: jax.Array  # [p] measured crane tip every sample_s, newest first (wiener; else [0])
+    fir: tuple = ()  # ([p] registers of the measured w, ẇ, ẅ, newest first: predict = "fir")
 
 
 @dataclass(frozen=True)
@@ -131,8 +142,20 @@ class ModelBased(Controller):
     (``wiener``) by the optimal linear predictor of the design sea state's spectrum
     (:func:`ahc_jax.prediction.wiener_table`: ``history_s`` of measured crane tip sampled every
     ``sample_s``; the table is set from the scenario's [wave], the sea state the controller is
-    designed for — in practice estimated from the last half hour of MRU data). The crane tip is
-    predicted over its own channel's delay (``crane_delay_steps``; −1: ``delay_steps``).
+    designed for — in practice estimated from the last half hour of MRU data), or (``fir``) by
+    a tunable FIR filter: ``taps`` h (a params leaf of p = history_s / sample_s entries, newest
+    first) weigh the measured w, ẇ and ẅ alike, ŵ = Σ_j h_j w_m(t − jΔ), j = 1 … p, Δ =
+    sample_s, so that the predicted ẇ and ẅ are the derivatives of the predicted w; w⃛ =
+    −ω̂² ẇ̂ as in the harmonic predictor. Every tap is interpolated between two samples: with
+    the present reading as an exact tap 0 (as ``type = "fir"`` has it) the other taps'
+    interpolation error is left uncancelled, in proportion to h_0, and with the large taps of
+    a narrow-band sea that ripple at the sampling rate made a high-gain loop ring (measured:
+    docs/tuning.md, thirty-first session). ``taps = "wiener"`` starts them at the optimal
+    predictor of the design sea's crane-tip rate over τ + Δ, and ``tune_basis = "whitened"``
+    lets a tuner move them in that sea's whitened coordinates. Until the history holds
+    readings (t < τ + (p + 1)Δ) the prediction is the harmonic one's, and the filter takes
+    over from it in ``FIR_BLEND_S``: its soft start. The crane tip is predicted over its own
+    channel's delay (``crane_delay_steps``; −1: ``delay_steps``).
     """
 
     output: str = "rope"
@@ -144,13 +167,15 @@ class ModelBased(Controller):
     sample_s: float = 0.2
     smith: str = "transition"  # "plain": x̂ = x_model + δ(t − τ); "transition": + Φ(τ) δ(t − τ)
     wiener: StaticTable | None = None  # [m, 4, p] (predict = "wiener": see :meth:`designed`)
+    tune_basis: str = "taps"  # predict = "fir": what a tuner moves, the taps or "whitened" θ
+    basis: StaticTable | None = None  # [p, p] taps = W θ (predict = "fir", "whitened")
     u_limit: float = math.inf  # |u| the winch can deliver (set from [plant] max_winch_speed): the
     # internal model is driven by the command clipped to it, what the plant really gets (the
     # engine applies the plant's limit; the command itself is returned unclipped, so that the
     # saturation metrics see it)
     control_every: int = 1  # simulation steps per controller update ([sim] control_period / dt):
     # the internal model, the jerk difference and the forgetting advance by that period
-    design_fields: ClassVar = ("wiener",)
+    design_fields: ClassVar = ("wiener", "basis")
 
     def __post_init__(self):
         if self.output not in ("rope", "payload"):
@@ -176,6 +201,16 @@ class ModelBased(Controller):
             )
         check_positive("history_s", self.history_s)
         check_positive("sample_s", self.sample_s)
+        check_tune_basis(self.tune_basis)
+
+    @property
+    def n_taps(self) -> int:
+        """Taps of the ``fir`` predictor (history_s / sample_s, at least 1); 0 for the others."""
+        return max(1, int(round(self.history_s / self.sample_s))) if self.predict == "fir" else 0
+
+    def taps_default(self, dtype):
+        """The ``taps`` leaf's default: (1, 0, …), no prediction (``fir``); else empty."""
+        return plain_taps(self.n_taps, dtype)
 
     def relative_degree(self, plant=None) -> int:
         """Static (shapes depend on it): the output's relative degree (tested in test_plant)."""
@@ -201,7 +236,9 @@ class ModelBased(Controller):
         z = jnp.zeros_like(plant.equivalent_mass)
         table = self._wiener_table()
         p = 0 if table is None else table.shape[2]
-        return CraneFilterState(z, z + 1e-12, z, jnp.zeros(p, z.dtype))
+        # the fir registers hold p + 1 samples: the taps read between them (crane_filter)
+        fir = tuple(jnp.zeros(self.n_taps + 1, z.dtype) for _ in range(3)) if self.n_taps else ()
+        return CraneFilterState(z, z + 1e-12, z, jnp.zeros(p, z.dtype), fir)
 
     def _transition(self, plant, dt):
         """Φ(τ) = exp(A τ), A = ∂f/∂x of the model at rest (``smith = "transition"``), else I.
@@ -219,7 +256,13 @@ class ModelBased(Controller):
 
     def designed(self, design: Design) -> ModelBased:
         """``predict = "wiener"``: the predictor's table for its horizon, history and sampling,
-        designed for the design sea state."""
+        designed for the design sea state; ``fir``: the sampling checked, and the whitened
+        basis (``tune_basis = "whitened"``) of that sea."""
+        if self.predict == "fir":
+            sample_steps(self.sample_s, design.dt, self.control_every)
+            if self.tune_basis != "whitened":
+                return self
+            return dataclasses.replace(self, basis=whitening(design, self.n_taps, self.sample_s))
         if self.predict != "wiener" or self.crane_steps == 0:
             return self
         from .. import prediction
@@ -235,6 +278,16 @@ class ModelBased(Controller):
             design.omega_max,
         )
         return dataclasses.replace(self, wiener=StaticTable(table))
+
+    def design_value(self, name, value, design: Design):
+        """``taps = "wiener"`` (predict = "fir"): the optimal linear predictor of the crane-tip
+        rate over the crane channel's delay for the design sea state."""
+        if name == "taps" and self.predict != "fir":
+            raise ValueError("controller.taps: a setting of predict = 'fir' only")
+        if name != "taps" or not is_wiener(value):
+            return value
+        tau = self.crane_steps * design.dt + self.sample_s  # the newest tap is Δ older
+        return wiener_taps(design, tau, self.n_taps, self.sample_s)
 
     def _wiener_table(self):
         """The Wiener predictor's [m, 4, p] coefficients when it is in use, else None."""
@@ -299,8 +352,8 @@ class ModelBased(Controller):
         jerk = (meas.wdd - state.wdd_prev) / period
         taps = state.taps
         om2 = jnp.maximum(-s_wa / s_ww, 1e-4)
-        if self.predict in ("harmonic", "wiener") and tau > 0:
-            # (wiener: until its history holds real measurements, from t = τ + history_s)
+        if self.predict in ("harmonic", "wiener", "fir") and tau > 0:
+            # (wiener, fir: until their history holds real measurements, from t = τ + history_s)
             om = jnp.sqrt(om2)
             c, s = jnp.cos(om * tau), jnp.sin(om * tau)
             w = meas.w * c + meas.wd / om * s
@@ -315,6 +368,19 @@ class ModelBased(Controller):
             )
         else:
             crane = (meas.w, meas.wd, meas.wdd, jerk)
+        fir = state.fir
+        if fir and tau > 0:
+            m = sample_steps(self.sample_s, dt, self.control_every)
+            i = sample_phase(t, dt, m)
+            lines = [tap_line(r, now, i, m) for r, now in zip(fir, meas, strict=True)]
+            fir = tuple(r for r, _ in lines)
+            # the taps weigh t − jΔ, j = 1 … p, all interpolated alike (see the class doc)
+            w, wd, wdd = (params.taps @ at[1:] for _, at in lines)
+            full = tau + (self.n_taps + 1) * self.sample_s  # real readings from then on
+            beta = jnp.clip((t - full) / FIR_BLEND_S, 0.0, 1.0)
+            crane = jax.tree.map(
+                lambda a, b: beta * a + (1.0 - beta) * b, (w, wd, wdd, -om2 * wd), crane
+            )
         table = self._wiener_table()
         if table is not None:
             m, _, p = table.shape
@@ -325,7 +391,7 @@ class ModelBased(Controller):
             crane = jax.tree.map(
                 lambda a, b: jnp.where(ready, a, b), (c[0], c[1], c[2], c[3]), crane
             )
-        return (crane, om2), CraneFilterState(meas.wdd, s_ww, s_wa, taps)
+        return (crane, om2), CraneFilterState(meas.wdd, s_ww, s_wa, taps, fir)
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
         rho = self.relative_degree(plant)
@@ -368,7 +434,14 @@ class ModelBased(Controller):
 
     def transforms(self):
         # NGPC's horizon: the Taylor prediction is only meaningful over a few seconds
-        return {"horizon": ("bounded", 0.01, 5.0)}
+        out: dict = {"horizon": ("bounded", 0.01, 5.0)}
+        if self.predict == "fir":
+            out["taps"] = taps_transform(self.tune_basis, self.basis)
+        return out
+
+    def tunable(self):
+        # the taps are a leaf of the fir predictor only (empty for the others)
+        return tuple(n for n in self.Params._fields if n != "taps" or self.predict == "fir")
 
     def law(self, params, e, rho):
         raise NotImplementedError
@@ -377,6 +450,7 @@ class ModelBased(Controller):
 class FLPDParams(NamedTuple):
     poles: jax.Array  # [ρ] real closed-loop poles [1/s] (negated: positive values)
     forget_s: jax.Array  # forgetting time of the crane-tip frequency estimate [s] (ModelBased)
+    taps: jax.Array  # [history_s / sample_s] the fir predictor's taps ([0] for the others)
 
 
 @dataclass(frozen=True)
@@ -389,7 +463,7 @@ class FeedbackLinearisingPD(ModelBased):
     def default_params(self, plant, dt):
         rho = self.relative_degree(plant)
         d = plant.equivalent_mass.dtype
-        return FLPDParams(jnp.full((rho,), 8.0, d), self.forget_default(d))
+        return FLPDParams(jnp.full((rho,), 8.0, d), self.forget_default(d), self.taps_default(d))
 
     def law(self, params, e, rho):
         # Π (s + p_i) = s^ρ + Σ k_i s^i ; v = −Σ k_i e^(i)
@@ -408,6 +482,7 @@ class SMCParams(NamedTuple):
     phi: jax.Array  # boundary layer [units of s]
     eta: jax.Array  # linear reaching gain [1/s]
     forget_s: jax.Array  # forgetting time of the crane-tip frequency estimate [s] (ModelBased)
+    taps: jax.Array  # [history_s / sample_s] the fir predictor's taps ([0] for the others)
 
 
 @dataclass(frozen=True)
@@ -428,7 +503,7 @@ class SMC(ModelBased):
     def default_params(self, plant, dt):
         d = plant.equivalent_mass.dtype
         gains = (jnp.asarray(v, d) for v in (10.0, 0.5, 0.05, 5.0))
-        return SMCParams(*gains, self.forget_default(d))
+        return SMCParams(*gains, self.forget_default(d), self.taps_default(d))
 
     def sliding(self, params, e, rho):
         c = sliding_coefficients(params.lam, rho)
@@ -442,6 +517,7 @@ class SMC(ModelBased):
 class NGPCParams(NamedTuple):
     horizon: jax.Array  # T [s]
     forget_s: jax.Array  # forgetting time of the crane-tip frequency estimate [s] (ModelBased)
+    taps: jax.Array  # [history_s / sample_s] the fir predictor's taps ([0] for the others)
 
 
 @dataclass(frozen=True)
@@ -454,7 +530,7 @@ class NGPC(ModelBased):
 
     def default_params(self, plant, dt):
         d = plant.equivalent_mass.dtype
-        return NGPCParams(jnp.asarray(0.3, d), self.forget_default(d))
+        return NGPCParams(jnp.asarray(0.3, d), self.forget_default(d), self.taps_default(d))
 
     def law(self, params, e, rho):
         return -_dot(ngpc_gain(params.horizon, rho, self.order), e)
@@ -468,6 +544,7 @@ class SMCNGPCParams(NamedTuple):
     eta: jax.Array  # SMC's linear reaching gain [1/s]: acts only through blend > 0
     blend: jax.Array  # β in [0, 1]: the linear part's share that is SMC's (0: all NGPC's)
     forget_s: jax.Array  # forgetting time of the crane-tip frequency estimate [s] (ModelBased)
+    taps: jax.Array  # [history_s / sample_s] the fir predictor's taps ([0] for the others)
 
 
 @dataclass(frozen=True)
@@ -485,7 +562,7 @@ class SMCNGPC(ModelBased):
     def default_params(self, plant, dt):
         d = plant.equivalent_mass.dtype
         gains = (jnp.asarray(v, d) for v in (0.3, 10.0, 0.5, 0.05, 5.0, 0.0))
-        return SMCNGPCParams(*gains, self.forget_default(d))
+        return SMCNGPCParams(*gains, self.forget_default(d), self.taps_default(d))
 
     def transforms(self):
         return {**super().transforms(), "blend": ("bounded", 0.0, 1.0)}
@@ -494,7 +571,7 @@ class SMCNGPC(ModelBased):
         # blend's default 0 is its bound, where the tuner's logistic transform cannot start,
         # and eta acts only through it: both are tuned when [tune] params names them (with
         # blend started inside (0, 1))
-        return tuple(n for n in self.Params._fields if n not in ("blend", "eta"))
+        return tuple(n for n in super().tunable() if n not in ("blend", "eta"))
 
     def law(self, params, e, rho):
         c = sliding_coefficients(params.lam, rho)
