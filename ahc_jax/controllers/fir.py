@@ -52,6 +52,7 @@ TUNE_BASES = ("taps", "whitened")
 
 
 def check_tune_basis(v) -> None:
+    """ValueError naming ``controller.tune_basis`` unless ``v`` is one of :data:`TUNE_BASES`."""
     if v not in TUNE_BASES:
         raise ValueError(f"controller.tune_basis = {v!r}: use 'taps' or 'whitened'")
 
