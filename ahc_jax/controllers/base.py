@@ -236,13 +236,12 @@ def shift_in(register, now, phase):
 
 
 def tap_line(register, now, phase, m: int):
-    """(the register with ``now`` shifted in, the signal at t − jΔ for j = 0 … p−1): tap 0 is
-    ``now`` and tap j ≥ 1 lies between the samples register[j] and register[j − 1], phase/m of
-    the way to the newer, so a filter of them is continuous in time (the FIR predictors)."""
+    """(the register [p] with ``now`` shifted in, the signal at t − jΔ for j = 1 … p−1): t − jΔ
+    lies between the samples register[j] and register[j − 1], phase/m of the way to the newer,
+    so a filter of them is continuous in time (the FIR predictors)."""
     register = shift_in(register, now, phase)
     alpha = phase.astype(now.dtype) / m  # fraction of Δ since the last sample
-    at = (1.0 - alpha) * register[1:] + alpha * register[:-1]
-    return register, jnp.concatenate([now[None], at])
+    return register, (1.0 - alpha) * register[1:] + alpha * register[:-1]
 
 
 class StaticTable:

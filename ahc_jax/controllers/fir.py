@@ -77,13 +77,19 @@ def wiener_taps(design: Design, tau: float, n_taps: int, sample_s: float):
     return prediction.fir_taps(sea, tau, n_taps, sample_s, design.omega_max)
 
 
-def whitening(design: Design, n_taps: int, sample_s: float) -> StaticTable:
-    """``tune_basis = "whitened"``: the basis W (taps = W θ) of the design sea state's crane-tip
-    rate (:func:`ahc_jax.prediction.fir_whitening`)."""
+def designed_taps(ctrl, design: Design):
+    """``designed`` of a controller with FIR taps (``n_taps``, ``sample_s``, ``tune_basis``,
+    ``basis``, ``control_every``): its sampling checked against the control period, and with
+    ``tune_basis = "whitened"`` the basis W of the design sea state's crane-tip rate
+    (:func:`ahc_jax.prediction.fir_whitening`) set."""
+    sample_steps(ctrl.sample_s, design.dt, ctrl.control_every)
+    if ctrl.tune_basis != "whitened":
+        return ctrl
     from .. import prediction
 
     sea = design.sea("tune_basis = 'whitened'")
-    return StaticTable(prediction.fir_whitening(sea, n_taps, sample_s, design.omega_max))
+    w = prediction.fir_whitening(sea, ctrl.n_taps, ctrl.sample_s, design.omega_max)
+    return dataclasses.replace(ctrl, basis=StaticTable(w))
 
 
 def taps_transform(tune_basis: str, basis: StaticTable | None):
@@ -134,10 +140,7 @@ class FIRFeedforward(Controller):
     def designed(self, design: Design) -> FIRFeedforward:
         """Checks the sampling against the control period; ``tune_basis = "whitened"``: the
         whitening basis of the design sea state's crane-tip rate."""
-        sample_steps(self.sample_s, design.dt, self.control_every)
-        if self.tune_basis != "whitened":
-            return self
-        return dataclasses.replace(self, basis=whitening(design, self.n_taps, self.sample_s))
+        return designed_taps(self, design)
 
     def design_value(self, name, value, design: Design):
         """``taps = "wiener"``: the optimal linear predictor of the crane-tip rate over the
@@ -162,8 +165,11 @@ class FIRFeedforward(Controller):
         the plain feedforward's until the history is full (the module doc's start-up)."""
         m = sample_steps(self.sample_s, dt, self.control_every)
         i = sample_phase(t, dt, m)
+        # tap 0 is the present reading, tap j ≥ 1 the signal jΔ ago
         wd_hist, wd_at = tap_line(state.wd, meas.wd, i, m)
         wdd_hist, wdd_at = tap_line(state.wdd, meas.wdd, i, m)
+        wd_at = jnp.concatenate([meas.wd[None], wd_at])
+        wdd_at = jnp.concatenate([meas.wdd[None], wdd_at])
         beta = jnp.minimum(t / (self.n_taps * self.sample_s), 1.0)  # the history filled
         v = beta * (params.taps @ wd_at) + (1.0 - beta) * meas.wd
         a = beta * (params.taps @ wdd_at) + (1.0 - beta) * meas.wdd

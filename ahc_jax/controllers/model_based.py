@@ -48,10 +48,10 @@ from .base import (
 )
 from .fir import (
     check_tune_basis,
+    designed_taps,
     is_wiener,
     plain_taps,
     taps_transform,
-    whitening,
     wiener_taps,
 )
 
@@ -259,10 +259,7 @@ class ModelBased(Controller):
         designed for the design sea state; ``fir``: the sampling checked, and the whitened
         basis (``tune_basis = "whitened"``) of that sea."""
         if self.predict == "fir":
-            sample_steps(self.sample_s, design.dt, self.control_every)
-            if self.tune_basis != "whitened":
-                return self
-            return dataclasses.replace(self, basis=whitening(design, self.n_taps, self.sample_s))
+            return designed_taps(self, design)
         if self.predict != "wiener" or self.crane_steps == 0:
             return self
         from .. import prediction
@@ -375,7 +372,7 @@ class ModelBased(Controller):
             lines = [tap_line(r, now, i, m) for r, now in zip(fir, meas, strict=True)]
             fir = tuple(r for r, _ in lines)
             # the taps weigh t − jΔ, j = 1 … p, all interpolated alike (see the class doc)
-            w, wd, wdd = (params.taps @ at[1:] for _, at in lines)
+            w, wd, wdd = (params.taps @ at for _, at in lines)
             full = tau + (self.n_taps + 1) * self.sample_s  # real readings from then on
             beta = jnp.clip((t - full) / FIR_BLEND_S, 0.0, 1.0)
             crane = jax.tree.map(
