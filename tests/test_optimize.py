@@ -111,6 +111,32 @@ def test_smc_with_the_fir_crane_predictor_gradient_matches_finite_differences():
     np.testing.assert_allclose(g_rev, fd, rtol=1e-5, atol=1e-10)
 
 
+def test_smc_fir_crane_predictor_under_the_float32_adjoint():
+    """The shipped SMC + FIR-predictor tune runs its gradients through the float32 adjoint: in
+    the whitened basis (Wiener taps of alternating sign, Σ|h| in the hundreds for a long
+    history, summed in float32) the gradient w.r.t. λ, η and the taps stays within 1e-3 of
+    the float64 adjoint's, and the loss is the float64 rollout's."""
+    fir = {**SMC, "predict": "fir", "history_s": 2.0, "sample_s": 0.25, "taps": "wiener"}
+    fir["tune_basis"] = "whitened"
+    loss = LossSpec.make("rms_payload_heave", {"rms_u": 0.001})
+    grads = {}
+    for adjoint in ("same", "float32"):
+        sc = _sc(fir, t_final=6.0, delay=1.0)
+        sc = scn.Scenario("test", {**sc.raw, "sim": {**sc.raw["sim"], "adjoint": adjoint}})
+        scn.validate(sc)
+        obj = make_objective(sc, ["lam", "eta", "taps"], loss, n_members=2)
+        theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+        grads[adjoint] = jax.jit(value_and_grad(obj, "reverse"))(theta, jax.random.key(2), 10.0)
+    (v64, _), g64 = grads["same"]
+    (v32, _), g32 = grads["float32"]
+    assert float(v32) == pytest.approx(float(v64), rel=1e-12)  # up to the compiled sum's order
+    assert g64.size == 10 and np.all(np.abs(np.asarray(g64)) > 1e-8)
+    # each entry against the gradient's norm, as the entries differ by an order of magnitude;
+    # measured 1.3e-4
+    err = np.abs(np.asarray(g32) - np.asarray(g64)) / np.linalg.norm(np.asarray(g64))
+    assert float(np.max(err)) < 1e-3
+
+
 def test_startup_metrics_are_those_of_the_run_before_the_window():
     """``startup_*`` metrics (SimSpec.startup, a second set of accumulators) equal those of a
     run whose window is [0, t_eval_start), and leave the window's own unchanged; a loss that
