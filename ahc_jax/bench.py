@@ -420,32 +420,37 @@ import json, sys, time
 import jax, numpy as np
 import ahc_jax
 from ahc_jax import scenario as scn
+from ahc_jax.bench import fastest_in_turn
 from sweeps.engine import make_runner, member_keys, run_members
-n, t_final = int(sys.argv[1]), float(sys.argv[2])
+n, t_final, rounds = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
 sc = scn.load("jonswap-hs3-tp9").with_overrides(
     controller={"type": "smc+ngpc", "output": "payload", "predict": "harmonic"},
     sim={"t_final": t_final})
 b = scn.build(sc, record=False)
 keys = member_keys(0, n)
 sea = scn.sea_state(sc)
-out = {"devices": len(jax.devices())}
+out = {"devices": len(jax.devices()), "rounds": rounds}
+calls = {}
 for d in (1, len(jax.devices())):
     r = make_runner(sc, jax.devices()[:d])
-    run_members(r, b.plant, b.ctrl_params, sea, keys, n)  # compile + warm-up
-    t0 = time.perf_counter()
-    m = run_members(r, b.plant, b.ctrl_params, sea, keys, n)
-    out[f"run_s_{d}"] = time.perf_counter() - t0
+    m = run_members(r, b.plant, b.ctrl_params, sea, keys, n)  # compile + warm-up
     out[f"ok_{d}"] = float(np.mean(m["status"] == 0))
+    calls[d] = lambda r=r: run_members(r, b.plant, b.ctrl_params, sea, keys, n)
+# the fastest of `rounds` calls of each, in turn, as for the forward passes (one call of each
+# gave 1.36-3.06x over the runs recorded in docs/performance.md)
+for d, t in fastest_in_turn(calls, rounds).items():
+    out[f"run_s_{d}"] = t
 out["speedup"] = out["run_s_1"] / out[f"run_s_{len(jax.devices())}"]
 out["traj_steps_per_s_1"] = n * round(t_final / 1e-3) / out["run_s_1"]
 print(json.dumps(out))
 """
 
 
-def time_devices(n_devices=2, n_traj=64, t_final=10.0) -> dict:
+def time_devices(n_devices=2, n_traj=64, t_final=10.0, rounds=3) -> dict:
     """The sweep engine (SMC+NGPC, harmonic prediction, JONSWAP, 1 s delay) on 1 device and on
     ``n_devices`` host devices (XLA_FLAGS=--xla_force_host_platform_device_count), in a child
-    process: the device count is fixed when JAX starts."""
+    process: the device count is fixed when JAX starts. Each the fastest of ``rounds`` calls,
+    in turn (:func:`fastest_in_turn`)."""
     import subprocess
     import sys
 
@@ -456,7 +461,7 @@ def time_devices(n_devices=2, n_traj=64, t_final=10.0) -> dict:
         "JAX_PLATFORMS": "cpu",
     }
     r = subprocess.run(
-        [sys.executable, "-c", DEVICE_SCRIPT, str(n_traj), str(t_final)],
+        [sys.executable, "-c", DEVICE_SCRIPT, str(n_traj), str(t_final), str(rounds)],
         capture_output=True,
         text=True,
         env=env,

@@ -268,6 +268,20 @@ def test_bench_json_contract_and_devices_agree():
     assert out["recompiled_on_new_params"] is False and out["status_ok_fraction"] == 1.0
 
 
+def test_bench_sweep_engine_on_two_devices_times_each_in_turn():
+    """The bench's sweep-engine figure (bench.time_devices, a child process with two host
+    devices): every member runs on one device and on two, each timed as the fastest of the
+    rounds, and the speed-up is the ratio of those two timings."""
+    from ahc_jax import bench
+
+    out = bench.time_devices(2, n_traj=4, t_final=0.2, rounds=2)
+    assert "error" not in out, out
+    assert out["devices"] == 2 and out["rounds"] == 2
+    assert out["ok_1"] == out["ok_2"] == 1.0
+    assert out["run_s_1"] > 0 and out["run_s_2"] > 0
+    assert out["speedup"] == pytest.approx(out["run_s_1"] / out["run_s_2"], rel=1e-12)
+
+
 def test_command_line_keeps_compiled_rollouts_in_its_cache(tmp_path):
     """The command line's persistent compilation cache (host.use_compilation_cache): by default
     (with the user's own minimum compile time, 0 s, respected) the first `ahc simulate` writes
