@@ -416,7 +416,7 @@ def run(
 
 
 DEVICE_SCRIPT = """
-import json, sys, time
+import json, sys
 import jax, numpy as np
 import ahc_jax
 from ahc_jax import scenario as scn
@@ -437,7 +437,7 @@ for d in (1, len(jax.devices())):
     out[f"ok_{d}"] = float(np.mean(m["status"] == 0))
     calls[d] = lambda r=r: run_members(r, b.plant, b.ctrl_params, sea, keys, n)
 # the fastest of `rounds` calls of each, in turn, as for the forward passes (one call of each
-# gave 1.36-3.06x over the runs recorded in docs/performance.md)
+# gave 1.01-3.06x over the runs recorded in docs/performance.md)
 for d, t in fastest_in_turn(calls, rounds).items():
     out[f"run_s_{d}"] = t
 out["speedup"] = out["run_s_1"] / out[f"run_s_{len(jax.devices())}"]
