@@ -81,9 +81,13 @@ CASES: list[tuple[str, dict, Any, Any, float | None, str]] = [
     # and over a wider spread (the four corners of winch gain ±25 % × winch time constant
     # ±25 %; jonswap-tp9-delay-wide.toml), off the delay's λ edge, run on the nominal plant
     ("smc-wide-js9-delay", _js(9.0), 1.0, "smc-payload-harmonic-js9-delay-wide", None, "-"),
-    # SMC with the tunable FIR crane-tip predictor, its gains and 32 taps tuned together
-    # (jonswap-tp9-delay-smc-fir.toml)
+    # SMC with the tunable FIR crane-tip predictor, its gains and 32 taps tuned together on
+    # Tp 9 s (jonswap-tp9-delay-smc-fir.toml) and on a mix of Tp 6 s and 9 s
+    # (jonswap-mixed-delay-smc-fir.toml)
     ("smc-fir-tuned-js9-delay", _js(9.0), 1.0, "smc-payload-fir-js9-delay", None, "-"),
+    ("smc-fir-tuned-js6-delay", _js(6.0), 1.0, "smc-payload-fir-js9-delay", None, "-"),
+    ("smc-fir-mixed-js9-delay", _js(9.0), 1.0, "smc-payload-fir-mixed-delay", None, "-"),
+    ("smc-fir-mixed-js6-delay", _js(6.0), 1.0, "smc-payload-fir-mixed-delay", None, "-"),
     ("smc-tuned-wiener-js9-delay", _js(9.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     ("smc-tuned-wiener-js6-delay", _js(6.0), 1.0, "smc-payload-wiener-js9-delay", None, "-"),
     # crane-tip feedforward through a 32-tap FIR predictor: the spectrum's optimal predictor

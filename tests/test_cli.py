@@ -167,6 +167,11 @@ def test_a_law_that_amplifies_the_heave_is_reported(tmp_path, capsys):
         ({"type": "smc+ngpc", "blend": 1.5}, r"blend = 1.5: must be within \[0, 1\]"),
         ({"type": "smc", "delay_steps": -5}, r"delay_steps = -5: must be an integer >= 0"),
         ({"type": "smc", "u_limit": -1.0}, r"u_limit = -1.0: must be > 0"),
+        (
+            {"type": "smc", "predict": "fir", "fir_blend_s": -0.5},
+            r"^\[controller\] fir_blend_s = -0.5: must be >= 0$",
+        ),
+        ({"type": "smc", "fir_blend_s": "x"}, r"fir_blend_s = 'x': must be >= 0"),
     ],
 )
 def test_gains_outside_their_domain_are_refused(table, needle):

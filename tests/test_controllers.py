@@ -544,16 +544,23 @@ def _crane_predicted(ctrl, cp, plant, t, w, wd, wdd, dt):
     return [np.asarray(o) for o in jax.lax.scan(body, fs, xs)[1]]
 
 
-def test_fir_crane_predictor_taps_are_exact_delays_and_start_from_the_harmonic():
+@pytest.mark.parametrize("blend", [0.0, 0.25, 2.0])
+def test_fir_crane_predictor_taps_are_exact_delays_and_start_from_the_harmonic(blend):
     """predict = "fir" (model_based.py): tap j reads w, ẇ and ẅ of t − (j + 1)Δ, exactly for
-    readings linear in time, once the history holds readings and the blend is over; w⃛ is
-    −ω̂² ẇ̂; before the history holds readings (t < τ + (p + 1)Δ) the prediction is the
-    harmonic predictor's, whatever the taps."""
-    from ahc_jax.controllers.model_based import FIR_BLEND_S
-
+    readings linear in time, once the history holds readings and the blend (``fir_blend_s``,
+    0: at once) is over; w⃛ is −ω̂² ẇ̂; before the history holds readings (t < τ + (p + 1)Δ)
+    the prediction is the harmonic predictor's, whatever the taps; in between the two mix
+    linearly."""
     plant = pl.make_params()
     dt, d, p, n = 1e-3, 0.02, 4, 20
-    ctrl = SMC(output="payload", predict="fir", history_s=p * d, sample_s=d, delay_steps=n)
+    ctrl = SMC(
+        output="payload",
+        predict="fir",
+        history_s=p * d,
+        sample_s=d,
+        delay_steps=n,
+        fir_blend_s=blend,
+    )
     cp = ctrl.default_params(plant, dt)
     assert cp.taps.shape == (p,) and ctrl.tunable()[-1] == "taps"
     t = np.arange(2600) * dt
@@ -566,9 +573,16 @@ def test_fir_crane_predictor_taps_are_exact_delays_and_start_from_the_harmonic()
         out = _crane_predicted(ctrl, cp._replace(taps=taps), plant, t, *reads, dt)
         for got, want in zip(out, ref, strict=True):
             np.testing.assert_array_equal(got[t < full], want[t < full])
-        on = t >= full + FIR_BLEND_S
-        for got, (c0, c1) in zip(out[:3], ((0.2, 0.5), (0.3, 0.7), (-1.0, 2.0)), strict=True):
-            np.testing.assert_allclose(got[on], (c0 + c1 * (t - (j + 1) * d))[on], atol=1e-12)
+        on = t >= full + blend
+        lines = ((0.2, 0.5), (0.3, 0.7), (-1.0, 2.0))
+        for got, want, (c0, c1) in zip(out[:3], ref[:3], lines, strict=True):
+            fir = c0 + c1 * (t - (j + 1) * d)
+            np.testing.assert_allclose(got[on], fir[on], atol=1e-12)
+            mid = (t >= full) & ~on
+            beta = (t[mid] - full) / blend if blend else 1.0
+            np.testing.assert_allclose(
+                got[mid], beta * fir[mid] + (1 - beta) * want[mid], rtol=1e-9, atol=1e-9
+            )
         np.testing.assert_allclose(out[3][on], -out[4][on] * out[1][on], rtol=1e-12)
 
 

@@ -99,8 +99,8 @@ def test_fir_taps_gradient_matches_finite_differences():
 
 def test_smc_with_the_fir_crane_predictor_gradient_matches_finite_differences():
     """SMC with the tunable FIR crane-tip predictor: the gradients w.r.t. λ and the 4 taps
-    (which act from t = τ + 5Δ on, blended in over 2 s) agree between the modes and with
-    central differences."""
+    (which act from t = τ + 5Δ on, blended in over the default 0.25 s) agree between the modes
+    and with central differences."""
     fir = {**SMC, "predict": "fir", "history_s": 0.4, "sample_s": 0.1, "taps": "wiener"}
     loss = LossSpec.make("rms_payload_heave")
     obj = make_objective(_sc(fir, t_final=3.5), ["lam", "taps"], loss, n_members=2)

@@ -102,7 +102,6 @@ def switch(s, phi, kind: str):
 
 
 PREDICTORS = ("none", "taylor", "harmonic", "wiener", "fir")
-FIR_BLEND_S = 2.0  # s: the fir predictor takes over from the harmonic one over this time
 
 
 class ModelState(NamedTuple):
@@ -154,7 +153,10 @@ class ModelBased(Controller):
     predictor of the design sea's crane-tip rate over τ + Δ, and ``tune_basis = "whitened"``
     lets a tuner move them in that sea's whitened coordinates. Until the history holds
     readings (t < τ + (p + 1)Δ) the prediction is the harmonic one's, and the filter takes
-    over from it in ``FIR_BLEND_S``: its soft start. The crane tip is predicted over its own
+    over from it linearly over ``fir_blend_s`` (0: at once). Its default is one 0.25 s sample:
+    the 2 s of the first version left the tuned set's payload heaving up to 0.50 m in 10–12 s,
+    while the harmonic prediction still weighed in, against 0.22 m with 0.25 s and 0.21 m from
+    12 s on (docs/tuning.md, thirty-third session). The crane tip is predicted over its own
     channel's delay (``crane_delay_steps``; −1: ``delay_steps``).
     """
 
@@ -165,6 +167,7 @@ class ModelBased(Controller):
     crane_delay_steps: int = -1
     history_s: float = 8.0
     sample_s: float = 0.2
+    fir_blend_s: float = 0.25  # predict = "fir": the filter takes over over this time [s]
     smith: str = "transition"  # "plain": x̂ = x_model + δ(t − τ); "transition": + Φ(τ) δ(t − τ)
     wiener: StaticTable | None = None  # [m, 4, p] (predict = "wiener": see :meth:`designed`)
     tune_basis: str = "taps"  # predict = "fir": what a tuner moves, the taps or "whitened" θ
@@ -201,6 +204,9 @@ class ModelBased(Controller):
             )
         check_positive("history_s", self.history_s)
         check_positive("sample_s", self.sample_s)
+        b = self.fir_blend_s
+        if isinstance(b, bool) or not isinstance(b, (int, float)) or not b >= 0:
+            raise ValueError(f"controller.fir_blend_s = {b!r}: must be >= 0")
         check_tune_basis(self.tune_basis)
 
     @property
@@ -374,7 +380,10 @@ class ModelBased(Controller):
             # the taps weigh t − jΔ, j = 1 … p, all interpolated alike (see the class doc)
             w, wd, wdd = (params.taps @ at for _, at in lines)
             full = tau + (self.n_taps + 1) * self.sample_s  # real readings from then on
-            beta = jnp.clip((t - full) / FIR_BLEND_S, 0.0, 1.0)
+            if self.fir_blend_s > 0:
+                beta = jnp.clip((t - full) / self.fir_blend_s, 0.0, 1.0)
+            else:
+                beta = jnp.where(t >= full, 1.0, 0.0)
             crane = jax.tree.map(
                 lambda a, b: beta * a + (1.0 - beta) * b, (w, wd, wdd, -om2 * wd), crane
             )
