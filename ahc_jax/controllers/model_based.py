@@ -153,10 +153,11 @@ class ModelBased(Controller):
     predictor of the design sea's crane-tip rate over τ + Δ, and ``tune_basis = "whitened"``
     lets a tuner move them in that sea's whitened coordinates. Until the history holds
     readings (t < τ + (p + 1)Δ) the prediction is the harmonic one's, and the filter takes
-    over from it linearly over ``fir_blend_s`` (0: at once). Its default is one 0.25 s sample:
-    the 2 s of the first version left the tuned set's payload heaving up to 0.50 m in 10–12 s,
-    while the harmonic prediction still weighed in, against 0.22 m with 0.25 s and 0.21 m from
-    12 s on (docs/tuning.md, thirty-third session). The crane tip is predicted over its own
+    over from it linearly over ``fir_blend_s`` (0: at once). Its default, 0.25 s, is one
+    sample of the shipped configs' filter: with the 2 s of the first version the thirty-second
+    session's tuned set left the payload heaving up to 0.50 m in 10–12 s on Tp 9 s, while the
+    harmonic prediction still weighed in, against 0.22 m with 0.25 s and 0.21 m from 12 s on
+    (docs/tuning.md, thirty-third session). The crane tip is predicted over its own
     channel's delay (``crane_delay_steps``; −1: ``delay_steps``).
     """
 
