@@ -157,13 +157,13 @@ def _gains(b, source=None) -> str:
     ]
     c = b.controller
     # the predictors' tables are not printed, nor the sampled history's settings of a
-    # model-based controller without one
+    # model-based controller without one, nor the fir predictor's of the other predictors
     pred = getattr(c, "predict", None)
     skip = {"wiener", "basis"}
     if pred not in (None, "wiener", "fir"):
         skip |= {"history_s", "sample_s"}
     if pred not in (None, "fir"):
-        skip.add("tune_basis")
+        skip |= {"tune_basis", "fir_blend_s"}
     static = {
         k: v
         for k, v in vars(c).items()

@@ -1368,7 +1368,8 @@ def test_shipped_tuned_gains_are_valid_scenarios():
     assert names
     for n in names:
         ctrl, plant, source = rp.tuned(n)
-        if n == "fir-mixed-delay":  # tuned over two seas, and its provenance says which
+        if n in ("fir-mixed-delay", "smc-payload-fir-mixed-delay"):  # tuned over two seas,
+            # and its provenance says which
             assert "over a mix of the sea states tp 6.0; tp 9.0;" in source
         if n == "smc-payload-harmonic-js9-delay-robust":  # tuned over four true plants
             assert (
@@ -1382,6 +1383,9 @@ def test_shipped_tuned_gains_are_valid_scenarios():
         b = scn.build(sc, record=False)
         assert plant["max_winch_speed"] == 4.0 and "ahc tune" in source
         assert getattr(b.controller, "u_limit", 4.0) == 4.0  # the model-based laws know it
+        # the fir predictor's own settings are printed for it alone
+        fir = getattr(b.controller, "predict", None) == "fir"
+        assert ("fir_blend_s=0.25" in rp._gains(b, source)) == fir
         tuned = [k for k in b.ctrl_params._fields if k in ctrl]
         assert tuned
         for k in tuned:
