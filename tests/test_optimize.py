@@ -120,9 +120,9 @@ def test_smc_fir_crane_predictor_under_the_float32_adjoint():
     fir["tune_basis"] = "whitened"
     loss = LossSpec.make("rms_payload_heave", {"rms_u": 0.001})
     grads = {}
+    base = _sc(fir, t_final=6.0, delay=1.0)
     for adjoint in ("same", "float32"):
-        sc = _sc(fir, t_final=6.0, delay=1.0)
-        sc = scn.Scenario("test", {**sc.raw, "sim": {**sc.raw["sim"], "adjoint": adjoint}})
+        sc = base.with_overrides(sim={"adjoint": adjoint})
         scn.validate(sc)
         obj = make_objective(sc, ["lam", "eta", "taps"], loss, n_members=2)
         theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))

@@ -201,10 +201,12 @@ def domain_text(lo: float, hi: float) -> str:
     return f">= {lo:g}" if hi == math.inf else f"within [{lo:g}, {hi:g}]"
 
 
-def check_positive(name: str, v) -> None:
-    """ValueError naming ``controller.<name>`` unless ``v`` is a number > 0."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-        raise ValueError(f"controller.{name} = {v!r}: must be > 0")
+def check_positive(name: str, v, strict: bool = True) -> None:
+    """ValueError naming ``controller.<name>`` unless ``v`` is a number > 0 (``strict``), or
+    >= 0."""
+    number = not isinstance(v, bool) and isinstance(v, (int, float))
+    if not (number and (v > 0 if strict else v >= 0)):
+        raise ValueError(f"controller.{name} = {v!r}: must be {'>' if strict else '>='} 0")
 
 
 def check_control_every(v) -> None:

@@ -205,9 +205,7 @@ class ModelBased(Controller):
             )
         check_positive("history_s", self.history_s)
         check_positive("sample_s", self.sample_s)
-        b = self.fir_blend_s
-        if isinstance(b, bool) or not isinstance(b, (int, float)) or not b >= 0:
-            raise ValueError(f"controller.fir_blend_s = {b!r}: must be >= 0")
+        check_positive("fir_blend_s", self.fir_blend_s, strict=False)
         check_tune_basis(self.tune_basis)
 
     @property
