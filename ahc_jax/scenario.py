@@ -10,6 +10,7 @@ import copy
 import dataclasses
 import difflib
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -187,31 +188,88 @@ class Scenario:
         return Scenario(self.name, raw, self.base_dir)
 
 
-def load(source: str | Path) -> Scenario:
-    """A built-in scenario by name, or a TOML file path."""
-    src = str(source)
+#: the top-level key by which a scenario file starts from another (a path relative to the
+#: file, or a built-in name): its sections are the other's, key by key, with this file's on top
+EXTENDS = "extends"
+
+
+def _read(src: str, where: str) -> tuple[str, Path, str]:
+    """The TOML text of a built-in scenario or a file, its directory and its name."""
     if src in BUILTIN:
         text = resources.files("ahc_jax.scenarios").joinpath(f"{src}.toml").read_text()
-        base = Path.cwd()
-        name = src
-    else:
-        path = Path(src)
-        if not path.exists():
-            raise ScenarioError(
-                f"scenario '{src}': no such file or built-in scenario (built-ins: {', '.join(BUILTIN)})"
-            )
-        if not path.is_file():
-            raise ScenarioError(f"scenario '{src}': not a file")
-        try:
-            text = path.read_text()
-        except (OSError, UnicodeDecodeError) as e:
-            raise ScenarioError(f"scenario '{src}': cannot be read ({e})") from None
-        base = path.resolve().parent
-        name = path.stem
+        return text, Path.cwd(), src
+    path = Path(src)
+    if not path.exists():
+        raise ScenarioError(
+            f"{where}: no such file or built-in scenario (built-ins: {', '.join(BUILTIN)})"
+        )
+    if not path.is_file():
+        raise ScenarioError(f"{where}: not a file")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError(f"{where}: cannot be read ({e})") from None
+    return text, path.resolve().parent, path.stem
+
+
+def merge(base: dict, over: dict) -> dict:
+    """``over``'s sections on top of ``base``'s, key by key (a key's value, an inline table
+    too, replaces the base's whole). A [wave] or [controller] whose ``type`` differs from the
+    base's replaces that section whole: the base's keys belong to the other type."""
+    out = {s: dict(v) if isinstance(v, dict) else v for s, v in base.items()}
+    for s, v in over.items():
+        b = out.get(s)
+        if not (isinstance(v, dict) and isinstance(b, dict)):
+            out[s] = v
+        elif s in ("wave", "controller") and v.get("type", b.get("type")) != b.get("type"):
+            out[s] = dict(v)
+        else:
+            out[s] = b | v
+    return out
+
+
+def _rebase(raw: dict, src_dir: Path, dst_dir: Path) -> dict:
+    """``raw`` with its relative [wave] path, read from src_dir, made relative to dst_dir."""
+    wave = raw.get("wave")
+    if not (isinstance(wave, dict) and isinstance(wave.get("path"), str)):
+        return raw
+    p = Path(wave["path"])
+    if p.is_absolute() or src_dir == dst_dir:
+        return raw
+    return raw | {"wave": wave | {"path": os.path.relpath(src_dir / p, dst_dir)}}
+
+
+def _load_raw(src: str, base_dir: Path, chain: tuple[str, ...]) -> tuple[dict, Path, str]:
+    """The scenario at ``src`` (relative to base_dir) as a dict, its ``extends`` chain merged."""
+    builtin = src in BUILTIN
+    path = src if builtin or Path(src).is_absolute() else str(base_dir / src)
+    where = f"{EXTENDS} = {src!r} (in {Path(chain[-1]).name})" if chain else f"scenario '{src}'"
+    text, here, name = _read(path, where)
+    ident = src if builtin else str(Path(path).resolve())
+    if ident in chain:
+        loop = " -> ".join(Path(c).name for c in (*chain, ident))
+        raise ScenarioError(f"{where}: a cycle ({loop})")
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"scenario '{src}': invalid TOML: {e}") from None
+        raise ScenarioError(f"{where}: invalid TOML: {e}") from None
+    parent = raw.pop(EXTENDS, None)
+    if parent is None:
+        return raw, here, name
+    if not isinstance(parent, str) or not parent:
+        raise ScenarioError(
+            f"{EXTENDS} = {parent!r} (in {Path(path).name}): must be a scenario file path "
+            "(relative to that file) or a built-in name"
+        )
+    base, base_here, _ = _load_raw(parent, here, (*chain, ident))
+    return merge(_rebase(base, base_here, here), raw), here, name
+
+
+def load(source: str | Path) -> Scenario:
+    """A built-in scenario by name, or a TOML file path; a file's top-level ``extends = PATH``
+    starts it from another scenario (:func:`merge`), whose own ``extends`` is followed too.
+    ``raw`` is the merged scenario, so every output records what ran, not the chain."""
+    raw, base, name = _load_raw(str(source), Path.cwd(), ())
     sc = Scenario(name, raw, base)
     validate(sc)
     return sc

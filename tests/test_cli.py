@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ahc_jax import cli
+from ahc_jax import outputs as io
 from ahc_jax import scenario as scn
 
 METRIC_KEYS = [
@@ -83,6 +84,7 @@ BAD = [
     ("[sim]\nblock = 7.5\n", "block"),
     ("[model]\nwinch_speed = 1.0\n", "[model] winch_speed"),
     ("[model]\nequivalent_mass = -1.0\n", "[model] equivalent_mass"),
+    ('extends = "base.toml"\n', "extends = 'base.toml' (in s.toml)"),
 ]
 
 
@@ -112,6 +114,66 @@ def test_scenario_overrides_and_builtins():
         scn.load(name)
     with pytest.raises(scn.ScenarioError, match="no such file"):
         scn.load("nope.toml")
+
+
+def test_extends_starts_a_scenario_from_another(tmp_path):
+    """``extends``: the parent's sections key by key under the file's own, a chain followed,
+    a [wave] or [controller] of another type replacing the parent's, a record's path kept
+    pointing at the parent's file; raw is the merged scenario, the same (to its digest) as the
+    same scenario written out whole."""
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "rec.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
+    _toml(
+        tmp_path,
+        '[wave]\ntype = "record"\npath = "rec.csv"\n[controller]\ntype = "smc"\nlam = 2.0\n'
+        "k = 0.1\n[sim]\nt_final = 20.0\n[tune]\nweights = { rms_u = 0.1, rms_saturation_excess = 1.0 }\n",
+        "base.toml",
+    )
+    _toml(tmp_path / "sub", 'extends = "../base.toml"\n[controller]\nlam = 3.0\n', "mid.toml")
+    child = _toml(
+        tmp_path,
+        'extends = "sub/mid.toml"\n[sim]\ndt = 2e-3\n[tune]\nweights = { rms_u = 0.2 }\n',
+        "child.toml",
+    )
+    sc = scn.load(child)
+    assert "extends" not in sc.raw and sc.name == "child"
+    assert sc.section("controller") == {"type": "smc", "lam": 3.0, "k": 0.1}
+    assert sc.section("sim") == {"t_final": 20.0, "dt": 2e-3}
+    assert sc.section("tune") == {"weights": {"rms_u": 0.2}}  # an inline table replaces whole
+    assert sc.section("wave")["path"] == "rec.csv" and sc.base_dir == tmp_path.resolve()
+    mid = scn.load(tmp_path / "sub" / "mid.toml")
+    assert mid.section("wave")["path"] == os.path.join("..", "rec.csv")
+    scn.make_wave(mid, check_only=True)  # the record is found from sub/ as well
+    flat = _toml(tmp_path, io.toml_dumps(sc.raw), "flat.toml")
+    assert scn.digest(scn.load(flat)) == scn.digest(sc)
+    # another type starts the section afresh, the parent's keys belonging to the other type
+    other = _toml(tmp_path, 'extends = "base.toml"\n[controller]\ntype = "pd"\n', "pd.toml")
+    assert scn.load(other).section("controller") == {"type": "pd"}
+    jw = _toml(tmp_path, 'extends = "thesis-w1"\n[wave]\ntype = "jonswap"\nhs = 2.0\n', "j.toml")
+    assert scn.load(jw).section("wave") == {"type": "jonswap", "hs": 2.0}
+
+
+@pytest.mark.parametrize(
+    "a,b,needle",
+    [
+        (
+            'extends = "b.toml"\n',
+            'extends = "a.toml"\n',
+            "(in a.toml): a cycle (b.toml -> a.toml -> b.toml)",
+        ),
+        ("", 'extends = "b.toml"\n', "extends = 'b.toml' (in b.toml): a cycle (b.toml -> b.toml)"),
+        ("", "extends = 3\n", "extends = 3 (in b.toml): must be a scenario file path"),
+        ("", 'extends = ""\n', "extends = '' (in b.toml): must be"),
+        ("", 'extends = "nope.toml"\n', "extends = 'nope.toml' (in b.toml): no such file"),
+        ("[sim]\ndt = -1.0\n", 'extends = "a.toml"\n', "[sim] dt = -1.0: must be > 0"),
+        ("[sim\n", 'extends = "a.toml"\n', "extends = 'a.toml' (in b.toml): invalid TOML"),
+    ],
+)
+def test_bad_extends_one_line(tmp_path, a, b, needle):
+    _toml(tmp_path, a, "a.toml")
+    with pytest.raises(scn.ScenarioError) as e:
+        scn.load(_toml(tmp_path, b, "b.toml"))
+    assert needle in str(e.value) and "\n" not in str(e.value)
 
 
 def test_composite_mass_model():
