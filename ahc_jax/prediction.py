@@ -89,6 +89,25 @@ def fir_taps(
     return np.linalg.solve(toe, rhs)
 
 
+def fir_start_taps(
+    sea,
+    delay_s: float,
+    n_taps: int,
+    sample_s: float,
+    omega_max: float = 6.0,
+    noise_floor: float = 1e-4,
+) -> np.ndarray:
+    """Rows k = 0 … n_taps [n_taps + 1, n_taps]: row k the taps of :func:`fir_taps` from the
+    newest k samples alone (zeros after them; row 0 all zeros), the optimal predictor while a
+    history fills (the k leading normal equations of the same Toeplitz system)."""
+    _, _, toe = _history_matrix(sea, n_taps, sample_s, omega_max, noise_floor, order=1)
+    rhs = autocovariance(sea, delay_s + np.arange(n_taps) * sample_s, omega_max, order=1)
+    rows = np.zeros((n_taps + 1, n_taps))
+    for k in range(1, n_taps + 1):
+        rows[k, :k] = np.linalg.solve(toe[:k, :k], rhs[:k])
+    return rows
+
+
 def fir_whitening(
     sea,
     n_taps: int,

@@ -159,11 +159,11 @@ def _gains(b, source=None) -> str:
     # the predictors' tables are not printed, nor the sampled history's settings of a
     # model-based controller without one, nor the fir predictor's of the other predictors
     pred = getattr(c, "predict", None)
-    skip = {"wiener", "basis"}
+    skip = {"wiener", "basis", "start"}
     if pred not in (None, "wiener", "fir"):
         skip |= {"history_s", "sample_s"}
     if pred not in (None, "fir"):
-        skip |= {"tune_basis", "fir_blend_s"}
+        skip |= {"tune_basis", "fir_blend_s", "fir_start"}
     static = {
         k: v
         for k, v in vars(c).items()

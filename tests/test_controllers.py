@@ -458,6 +458,10 @@ def test_fir_starts_from_the_plain_feedforward_while_its_history_fills():
         ),
         ({"tune_basis": "white"}, r"\[controller\] tune_basis = 'white': use 'taps' or"),
         (
+            {"type": "smc", "predict": "fir", "fir_start": "taylor"},
+            r"\[controller\] fir_start = 'taylor': use one of \['harmonic', 'wiener'\]",
+        ),
+        (
             {"type": "smc", "predict": "fir", "sample_s": 0.2505},
             r"\[controller\] sample_s = 0.2505: must be a multiple of the control period",
         ),
@@ -584,6 +588,70 @@ def test_fir_crane_predictor_taps_are_exact_delays_and_start_from_the_harmonic(b
                 got[mid], beta * fir[mid] + (1 - beta) * want[mid], rtol=1e-9, atol=1e-9
             )
         np.testing.assert_allclose(out[3][on], -out[4][on] * out[1][on], rtol=1e-12)
+
+
+def test_fir_crane_predictor_while_its_history_fills_uses_the_taps_it_has():
+    """fir_start = "wiener": while the history fills, row k of the start table weighs the k
+    taps that hold readings, once k >= START_MIN_TAPS (before that the harmonic prediction),
+    then the filter takes over as before. The readings are linear in time from the delay τ
+    on, and before it the first one repeated, as the delay line gives them: with row k the
+    unit on tap k (the oldest it may read) the prediction is exactly the reading line at
+    t − kΔ, which it is not when a tap is counted that still reads the repeated one."""
+    from ahc_jax.controllers import model_based as mb
+    from ahc_jax.controllers.base import StaticTable
+
+    plant = pl.make_params()
+    dt, d, p, n = 1e-3, 0.02, 8, 20
+    rows = np.vstack([np.zeros(p), np.eye(p)])  # row k: the unit on tap k (1-based)
+    kw = dict(output="payload", history_s=p * d, sample_s=d, delay_steps=n, fir_blend_s=0.0)
+    ctrl = SMC(predict="fir", fir_start="wiener", start=StaticTable(rows), **kw)
+    cp = ctrl.default_params(plant, dt)
+    cp = cp._replace(taps=jnp.zeros(p).at[0].set(1.0))
+    t = np.arange(400) * dt
+    tau = n * dt
+    lines = ((0.2, 0.5), (0.3, 0.7), (-1.0, 2.0))
+    reads = tuple(c0 + c1 * np.maximum(t, tau) for c0, c1 in lines)
+    out = _crane_predicted(ctrl, cp, plant, t, *reads, dt)
+    harm = SMC(predict="fir", fir_start="harmonic", **kw)
+    ref = _crane_predicted(harm, cp, plant, t, *reads, dt)
+    last = np.round(t / dt).astype(int) // 20 * 20  # the last sampling instant [steps]
+    k = np.clip((last - n) // 20, 0, p)  # taps j whose older sample, j·Δ back, is from τ on
+    full = t >= tau + (p + 1) * d
+    start = (k >= mb.START_MIN_TAPS) & ~full
+    assert start.sum() == 140 and (~start & ~full).sum() == 60
+    for got, want, (c0, c1) in zip(out[:3], ref[:3], lines, strict=True):
+        np.testing.assert_allclose(got[~start], want[~start], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(got[start], (c0 + c1 * (t - k * d))[start], atol=1e-12)
+    np.testing.assert_allclose(out[3][start], -out[4][start] * out[1][start], rtol=1e-12)
+    # one tap further back reads the repeated first reading: the count is the largest exact
+    early = np.vstack([np.zeros((1, p)), np.eye(p)[1:], np.eye(p)[-1:]])  # row k: tap k + 1
+    ctrl = dataclasses.replace(ctrl, start=StaticTable(early))
+    got = _crane_predicted(ctrl, cp, plant, t, *reads, dt)[0]
+    assert np.abs(got[start] - (0.2 + 0.5 * (t - (k + 1) * d))[start]).max() > 0.9 * 0.5 * d
+
+
+def test_fir_start_table_rows_are_the_predictors_from_fewer_samples():
+    """prediction.fir_start_taps: row k is fir_taps from the newest k samples (the leading
+    normal equations), row 0 zeros, the last row the full predictor; its error variance
+    σ_k² = R(0) − 2 r·h + hᵀ T h (from the autocovariance) does not grow with k (but by
+    the noise floor's regularisation), and
+    falls from 0.85 σ (one sample) to under 0.1 σ (32) on the shipped Tp 9 s sea."""
+    from ahc_jax import prediction as pr
+
+    sea = wv.sea_state(3.0, 9.0, rao=(0.8, 0.2))
+    tau, d, p = 1.25, 0.25, 32
+    rows = pr.fir_start_taps(sea, tau, p, d)
+    assert rows.shape == (p + 1, p) and not rows[0].any()
+    for k in (1, 2, 5, p):
+        np.testing.assert_allclose(rows[k, :k], pr.fir_taps(sea, tau, k, d), rtol=1e-9)
+        assert not rows[k, k:].any()
+    lags = np.arange(p) * d
+    r0 = pr.autocovariance(sea, [0.0], order=1)[0]
+    toe = pr.autocovariance(sea, lags, order=1)[np.abs(np.subtract.outer(range(p), range(p)))]
+    rhs = pr.autocovariance(sea, tau + lags, order=1)
+    err = np.sqrt([(r0 - 2 * rhs @ h + h @ toe @ h) / r0 for h in rows])
+    assert np.all(np.diff(err) <= 1e-3), err  # to the noise floor on the diagonal
+    assert err[0] == pytest.approx(1.0) and 0.8 < err[1] < 0.9 and err[p] < 0.1, err
 
 
 def test_fir_crane_predictor_with_wiener_taps_beats_the_harmonic_one():

@@ -77,6 +77,24 @@ def wiener_taps(design: Design, tau: float, n_taps: int, sample_s: float):
     return prediction.fir_taps(sea, tau, n_taps, sample_s, design.omega_max)
 
 
+def start_taps(design: Design, tau: float, n_taps: int, sample_s: float) -> StaticTable:
+    """The optimal predictors from the newest k of the n_taps samples, k = 0 … n_taps
+    (:func:`ahc_jax.prediction.fir_start_taps`): what a filling history can predict."""
+    from .. import prediction
+
+    sea = design.sea("fir_start = 'wiener'", ", or fir_start = 'harmonic'")
+    return StaticTable(prediction.fir_start_taps(sea, tau, n_taps, sample_s, design.omega_max))
+
+
+def filled_taps(t, dt: float, delay_steps: int, m: int, n_taps: int):
+    """How many taps (newest first) of a history sampled every m steps from readings
+    ``delay_steps`` late hold real readings at t: tap j reads between the samples j − 1 and
+    j, the older taken j·m steps before the last sampling instant, real from step
+    ``delay_steps`` on (before it the delay line repeats the first reading)."""
+    last = jnp.round(t / dt).astype(jnp.int32) - sample_phase(t, dt, m)
+    return jnp.clip((last - delay_steps) // m, 0, n_taps)
+
+
 def designed_taps(ctrl, design: Design):
     """``designed`` of a controller with FIR taps (``n_taps``, ``sample_s``, ``tune_basis``,
     ``basis``, ``control_every``): its sampling checked against the control period, and with

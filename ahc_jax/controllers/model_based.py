@@ -49,8 +49,10 @@ from .base import (
 from .fir import (
     check_tune_basis,
     designed_taps,
+    filled_taps,
     is_wiener,
     plain_taps,
+    start_taps,
     taps_transform,
     wiener_taps,
 )
@@ -102,6 +104,10 @@ def switch(s, phi, kind: str):
 
 
 PREDICTORS = ("none", "taylor", "harmonic", "wiener", "fir")
+#: predict = "fir": what predicts while the filter's history fills ("wiener": the optimal
+#: predictor from the samples there are, once there are START_MIN_TAPS of them)
+FIR_STARTS = ("harmonic", "wiener")
+START_MIN_TAPS = 2
 
 
 class ModelState(NamedTuple):
@@ -157,8 +163,13 @@ class ModelBased(Controller):
     sample of the shipped configs' filter: with the 2 s of the first version the thirty-second
     session's tuned set left the payload heaving up to 0.50 m in 10–12 s on Tp 9 s, while the
     harmonic prediction still weighed in, against 0.22 m with 0.25 s and 0.21 m from 12 s on
-    (docs/tuning.md, thirty-third session). The crane tip is predicted over its own
-    channel's delay (``crane_delay_steps``; −1: ``delay_steps``).
+    (docs/tuning.md, thirty-third session). With ``fir_start = "wiener"`` the prediction
+    while the history fills is instead the optimal one from the k taps that hold readings
+    (:func:`ahc_jax.prediction.fir_start_taps` for the design sea, once k >= START_MIN_TAPS,
+    from τ + 2Δ): on that set it cut the payload's largest heave over 16 members in 3–9.25 s
+    from 0.95 to 0.34 m and in 10–12 s from 0.43 to 0.14 m on Tp 9 s (thirty-fourth
+    session). The crane tip is predicted over its own channel's delay (``crane_delay_steps``;
+    −1: ``delay_steps``).
     """
 
     output: str = "rope"
@@ -169,6 +180,8 @@ class ModelBased(Controller):
     history_s: float = 8.0
     sample_s: float = 0.2
     fir_blend_s: float = 0.25  # predict = "fir": the filter takes over over this time [s]
+    fir_start: str = "harmonic"  # predict = "fir": the prediction while its history fills
+    start: StaticTable | None = None  # [p + 1, p] fir_start = "wiener": row k from k samples
     smith: str = "transition"  # "plain": x̂ = x_model + δ(t − τ); "transition": + Φ(τ) δ(t − τ)
     wiener: StaticTable | None = None  # [m, 4, p] (predict = "wiener": see :meth:`designed`)
     tune_basis: str = "taps"  # predict = "fir": what a tuner moves, the taps or "whitened" θ
@@ -179,7 +192,7 @@ class ModelBased(Controller):
     # saturation metrics see it)
     control_every: int = 1  # simulation steps per controller update ([sim] control_period / dt):
     # the internal model, the jerk difference and the forgetting advance by that period
-    design_fields: ClassVar = ("wiener", "basis")
+    design_fields: ClassVar = ("wiener", "basis", "start")
 
     def __post_init__(self):
         if self.output not in ("rope", "payload"):
@@ -206,6 +219,10 @@ class ModelBased(Controller):
         check_positive("history_s", self.history_s)
         check_positive("sample_s", self.sample_s)
         check_positive("fir_blend_s", self.fir_blend_s, strict=False)
+        if self.fir_start not in FIR_STARTS:
+            raise ValueError(
+                f"controller.fir_start = {self.fir_start!r}: use one of {list(FIR_STARTS)}"
+            )
         check_tune_basis(self.tune_basis)
 
     @property
@@ -264,7 +281,13 @@ class ModelBased(Controller):
         designed for the design sea state; ``fir``: the sampling checked, and the whitened
         basis (``tune_basis = "whitened"``) of that sea."""
         if self.predict == "fir":
-            return designed_taps(self, design)
+            out = designed_taps(self, design)
+            if self.fir_start != "wiener" or self.crane_steps == 0:
+                return out
+            tau = self.crane_steps * design.dt + self.sample_s  # as design_value's taps
+            return dataclasses.replace(
+                out, start=start_taps(design, tau, self.n_taps, self.sample_s)
+            )
         if self.predict != "wiener" or self.crane_steps == 0:
             return self
         from .. import prediction
@@ -379,6 +402,8 @@ class ModelBased(Controller):
             # the taps weigh t − jΔ, j = 1 … p, all interpolated alike (see the class doc)
             w, wd, wdd = (params.taps @ at for _, at in lines)
             full = tau + (self.n_taps + 1) * self.sample_s  # real readings from then on
+            if self.fir_start == "wiener":
+                crane = self._filling_start(lines, crane, om2, t, dt, m)
             if self.fir_blend_s > 0:
                 beta = jnp.clip((t - full) / self.fir_blend_s, 0.0, 1.0)
             else:
@@ -397,6 +422,22 @@ class ModelBased(Controller):
                 lambda a, b: jnp.where(ready, a, b), (c[0], c[1], c[2], c[3]), crane
             )
         return (crane, om2), CraneFilterState(meas.wdd, s_ww, s_wa, taps, fir)
+
+    def _filling_start(self, lines, crane, om2, t, dt, m):
+        """``fir_start = "wiener"``: while the history fills, the optimal predictor from the k
+        taps that hold readings (row k of ``start``), once k >= START_MIN_TAPS; before that
+        ``crane`` (the harmonic prediction)."""
+        if self.start is None:
+            raise ValueError(
+                "controller.fir_start = 'wiener': needs its table (ahc_jax.prediction."
+                "fir_start_taps of a design sea state; the scenario builds it from [wave])"
+            )
+        k = filled_taps(t, dt, self.crane_steps, m, self.n_taps)
+        rows = jnp.asarray(self.start.a, lines[0][1].dtype)[k]
+        w, wd, wdd = (rows @ at for _, at in lines)
+        return jax.tree.map(
+            lambda a, b: jnp.where(k >= START_MIN_TAPS, a, b), (w, wd, wdd, -om2 * wd), crane
+        )
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
         rho = self.relative_degree(plant)
