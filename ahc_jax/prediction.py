@@ -72,6 +72,15 @@ def efficiency_bound(sea: wv.SeaState, delay_s: float, **kw) -> float:
     return 1.0 - prediction_error(sea, delay_s, **kw)
 
 
+def _rate_equations(
+    sea, delay_s: float, n_taps: int, sample_s: float, omega_max: float, noise_floor: float
+):
+    """(Toeplitz matrix, right-hand side) of the normal equations of :func:`fir_taps`."""
+    _, _, toe = _history_matrix(sea, n_taps, sample_s, omega_max, noise_floor, order=1)
+    rhs = autocovariance(sea, delay_s + np.arange(n_taps) * sample_s, omega_max, order=1)
+    return toe, rhs
+
+
 def fir_taps(
     sea,
     delay_s: float,
@@ -84,24 +93,15 @@ def fir_taps(
     measured rate τ = ``delay_s`` late, sampled every Δ = ``sample_s``: v̂(t) = Σ_j h_j
     ẇ(t − τ − jΔ) (the law of :class:`ahc_jax.controllers.FIRFeedforward`; the same h predicts
     ẅ). The normal equations of :func:`prediction_error` for the rate's autocovariance."""
-    _, _, toe = _history_matrix(sea, n_taps, sample_s, omega_max, noise_floor, order=1)
-    rhs = autocovariance(sea, delay_s + np.arange(n_taps) * sample_s, omega_max, order=1)
-    return np.linalg.solve(toe, rhs)
+    return np.linalg.solve(*_rate_equations(sea, delay_s, n_taps, sample_s, omega_max, noise_floor))
 
 
-def fir_start_taps(
-    sea,
-    delay_s: float,
-    n_taps: int,
-    sample_s: float,
-    omega_max: float = 6.0,
-    noise_floor: float = 1e-4,
-) -> np.ndarray:
-    """Rows k = 0 … n_taps [n_taps + 1, n_taps]: row k the taps of :func:`fir_taps` from the
-    newest k samples alone (zeros after them; row 0 all zeros), the optimal predictor while a
-    history fills (the k leading normal equations of the same Toeplitz system)."""
-    _, _, toe = _history_matrix(sea, n_taps, sample_s, omega_max, noise_floor, order=1)
-    rhs = autocovariance(sea, delay_s + np.arange(n_taps) * sample_s, omega_max, order=1)
+def fir_start_taps(sea, delay_s: float, n_taps: int, sample_s: float, **kw) -> np.ndarray:
+    """Rows k = 0 … n_taps [n_taps + 1, n_taps]: row k the taps of :func:`fir_taps` (same
+    keywords) from the newest k samples alone (zeros after them; row 0 all zeros), the optimal
+    predictor while a history fills (the k leading normal equations of the same system)."""
+    kw = {"omega_max": 6.0, "noise_floor": 1e-4} | kw
+    toe, rhs = _rate_equations(sea, delay_s, n_taps, sample_s, **kw)
     rows = np.zeros((n_taps + 1, n_taps))
     for k in range(1, n_taps + 1):
         rows[k, :k] = np.linalg.solve(toe[:k, :k], rhs[:k])

@@ -83,7 +83,9 @@ def start_taps(design: Design, tau: float, n_taps: int, sample_s: float) -> Stat
     from .. import prediction
 
     sea = design.sea("fir_start = 'wiener'", ", or fir_start = 'harmonic'")
-    return StaticTable(prediction.fir_start_taps(sea, tau, n_taps, sample_s, design.omega_max))
+    return StaticTable(
+        prediction.fir_start_taps(sea, tau, n_taps, sample_s, omega_max=design.omega_max)
+    )
 
 
 def filled_taps(t, dt: float, delay_steps: int, m: int, n_taps: int):
