@@ -212,16 +212,26 @@ def _read(src: str, where: str) -> tuple[str, Path, str]:
     return text, path.resolve().parent, path.stem
 
 
+def _section_type(section: str, table: dict) -> str | None:
+    """The type a [wave] or [controller] table stands for (its default where it names none;
+    None for a controller that takes its type from a ``tuned`` gain set, or another section)."""
+    if section == "wave":
+        return table.get("type", "regular")
+    if section == "controller":
+        return table.get("type", None if "tuned" in table else "none")
+    return None
+
+
 def merge(base: dict, over: dict) -> dict:
     """``over``'s sections on top of ``base``'s, key by key (a key's value, an inline table
-    too, replaces the base's whole). A [wave] or [controller] whose ``type`` differs from the
-    base's replaces that section whole: the base's keys belong to the other type."""
+    too, replaces the base's whole). A [wave] or [controller] that names a ``type`` other than
+    the base's replaces that section whole: the base's keys belong to the other type."""
     out = {s: dict(v) if isinstance(v, dict) else v for s, v in base.items()}
     for s, v in over.items():
         b = out.get(s)
         if not (isinstance(v, dict) and isinstance(b, dict)):
             out[s] = v
-        elif s in ("wave", "controller") and v.get("type", b.get("type")) != b.get("type"):
+        elif "type" in v and _section_type(s, b) not in (None, v["type"]):
             out[s] = dict(v)
         else:
             out[s] = b | v

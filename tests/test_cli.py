@@ -151,6 +151,11 @@ def test_extends_starts_a_scenario_from_another(tmp_path):
     assert scn.load(other).section("controller") == {"type": "pd"}
     jw = _toml(tmp_path, 'extends = "thesis-w1"\n[wave]\ntype = "jonswap"\nhs = 2.0\n', "j.toml")
     assert scn.load(jw).section("wave") == {"type": "jonswap", "hs": 2.0}
+    # ... and a gain set's type is its own: naming it keeps the set
+    gs = _toml(tmp_path, '[controller]\ntuned = "smc-payload-wiener-js9-delay"\n', "gs.toml")
+    child = _toml(tmp_path, f'extends = "{gs}"\n[controller]\ntype = "smc"\neta = 2.0\n', "c.toml")
+    ctrl = scn.load(child).raw["controller"]
+    assert ctrl == {"tuned": "smc-payload-wiener-js9-delay", "type": "smc", "eta": 2.0}
 
 
 @pytest.mark.parametrize(
