@@ -592,11 +592,13 @@ def test_fir_crane_predictor_taps_are_exact_delays_and_start_from_the_harmonic(b
 
 def test_fir_crane_predictor_while_its_history_fills_uses_the_taps_it_has():
     """fir_start = "wiener": while the history fills, row k of the start table weighs the k
-    taps that hold readings, once k >= START_MIN_TAPS (before that the harmonic prediction),
-    then the filter takes over as before. The readings are linear in time from the delay τ
-    on, and before it the first one repeated, as the delay line gives them: with row k the
-    unit on tap k (the oldest it may read) the prediction is exactly the reading line at
-    t − kΔ, which it is not when a tap is counted that still reads the repeated one."""
+    taps that hold readings (before START_MIN_TAPS of them, the harmonic prediction), moving
+    from row k − 1's prediction to row k's over the sample after the k-th arrives, so that
+    the prediction is continuous; then the filter takes over as before. The readings are
+    linear in time from the delay τ on, and before it the first one repeated, as the delay
+    line gives them: with row k the unit on tap k (the oldest it may read) each row's part
+    is exactly the reading line at t − kΔ, which it is not when a tap is counted that still
+    reads the repeated one."""
     from ahc_jax.controllers import model_based as mb
     from ahc_jax.controllers.base import StaticTable
 
@@ -614,20 +616,34 @@ def test_fir_crane_predictor_while_its_history_fills_uses_the_taps_it_has():
     out = _crane_predicted(ctrl, cp, plant, t, *reads, dt)
     harm = SMC(predict="fir", fir_start="harmonic", **kw)
     ref = _crane_predicted(harm, cp, plant, t, *reads, dt)
-    last = np.round(t / dt).astype(int) // 20 * 20  # the last sampling instant [steps]
-    k = np.clip((last - n) // 20, 0, p)  # taps j whose older sample, j·Δ back, is from τ on
+    steps = np.round(t / dt).astype(int)
+    alpha = (steps % 20) / 20
+    k = (steps // 20 * 20 - n) // 20  # taps j whose older sample, j·Δ back, is from τ on
     full = t >= tau + (p + 1) * d
     start = (k >= mb.START_MIN_TAPS) & ~full
     assert start.sum() == 140 and (~start & ~full).sum() == 60
     for got, want, (c0, c1) in zip(out[:3], ref[:3], lines, strict=True):
         np.testing.assert_allclose(got[~start], want[~start], rtol=1e-12, atol=1e-15)
-        np.testing.assert_allclose(got[start], (c0 + c1 * (t - k * d))[start], atol=1e-12)
+
+        # row j's part, or the harmonic prediction below START_MIN_TAPS
+        part = [
+            np.where(j >= mb.START_MIN_TAPS, c0 + c1 * (t - np.minimum(j, p) * d), want)
+            for j in (k, k - 1)
+        ]
+        expected = alpha * part[0] + (1 - alpha) * part[1]
+        np.testing.assert_allclose(got[start], expected[start], atol=1e-12)
+        # no step where the harmonic gives way, nor at a sample (fir_blend_s = 0 here steps
+        # at the end, from row p to the filter)
+        on = np.flatnonzero(start)
+        assert np.abs(np.diff(got[on[0] - 1 : on[-1] + 1])).max() < 5 * c1 * dt
     np.testing.assert_allclose(out[3][start], -out[4][start] * out[1][start], rtol=1e-12)
     # one tap further back reads the repeated first reading: the count is the largest exact
     early = np.vstack([np.zeros((1, p)), np.eye(p)[1:], np.eye(p)[-1:]])  # row k: tap k + 1
     ctrl = dataclasses.replace(ctrl, start=StaticTable(early))
     got = _crane_predicted(ctrl, cp, plant, t, *reads, dt)[0]
-    assert np.abs(got[start] - (0.2 + 0.5 * (t - (k + 1) * d))[start]).max() > 0.9 * 0.5 * d
+    ok = alpha * (0.2 + 0.5 * (t - (k + 1) * d)) + (1 - alpha) * (0.2 + 0.5 * (t - k * d))
+    late = start & (k - 1 >= mb.START_MIN_TAPS)
+    assert np.abs(got[late] - ok[late]).max() > 0.2 * 0.5 * d
 
 
 def test_fir_start_table_rows_are_the_predictors_from_fewer_samples():

@@ -425,18 +425,30 @@ class ModelBased(Controller):
 
     def _filling_start(self, lines, crane, om2, t, dt, m):
         """``fir_start = "wiener"``: while the history fills, the optimal predictor from the k
-        taps that hold readings (row k of ``start``), once k >= START_MIN_TAPS; before that
-        ``crane`` (the harmonic prediction)."""
+        taps that hold readings (row k of ``start``; ``crane``, the harmonic prediction, while
+        k < START_MIN_TAPS). A sample adds a tap, and the prediction moves from row k − 1's
+        to row k's linearly over the sample that follows: switching at once stepped the winch
+        command by up to 4 rad/s in one step (measured, thirty-fourth session). Both rows
+        read only taps that hold readings, and the taps move continuously, so ŵ does too."""
         if self.start is None:
             raise ValueError(
                 "controller.fir_start = 'wiener': needs its table (ahc_jax.prediction."
                 "fir_start_taps of a design sea state; the scenario builds it from [wave])"
             )
-        k = filled_taps(t, dt, self.crane_steps, m, self.n_taps)
-        rows = jnp.asarray(self.start.a, lines[0][1].dtype)[k]
-        w, wd, wdd = (rows @ at for _, at in lines)
+        p = self.n_taps
+        k = filled_taps(t, dt, self.crane_steps, m, p + 1)  # p + 1: the last row's blend done
+        table = jnp.asarray(self.start.a, lines[0][1].dtype)
+        alpha = sample_phase(t, dt, m).astype(table.dtype) / m
+
+        def predicted(j):
+            rows = table[jnp.clip(j, 0, p)]
+            w, wd, wdd = (rows @ at for _, at in lines)
+            return jax.tree.map(
+                lambda a, b: jnp.where(j >= START_MIN_TAPS, a, b), (w, wd, wdd, -om2 * wd), crane
+            )
+
         return jax.tree.map(
-            lambda a, b: jnp.where(k >= START_MIN_TAPS, a, b), (w, wd, wdd, -om2 * wd), crane
+            lambda a, b: alpha * a + (1.0 - alpha) * b, predicted(k), predicted(k - 1)
         )
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
