@@ -167,7 +167,7 @@ class ModelBased(Controller):
     while the history fills is instead the optimal one from the k taps that hold readings
     (:func:`ahc_jax.prediction.fir_start_taps` for the design sea, once k >= START_MIN_TAPS,
     from τ + 2Δ): on that set it cut the payload's largest heave over 16 members in 3–9.25 s
-    from 0.95 to 0.34 m and in 10–12 s from 0.43 to 0.14 m on Tp 9 s (thirty-fourth
+    from 0.95 to 0.33 m and in 10–12 s from 0.43 to 0.14 m on Tp 9 s (thirty-fourth
     session). The crane tip is predicted over its own channel's delay (``crane_delay_steps``;
     −1: ``delay_steps``).
     """
