@@ -110,6 +110,11 @@ FIR_STARTS = ("harmonic", "wiener")
 START_MIN_TAPS = 2
 
 
+def _mix(weight, a, b):
+    """weight·a + (1 − weight)·b, leaf by leaf (the crane-tip predictions' take-overs)."""
+    return jax.tree.map(lambda x, y: weight * x + (1.0 - weight) * y, a, b)
+
+
 class ModelState(NamedTuple):
     x_model: pl.State  # internal model's state now (delay compensation; four scalars, so
     # that under vmap no [n, 4] array is stacked, transposed and sliced per step)
@@ -408,9 +413,7 @@ class ModelBased(Controller):
                 beta = jnp.clip((t - full) / self.fir_blend_s, 0.0, 1.0)
             else:
                 beta = jnp.where(t >= full, 1.0, 0.0)
-            crane = jax.tree.map(
-                lambda a, b: beta * a + (1.0 - beta) * b, (w, wd, wdd, -om2 * wd), crane
-            )
+            crane = _mix(beta, (w, wd, wdd, -om2 * wd), crane)
         table = self._wiener_table()
         if table is not None:
             m, _, p = table.shape
@@ -447,9 +450,7 @@ class ModelBased(Controller):
                 lambda a, b: jnp.where(j >= START_MIN_TAPS, a, b), (w, wd, wdd, -om2 * wd), crane
             )
 
-        return jax.tree.map(
-            lambda a, b: alpha * a + (1.0 - alpha) * b, predicted(k), predicted(k - 1)
-        )
+        return _mix(alpha, predicted(k), predicted(k - 1))
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
         rho = self.relative_degree(plant)
