@@ -164,6 +164,8 @@ def _gains(b, source=None) -> str:
         skip |= {"history_s", "sample_s"}
     if pred not in (None, "fir"):
         skip |= {"tune_basis", "fir_blend_s", "fir_start"}
+    if getattr(c, "fir_start", None) == "blend":  # type = "fir": settings of the other start
+        skip |= {"engage_s", "crane_delay_steps"}
     static = {
         k: v
         for k, v in vars(c).items()

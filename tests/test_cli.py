@@ -181,19 +181,22 @@ def test_bad_extends_one_line(tmp_path, a, b, needle):
     assert needle in str(e.value) and "\n" not in str(e.value)
 
 
-def test_fir_start_wiener_needs_a_design_spectrum(tmp_path):
+@pytest.mark.parametrize(
+    "ctrl,other", [('type = "smc"\npredict = "fir"', "harmonic"), ('type = "fir"', "blend")]
+)
+def test_fir_start_wiener_needs_a_design_spectrum(tmp_path, ctrl, other):
     """fir_start = "wiener" on a recorded sea (no spectrum to design from): one line naming
-    the setting and the way out."""
+    the setting and the way out, the controller's other start."""
     (tmp_path / "ok.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
     text = (
         '[wave]\ntype = "record"\npath = "ok.csv"\n[sensors]\ndelay = 1.0\n'
-        '[controller]\ntype = "smc"\npredict = "fir"\nfir_start = "wiener"\n'
+        f'[controller]\n{ctrl}\nfir_start = "wiener"\n'
     )
     with pytest.raises(scn.ScenarioError) as e:
         scn.load(_toml(tmp_path, text))
     msg = str(e.value)
     assert msg.startswith("[controller] fir_start = 'wiener': needs a design spectrum"), msg
-    assert msg.endswith("(use jonswap, pm or regular, or fir_start = 'harmonic')"), msg
+    assert msg.endswith(f"(use jonswap, pm or regular, or fir_start = '{other}')"), msg
 
 
 def test_composite_mass_model():

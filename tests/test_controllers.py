@@ -441,6 +441,61 @@ def test_fir_starts_from_the_plain_feedforward_while_its_history_fills():
     np.testing.assert_allclose(a, expected(-1.0, 2.0), atol=1e-12)
 
 
+def test_fir_feedforward_while_its_history_fills_uses_the_taps_it_has():
+    """type = "fir", fir_start = "wiener": row k of the start table weighs the k taps that
+    hold readings (tap 0 from the delay τ on; row 0, zeros, before), moving from row k − 1's
+    to row k's over the sample after the k-th arrives; the tuned taps take over from the last
+    row over the sample after the history is full; all of it engaged by the smooth step
+    g = 3x² − 2x³, x = (t − τ)/engage_s. Readings linear in time from τ, the first one
+    repeated before it (as the delay line gives them): with row k the unit on tap k − 1, the
+    oldest it may read, each row's part is the reading line (k − 1)Δ back exactly; counting
+    one tap too many reads the repeated first reading, and the test sees it."""
+    from ahc_jax.controllers import FIRFeedforward
+    from ahc_jax.controllers.base import StaticTable
+
+    plant = pl.make_params()
+    dt, d, p, n = 1e-3, 0.02, 6, 30
+    rows = np.vstack([np.zeros(p), np.eye(p)])  # row k: the unit on tap k − 1
+    kw = dict(n_taps=p, sample_s=d, fir_start="wiener", crane_delay_steps=n, engage_s=0.0)
+    ctrl = FIRFeedforward(start=StaticTable(rows), **kw)
+    taps = np.asarray([2.0, -3.0, 0.5, 1.5, -0.7, 0.4])  # the tuned filter, far from row p
+    cp = ctrl.default_params(plant, dt)._replace(taps=jnp.asarray(taps))
+    t = np.arange(300) * dt
+    tau = n * dt
+    steps = np.round(t / dt).astype(int)
+    c = np.clip((steps // 20 * 20 - n) // 20, 0, p + 1)  # taps j >= 1 reading from τ on
+    k = np.where(steps >= n, 1 + c, 0)
+    # a tap j >= 1 comes on a sample; tap 0 at τ, mid-sample here (30 steps, 20 a sample)
+    alpha = np.where(k == 1, np.clip((steps - n) / 20, 0, 1), (steps % 20) / 20)
+    assert k.max() == p + 2 and (k == p + 1).sum() == 20  # the take-over sample is run
+    for c0, c1 in ((0.3, 0.7), (-1.0, 2.0)):
+        read = c0 + c1 * np.maximum(t, tau)
+        filt = sum(h * (c0 + c1 * np.maximum(t - j * d, tau)) for j, h in enumerate(taps))
+
+        def part(j, filt=filt, c0=c0, c1=c1):
+            own = np.where(j > p, filt, c0 + c1 * (t - (np.minimum(j, p) - 1) * d))
+            return np.where(j > 0, own, 0.0)
+
+        expected = alpha * part(k) + (1 - alpha) * part(k - 1)
+        v = _fir_filtered(ctrl, cp, plant, t, read, read, dt)
+        for got in v:  # v̂ and â: the same filter on both
+            np.testing.assert_allclose(got, expected, atol=1e-12)
+            # continuous from zero, at each sample and where the taps take over
+            assert np.abs(np.diff(got)).max() < 60 * abs(c1) * dt
+        np.testing.assert_allclose(v[0][k == p + 2], filt[k == p + 2], atol=1e-12)
+        # engaged over 0.05 s from τ
+        x = np.clip((t - tau) / 0.05, 0.0, 1.0)
+        eng = dataclasses.replace(ctrl, engage_s=0.05)
+        got = _fir_filtered(eng, cp, plant, t, read, read, dt)[0]
+        np.testing.assert_allclose(got, x * x * (3 - 2 * x) * expected, atol=1e-12)
+    # one tap further back than the count allows reads the repeated first reading
+    early = np.vstack([np.zeros((1, p)), np.eye(p)[1:], np.eye(p)[-1:]])  # row k: tap k
+    got = _fir_filtered(
+        dataclasses.replace(ctrl, start=StaticTable(early)), cp, plant, t, read, read, dt
+    )[0]
+    assert np.abs(got - expected)[(k >= 2) & (k <= p)].max() > 0.5 * 2.0 * d
+
+
 @pytest.mark.parametrize(
     "bad,needle",
     [
@@ -461,6 +516,9 @@ def test_fir_starts_from_the_plain_feedforward_while_its_history_fills():
             {"type": "smc", "predict": "fir", "fir_start": "taylor"},
             r"\[controller\] fir_start = 'taylor': use one of \['harmonic', 'wiener'\]",
         ),
+        ({"fir_start": "harmonic"}, r"\[controller\] fir_start = 'harmonic': use one of \['blend'"),
+        ({"crane_delay_steps": -2}, r"\[controller\] crane_delay_steps = -2: must be an integer"),
+        ({"engage_s": -1.0}, r"\[controller\] engage_s = -1.0: must be >= 0"),
         (
             {"type": "smc", "predict": "fir", "sample_s": 0.2505},
             r"\[controller\] sample_s = 0.2505: must be a multiple of the control period",
@@ -516,8 +574,14 @@ def test_designed_by_hand_equals_the_scenario_and_names_what_is_missing():
     design = Design(0.001, {"crane": 0.5}, 6.0, lambda what, instead: sea)
     sc = _fir_scenario({"type": "fir", "taps": "wiener", "tune_basis": "whitened"})
     ctrl, params = scn.make_controller(sc)
-    by_hand = FIRFeedforward(tune_basis="whitened").designed(design)
+    by_hand = FIRFeedforward(tune_basis="whitened", crane_delay_steps=500).designed(design)
     assert by_hand == ctrl and by_hand.basis is not None
+    # fir_start = "wiener": the start table for the crane channel's delay (tap 0: the reading)
+    sc = _fir_scenario({"type": "fir", "fir_start": "wiener"})
+    start = FIRFeedforward(fir_start="wiener", crane_delay_steps=500).designed(design)
+    assert start == scn.make_controller(sc)[0] and start.start is not None
+    rows = prediction.fir_start_taps(sea, 0.5, start.n_taps, start.sample_s, omega_max=6.0)
+    np.testing.assert_array_equal(start.start.a, rows)
     taps = by_hand.design_value("taps", "wiener", design)
     np.testing.assert_allclose(np.asarray(params.taps), taps, rtol=1e-12)
     np.testing.assert_array_equal(
@@ -599,7 +663,7 @@ def test_fir_crane_predictor_while_its_history_fills_uses_the_taps_it_has():
     line gives them: with row k the unit on tap k (the oldest it may read) each row's part
     is exactly the reading line at t − kΔ, which it is not when a tap is counted that still
     reads the repeated one."""
-    from ahc_jax.controllers import model_based as mb
+    from ahc_jax.controllers import fir
     from ahc_jax.controllers.base import StaticTable
 
     plant = pl.make_params()
@@ -620,14 +684,14 @@ def test_fir_crane_predictor_while_its_history_fills_uses_the_taps_it_has():
     alpha = (steps % 20) / 20
     k = (steps // 20 * 20 - n) // 20  # taps j whose older sample, j·Δ back, is from τ on
     full = t >= tau + (p + 1) * d
-    start = (k >= mb.START_MIN_TAPS) & ~full
+    start = (k >= fir.START_MIN_TAPS) & ~full
     assert start.sum() == 140 and (~start & ~full).sum() == 60
     for got, want, (c0, c1) in zip(out[:3], ref[:3], lines, strict=True):
         np.testing.assert_allclose(got[~start], want[~start], rtol=1e-12, atol=1e-15)
 
         # row j's part, or the harmonic prediction below START_MIN_TAPS
         part = [
-            np.where(j >= mb.START_MIN_TAPS, c0 + c1 * (t - np.minimum(j, p) * d), want)
+            np.where(j >= fir.START_MIN_TAPS, c0 + c1 * (t - np.minimum(j, p) * d), want)
             for j in (k, k - 1)
         ]
         expected = alpha * part[0] + (1 - alpha) * part[1]
@@ -642,7 +706,7 @@ def test_fir_crane_predictor_while_its_history_fills_uses_the_taps_it_has():
     ctrl = dataclasses.replace(ctrl, start=StaticTable(early))
     got = _crane_predicted(ctrl, cp, plant, t, *reads, dt)[0]
     ok = alpha * (0.2 + 0.5 * (t - (k + 1) * d)) + (1 - alpha) * (0.2 + 0.5 * (t - k * d))
-    late = start & (k - 1 >= mb.START_MIN_TAPS)
+    late = start & (k - 1 >= fir.START_MIN_TAPS)
     assert np.abs(got[late] - ok[late]).max() > 0.2 * 0.5 * d
 
 

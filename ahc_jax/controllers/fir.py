@@ -18,11 +18,25 @@ gradient pays off).
 
 Start-up: the history starts empty (zeros), and until it holds p samples of readings
 (t < pΔ, 8 s for the defaults) the filter weighs zeros as if they were motion. A tuned filter
-has large taps of both signs, so those zeros kicked the winch. So v̂ and â blend from the plain
-feedforward's (ẇ_m, ẅ_m) to the filter's over that time, in proportion to the history filled,
-β = min(t/(pΔ), 1): a soft start. Measured on `ahc reproduce`'s Tp 9 s realisation, each tap
-set tuned for its own start: without the blend the rope stretched to 0.77 m and was slack in
-20 % of the first 10 s; with it 0.34 m and 12 %, and the rms Δl after 10 s is 13 % lower.
+has large taps of both signs, so those zeros kicked the winch. ``fir_start`` says what is
+done meanwhile:
+
+- ``"blend"`` (the default): v̂ and â blend from the plain feedforward's (ẇ_m, ẅ_m) to the
+  filter's over that time, in proportion to the history filled, β = min(t/(pΔ), 1): a soft
+  start. Measured on `ahc reproduce`'s Tp 9 s realisation, each tap set tuned for its own
+  start: without the blend the rope stretched to 0.77 m and was slack in 20 % of the first
+  10 s; with it 0.34 m and 12 %, and the rms Δl after 10 s is 13 % lower.
+- ``"wiener"``: while the history fills, the design sea's optimal predictor from the k taps
+  that hold readings (row k of :func:`ahc_jax.prediction.fir_start_taps`, as the model-based
+  controllers' ``predict = "fir"`` does: :func:`filling_start`); nothing before the first
+  reading arrives (t < τ: row 0, zeros), the rows blended one into the next over a sample,
+  and the tuned taps taking over from the last row over the sample after the history is
+  full. The whole is engaged over ``engage_s`` from τ by a smooth step: starting at once
+  rings the rope–payload mode (ω ≈ 7 rad/s). On 64 Tp 9 s members (the Tp 9 s taps, tuned
+  with the blend) the rope went slack in 95 % of them before 10 s with the blend, in 31 %
+  with this start engaged at once and in none engaged over 1.5 s (max Δl before 10 s 1.76,
+  0.29, 0.16 m), for 8 % more rms payload heave after 10 s: the payload's offset from the
+  first, uncompensated second decays only at k_pos (thirty-fifth session, docs/tuning.md).
 """
 
 from __future__ import annotations
@@ -49,6 +63,13 @@ from .base import (
 from .basic import cancel_crane_tip
 
 TUNE_BASES = ("taps", "whitened")
+#: what the feedforward predicts while its history fills: "blend" (the plain feedforward
+#: blended into the filter) or "wiener" (the optimal predictor from the samples there are)
+FIR_STARTS = ("blend", "wiener")
+#: fir_start = "wiener": the fewest taps holding readings that the start table is used from
+#: (one sample leaves 0.85 of the rate's rms unpredicted over 1.25 s on Tp 9 s, two 0.24;
+#: from one, the payload's largest heave in 3–6 s was 0.57 m against 0.32, thirty-fourth session)
+START_MIN_TAPS = 2
 
 
 def check_tune_basis(v) -> None:
@@ -77,12 +98,15 @@ def wiener_taps(design: Design, tau: float, n_taps: int, sample_s: float):
     return prediction.fir_taps(sea, tau, n_taps, sample_s, design.omega_max)
 
 
-def start_taps(design: Design, tau: float, n_taps: int, sample_s: float) -> StaticTable:
+def start_taps(
+    design: Design, tau: float, n_taps: int, sample_s: float, instead: str
+) -> StaticTable:
     """The optimal predictors from the newest k of the n_taps samples, k = 0 … n_taps
-    (:func:`ahc_jax.prediction.fir_start_taps`): what a filling history can predict."""
+    (:func:`ahc_jax.prediction.fir_start_taps`): what a filling history can predict.
+    ``instead``: the controller's other ``fir_start``, named when there is no design sea."""
     from .. import prediction
 
-    sea = design.sea("fir_start = 'wiener'", ", or fir_start = 'harmonic'")
+    sea = design.sea("fir_start = 'wiener'", f", or fir_start = {instead!r}")
     return StaticTable(
         prediction.fir_start_taps(sea, tau, n_taps, sample_s, omega_max=design.omega_max)
     )
@@ -95,6 +119,45 @@ def filled_taps(t, dt: float, delay_steps: int, m: int, n_taps: int):
     ``delay_steps`` on (before it the delay line repeats the first reading)."""
     last = jnp.round(t / dt).astype(jnp.int32) - sample_phase(t, dt, m)
     return jnp.clip((last - delay_steps) // m, 0, n_taps)
+
+
+def mix(weight, a, b):
+    """weight·a + (1 − weight)·b, leaf by leaf (the crane-tip predictions' take-overs)."""
+    return jax.tree.map(lambda x, y: weight * x + (1.0 - weight) * y, a, b)
+
+
+def filling_start(by_row, k, alpha, fallback=None):
+    """``fir_start = "wiener"``: the prediction while a history fills, ``by_row(k)`` (row k of
+    the start table: the optimal predictor from the k taps that hold readings; row 0 is
+    zeros), or ``fallback`` (when given) while k < START_MIN_TAPS. A sample adds a tap, and
+    the prediction moves from row k − 1's to row k's linearly over the sample that follows
+    (``alpha`` of it gone): switching at once stepped the winch command by up to 4 rad/s
+    in one step (measured, thirty-fourth session). Both rows read only taps that hold
+    readings, and the taps move continuously, so the prediction does too."""
+
+    def predicted(j):
+        if fallback is None:
+            return by_row(j)
+        return jax.tree.map(lambda a, b: jnp.where(j >= START_MIN_TAPS, a, b), by_row(j), fallback)
+
+    return mix(alpha, predicted(k), predicted(k - 1))
+
+
+def start_table(start: StaticTable | None, dtype):
+    """The start table as an array (``fir_start = "wiener"``), or a ValueError saying who
+    builds it."""
+    if start is None:
+        raise ValueError(
+            "controller.fir_start = 'wiener': needs its table (ahc_jax.prediction."
+            "fir_start_taps of a design sea state; the scenario builds it from [wave])"
+        )
+    return jnp.asarray(start.a, dtype)
+
+
+def check_fir_start(value, starts) -> None:
+    """ValueError naming ``controller.fir_start`` unless ``value`` is one of ``starts``."""
+    if value not in starts:
+        raise ValueError(f"controller.fir_start = {value!r}: use one of {list(starts)}")
 
 
 def designed_taps(ctrl, design: Design):
@@ -146,9 +209,15 @@ class FIRFeedforward(Controller):
     basis: StaticTable | None = None  # [n_taps, n_taps] taps = W θ ("whitened"; designed
     # for the sea state, :func:`ahc_jax.prediction.fir_whitening`, see :meth:`designed`)
     control_every: int = 1  # steps per controller update: the sampling must fall on updates
+    fir_start: str = "blend"  # the prediction while the history fills (module doc)
+    engage_s: float = 1.5  # fir_start = "wiener": engaged over this long from the first
+    # reading (a smooth step; 0: at once)
+    crane_delay_steps: int = 0  # the crane-tip channel's delay (set by the scenario)
+    start: StaticTable | None = None  # [n_taps + 1, n_taps] fir_start = "wiener": row k
+    # from the newest k samples (designed for the sea state, see :meth:`designed`)
     name: ClassVar[str] = "fir"
     Params: ClassVar = FIRParams
-    design_fields: ClassVar = ("basis",)
+    design_fields: ClassVar = ("basis", "start")
 
     def __post_init__(self):
         if isinstance(self.n_taps, bool) or not isinstance(self.n_taps, int) or self.n_taps < 1:
@@ -156,11 +225,22 @@ class FIRFeedforward(Controller):
         check_positive("sample_s", self.sample_s)
         check_tune_basis(self.tune_basis)
         check_control_every(self.control_every)
+        check_fir_start(self.fir_start, FIR_STARTS)
+        check_positive("engage_s", self.engage_s, strict=False)
+        c = self.crane_delay_steps
+        if isinstance(c, bool) or not isinstance(c, int) or c < 0:
+            raise ValueError(f"controller.crane_delay_steps = {c!r}: must be an integer >= 0")
 
     def designed(self, design: Design) -> FIRFeedforward:
         """Checks the sampling against the control period; ``tune_basis = "whitened"``: the
-        whitening basis of the design sea state's crane-tip rate."""
-        return designed_taps(self, design)
+        whitening basis of the design sea state's crane-tip rate; ``fir_start = "wiener"``:
+        the start table for the crane channel's delay."""
+        out = designed_taps(self, design)
+        if self.fir_start != "wiener":
+            return out
+        tau = self.crane_delay_steps * design.dt  # tap 0 is the present reading
+        start = start_taps(design, tau, self.n_taps, self.sample_s, FIR_STARTS[0])
+        return dataclasses.replace(out, start=start)
 
     def design_value(self, name, value, design: Design):
         """``taps = "wiener"``: the optimal linear predictor of the crane-tip rate over the
@@ -181,8 +261,8 @@ class FIRFeedforward(Controller):
         return FIRState(z, z)
 
     def crane_filter(self, params, state: FIRState, meas: CraneReading, t, dt):
-        """((v̂, â), the updated histories) from this step's crane-tip readings; blended from
-        the plain feedforward's until the history is full (the module doc's start-up)."""
+        """((v̂, â), the updated histories) from this step's crane-tip readings; while the
+        history fills, the start the module doc describes."""
         m = sample_steps(self.sample_s, dt, self.control_every)
         i = sample_phase(t, dt, m)
         # tap 0 is the present reading, tap j ≥ 1 the signal jΔ ago
@@ -190,10 +270,38 @@ class FIRFeedforward(Controller):
         wdd_hist, wdd_at = tap_line(state.wdd, meas.wdd, i, m)
         wd_at = jnp.concatenate([meas.wd[None], wd_at])
         wdd_at = jnp.concatenate([meas.wdd[None], wdd_at])
-        beta = jnp.minimum(t / (self.n_taps * self.sample_s), 1.0)  # the history filled
-        v = beta * (params.taps @ wd_at) + (1.0 - beta) * meas.wd
-        a = beta * (params.taps @ wdd_at) + (1.0 - beta) * meas.wdd
+        if self.fir_start == "wiener":
+            v, a = self._filling_start(params, wd_at, wdd_at, t, dt, m)
+        else:
+            beta = jnp.minimum(t / (self.n_taps * self.sample_s), 1.0)  # the history filled
+            v, a = mix(beta, (params.taps @ wd_at, params.taps @ wdd_at), (meas.wd, meas.wdd))
         return (v, a), FIRState(wd_hist, wdd_hist)
+
+    def _filling_start(self, params, wd_at, wdd_at, t, dt, m):
+        """``fir_start = "wiener"``: row k of ``start`` on the k taps that hold readings
+        (:func:`filling_start`), from row 0's zero before the first reading arrives, engaged
+        over ``engage_s`` from then; the tuned taps take over from the last row over the
+        sample after the history is full, as one more row would."""
+        p = self.n_taps
+        table = start_table(self.start, wd_at.dtype)
+        n = self.crane_delay_steps
+        since = jnp.round(t / dt).astype(jnp.int32) - n  # steps since the first reading
+        # taps j >= 1 count as filled_taps counts them; p + 1 of those: the take-over done
+        k = jnp.where(since >= 0, 1 + filled_taps(t, dt, n, m, p + 1), 0)
+        # a tap j >= 1 arrives on a sample; tap 0 at τ, which need not be one
+        alpha = sample_phase(t, dt, m).astype(wd_at.dtype) / m
+        alpha = jnp.where(k == 1, jnp.clip(since.astype(wd_at.dtype) / m, 0.0, 1.0), alpha)
+
+        def by_row(j):
+            rows = jnp.where(j > p, params.taps, table[jnp.clip(j, 0, p)])
+            return rows @ wd_at, rows @ wdd_at
+
+        v, a = filling_start(by_row, k, alpha)
+        if self.engage_s > 0:
+            x = jnp.clip((t - n * dt) / self.engage_s, 0.0, 1.0)
+            g = x * x * (3.0 - 2.0 * x)  # smooth: the winch's acceleration does not step
+            v, a = g * v, g * a
+        return v, a
 
     def step(self, params, state, meas: Measurement, plant, t, dt):
         v, a = meas.filtered

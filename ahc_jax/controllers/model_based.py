@@ -47,11 +47,15 @@ from .base import (
     tap_line,
 )
 from .fir import (
+    check_fir_start,
     check_tune_basis,
     designed_taps,
     filled_taps,
+    filling_start,
     is_wiener,
+    mix,
     plain_taps,
+    start_table,
     start_taps,
     taps_transform,
     wiener_taps,
@@ -107,12 +111,6 @@ PREDICTORS = ("none", "taylor", "harmonic", "wiener", "fir")
 #: predict = "fir": what predicts while the filter's history fills ("wiener": the optimal
 #: predictor from the samples there are, once there are START_MIN_TAPS of them)
 FIR_STARTS = ("harmonic", "wiener")
-START_MIN_TAPS = 2
-
-
-def _mix(weight, a, b):
-    """weight·a + (1 − weight)·b, leaf by leaf (the crane-tip predictions' take-overs)."""
-    return jax.tree.map(lambda x, y: weight * x + (1.0 - weight) * y, a, b)
 
 
 class ModelState(NamedTuple):
@@ -224,10 +222,7 @@ class ModelBased(Controller):
         check_positive("history_s", self.history_s)
         check_positive("sample_s", self.sample_s)
         check_positive("fir_blend_s", self.fir_blend_s, strict=False)
-        if self.fir_start not in FIR_STARTS:
-            raise ValueError(
-                f"controller.fir_start = {self.fir_start!r}: use one of {list(FIR_STARTS)}"
-            )
+        check_fir_start(self.fir_start, FIR_STARTS)
         check_tune_basis(self.tune_basis)
 
     @property
@@ -291,7 +286,7 @@ class ModelBased(Controller):
                 return out
             tau = self.crane_steps * design.dt + self.sample_s  # as design_value's taps
             return dataclasses.replace(
-                out, start=start_taps(design, tau, self.n_taps, self.sample_s)
+                out, start=start_taps(design, tau, self.n_taps, self.sample_s, FIR_STARTS[0])
             )
         if self.predict != "wiener" or self.crane_steps == 0:
             return self
@@ -413,7 +408,7 @@ class ModelBased(Controller):
                 beta = jnp.clip((t - full) / self.fir_blend_s, 0.0, 1.0)
             else:
                 beta = jnp.where(t >= full, 1.0, 0.0)
-            crane = _mix(beta, (w, wd, wdd, -om2 * wd), crane)
+            crane = mix(beta, (w, wd, wdd, -om2 * wd), crane)
         table = self._wiener_table()
         if table is not None:
             m, _, p = table.shape
@@ -427,30 +422,20 @@ class ModelBased(Controller):
         return (crane, om2), CraneFilterState(meas.wdd, s_ww, s_wa, taps, fir)
 
     def _filling_start(self, lines, crane, om2, t, dt, m):
-        """``fir_start = "wiener"``: while the history fills, the optimal predictor from the k
-        taps that hold readings (row k of ``start``; ``crane``, the harmonic prediction, while
-        k < START_MIN_TAPS). A sample adds a tap, and the prediction moves from row k − 1's
-        to row k's linearly over the sample that follows: switching at once stepped the winch
-        command by up to 4 rad/s in one step (measured, thirty-fourth session). Both rows
-        read only taps that hold readings, and the taps move continuously, so ŵ does too."""
-        if self.start is None:
-            raise ValueError(
-                "controller.fir_start = 'wiener': needs its table (ahc_jax.prediction."
-                "fir_start_taps of a design sea state; the scenario builds it from [wave])"
-            )
+        """``fir_start = "wiener"``: while the history fills, row k of ``start`` on the k taps
+        that hold readings (:func:`~ahc_jax.controllers.fir.filling_start`); ``crane``, the
+        harmonic prediction, while k < START_MIN_TAPS."""
         p = self.n_taps
         k = filled_taps(t, dt, self.crane_steps, m, p + 1)  # p + 1: the last row's blend done
-        table = jnp.asarray(self.start.a, lines[0][1].dtype)
-        alpha = sample_phase(t, dt, m).astype(table.dtype) / m
+        table = start_table(self.start, lines[0][1].dtype)
 
-        def predicted(j):
+        def by_row(j):
             rows = table[jnp.clip(j, 0, p)]
             w, wd, wdd = (rows @ at for _, at in lines)
-            return jax.tree.map(
-                lambda a, b: jnp.where(j >= START_MIN_TAPS, a, b), (w, wd, wdd, -om2 * wd), crane
-            )
+            return (w, wd, wdd, -om2 * wd)
 
-        return _mix(alpha, predicted(k), predicted(k - 1))
+        alpha = sample_phase(t, dt, m).astype(table.dtype) / m
+        return filling_start(by_row, k, alpha, crane)
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
         rho = self.relative_degree(plant)
