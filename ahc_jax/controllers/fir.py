@@ -66,9 +66,11 @@ TUNE_BASES = ("taps", "whitened")
 #: what the feedforward predicts while its history fills: "blend" (the plain feedforward
 #: blended into the filter) or "wiener" (the optimal predictor from the samples there are)
 FIR_STARTS = ("blend", "wiener")
-#: fir_start = "wiener": the fewest taps holding readings that the start table is used from
-#: (one sample leaves 0.85 of the rate's rms unpredicted over 1.25 s on Tp 9 s, two 0.24;
-#: from one, the payload's largest heave in 3–6 s was 0.57 m against 0.32, thirty-fourth session)
+#: fir_start = "wiener" of the model-based laws' fir predictor: the fewest taps holding
+#: readings that the start table is used from, the harmonic prediction before (one sample
+#: leaves 0.85 of the rate's rms unpredicted over 1.25 s on Tp 9 s, two 0.24; from one, the
+#: payload's largest heave in 3–6 s was 0.57 m against 0.32, thirty-fourth session). The
+#: feedforward has nothing better to fall back on and uses every row from row 0.
 START_MIN_TAPS = 2
 
 
