@@ -27,6 +27,9 @@ from ahc_jax import waves as wv
 
 #: per-member outputs kept by sweeps (metrics of SPEC §7 and the status code)
 KEEP = mt.METRIC_KEYS + ("max_winch_speed", "saturation_fraction", "rms_crane_heave")
+#: kept as well when the window starts after t = 0 (``make_runner(startup=True)``): the
+#: start-up's slack rope, which the window's metrics do not see
+STARTUP_KEEP = (mt.STARTUP + "slack_fraction",)
 
 
 def member_keys(seed: int, n: int) -> np.ndarray:
@@ -57,12 +60,15 @@ class Runner:
     amplitudes: str
 
 
-def make_runner(sc: scn.Scenario, devices=None, spread: tuple = ()) -> Runner:
+def make_runner(
+    sc: scn.Scenario, devices=None, spread: tuple = (), startup: bool = False
+) -> Runner:
     """A sharded ensemble function for the scenario's controller, spec and sensors; with a
     ``spread`` (:func:`member_plant`) each member runs on its own true plant, drawn about the
     plant argument, while the controller's model stays that plant ([model] where given), and
-    the outputs add each member's drawn values as ``plant_<name>``."""
-    b = scn.build(sc, record=False)
+    the outputs add each member's drawn values as ``plant_<name>``; with ``startup`` (a
+    window from t_eval_start > 0) the :data:`STARTUP_KEEP` metrics of the run before it."""
+    b = scn.build(sc, record=False, startup=startup)
     typ = sc.section("wave").get("type", "regular")
     if typ not in ("jonswap", "pm"):
         raise scn.ScenarioError(
@@ -82,7 +88,7 @@ def make_runner(sc: scn.Scenario, devices=None, spread: tuple = ()) -> Runner:
         res = ro._ensemble(
             b.controller, b.spec, plant, cp, waves, b.sensors, b.window, noise, model
         )
-        out = {k: res.metrics[k] for k in KEEP}
+        out = {k: res.metrics[k] for k in KEEP + (STARTUP_KEEP if startup else ())}
         out["status"] = res.status
         out.update({f"plant_{name}": getattr(plant, name) for name, _ in spread})
         return out

@@ -35,6 +35,11 @@ the fraction of members above :data:`ahc_jax.oscillation.NOTE_AMPLIFICATION` (2)
 failed. A loop that is unstable with its delay but held bounded (tanh switching, the winch
 limit), or a command that rings the rope mode, shows there while the payload's figures may
 not; the closing lines name such controllers, as ``ahc simulate``'s note does for one run.
+
+With the window from ``[sim] t_eval_start`` > 0 the rollouts also count the start-up's slack
+rope (``startup_slack_fraction``), and each cell gets ``startup_slack_prob``, the share of
+members (failed ones counted) whose rope went slack before the window: the start-up from rest,
+which no other column sees. A closing line names the controllers where it is above 0.
 """
 
 from __future__ import annotations
@@ -59,7 +64,16 @@ from ahc_jax.controllers import REGISTRY
 from ahc_jax.controllers.base import ROPE_OUTPUT_DRIFT
 from ahc_jax.progress import Progress
 
-from .engine import KEEP, Runner, make_runner, member_inputs, member_keys, member_plant, run_members
+from .engine import (
+    KEEP,
+    STARTUP_KEEP,
+    Runner,
+    make_runner,
+    member_inputs,
+    member_keys,
+    member_plant,
+    run_members,
+)
 
 SWEEP_KEYS = {
     "hs",
@@ -95,6 +109,7 @@ COLUMNS = [
     "amplified_frac",
     "dl_amp_worst_member",
     "wall_s",
+    "startup_slack_prob",
 ]
 HIGHER_IS_BETTER = {"compensation_efficiency", "min_tension"}
 
@@ -261,7 +276,14 @@ def summarise(m: dict[str, np.ndarray], crit: dict, reference=None) -> dict:
         "pass": bool(p >= crit["probability"]),
         "failed_frac": float(np.mean(~ok)),
         **amplification(m, ok, reference),
+        # before the window (NaN when it starts at t = 0: the window is the whole run)
+        "startup_slack_prob": (
+            float(np.mean(~ok | (m[STARTUP_SLACK] > 0))) if STARTUP_SLACK in m else float("nan")
+        ),
     }
+
+
+STARTUP_SLACK = STARTUP_KEEP[0]
 
 
 def amplification(m, ok, reference) -> dict:
@@ -324,15 +346,18 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
         """(every member's metrics, wall s, kept) of the scenario: from its file when that holds
         the same run of this config (kept), else run (the member axis over the devices) and
         written."""
+        startup = float(csc.raw.get("sim", {}).get("t_eval_start", 0.0)) > 0
+        need = (*KEEP, "status", *(STARTUP_KEEP if startup else ()))
         if path.exists():
             z = np.load(path)
-            if str(z["cell"]) == desc and str(z["digest"]) == digest:
+            # (a file of an older version without the start-up's metrics is run again)
+            if str(z["cell"]) == desc and str(z["digest"]) == digest and set(need) <= set(z.files):
                 say(f"[sweep] {name} kept from {path}")
-                return {k: z[k] for k in (*KEEP, "status")}, float(z["wall_s"]), True
+                return {k: z[k] for k in need}, float(z["wall_s"]), True
         b = scn.build(csc, record=False)
-        rk = _runner_key(csc, b.controller)
+        rk = _runner_key(csc, b.controller)  # the sim section (so startup) is part of it
         if rk not in runners:
-            runners[rk] = make_runner(csc, spread=cfg["plant_spread"])
+            runners[rk] = make_runner(csc, spread=cfg["plant_spread"], startup=startup)
         sea = scn.sea_state(csc)
         tc = time.perf_counter()
         bar = Progress(cfg["n_members"], f"sweep {name}") if progress else None
@@ -546,10 +571,34 @@ def main(args) -> int:
             f"tip) in some cells of {', '.join(worse)}; on a law's output = 'rope' (the "
             f"model-based laws' default): {ROPE_OUTPUT_DRIFT}"
         )
-    amplified = amplified_note(rows)
-    if amplified:
-        print(amplified)
+    for note in (amplified_note(rows), startup_note(rows)):
+        if note:
+            print(note)
     return 0
+
+
+def startup_note(rows) -> str | None:
+    """The closing line naming the controllers under which the rope went slack before the
+    window in some member (the cells' figures start at t_eval_start and do not see it), with
+    the cell where most did; None when none did (or the window is the whole run)."""
+    hit: dict[str, dict] = {}
+    for r in rows:
+        p, c = r["startup_slack_prob"], r["controller"]
+        if c != "none" and np.isfinite(p) and p > 0:
+            if c not in hit or p > hit[c]["startup_slack_prob"]:
+                hit[c] = r
+    if not hit:
+        return None
+    most = "; ".join(
+        f"{c}: {r['startup_slack_prob']:.0%} of the members at Hs {r['hs']:g} Tp {r['tp']:g} "
+        f"delay {r['delay_s']:g} s"
+        for c, r in sorted(hit.items())
+    )
+    return (
+        f"  note: the rope went slack before [sim] t_eval_start, which the figures above do "
+        f"not count, in some members ({most}; cells.csv: startup_slack_prob): the start-up "
+        "from rest; t_eval_start = 0 takes it into every figure"
+    )
 
 
 def amplified_note(rows) -> str | None:

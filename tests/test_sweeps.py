@@ -201,12 +201,46 @@ def test_summarise_counts_failures_as_failing():
     assert s["eff_mean"] == pytest.approx(0.8) and s["eff_p05"] == -np.inf
     assert s["max_z_p95"] == np.inf
     assert np.isnan(s["dl_amp_p95"]) and np.isnan(s["amplified_frac"])  # no reference run
+    assert np.isnan(s["startup_slack_prob"])  # no start-up metrics: the window is the run
+    s2 = sw.summarise({**m, sw.STARTUP_SLACK: np.array([0.0, 0.0, 0.2, 0.0])}, crit)
+    assert s2["startup_slack_prob"] == 0.5  # one slack, and the failed one
     # against the uncontrolled plant's rms Δl: 0.5x, 3x, 1x; the failed member counts amplified
     m["rms_rope_extension"] = np.array([0.1, 0.3, 0.2, 0.0])
     s = sw.summarise(m, crit, reference=np.array([0.2, 0.1, 0.2, 0.1]))
     assert s["amplified_frac"] == 0.5 and s["dl_amp_p95"] == np.inf
     s = sw.summarise({**m, "status": np.zeros(4)}, crit, reference=np.array([0.2, 0.1, 0.2, 0.1]))
     assert s["amplified_frac"] == 0.25 and s["dl_amp_p95"] == pytest.approx(3.0)
+
+
+def test_sweep_counts_the_start_ups_slack_rope(tmp_path, capsys):
+    """With the window from t_eval_start > 0 a cell also gives startup_slack_prob, the share
+    of members whose rope went slack before it, and the sweep's closing note names the
+    controller: the same share as slack_prob of a window over that start-up alone
+    (t_eval_end). The FIR Tp 9 s taps with their blend start slacken the rope at start-up."""
+    sweep = {
+        **SWEEP,
+        "hs": [3.0],
+        "tp": [9.0],
+        "delay": [1.0],
+        "controllers": [{"name": "fir-blend", "tuned": "fir-js9-delay"}],
+        "n_members": 8,
+        "chunk": 8,
+    }
+    got = {}
+    for name, sim in (("after", {"t_eval_start": 3.0}), ("before", {"t_eval_end": 3.0})):
+        cfg = tmp_path / f"{name}.toml"
+        raw = {"wave": JS, "sensors": {"delay": 1.0}, "controller": {"type": "feedforward"}}
+        cfg.write_text(toml_dumps({**raw, "sim": {"t_final": 5.0, **sim}, "sweep": sweep}))
+        capsys.readouterr()
+        assert cli.main(["sweep", str(cfg), "--out", str(tmp_path / name)]) == 0
+        got[name] = next(csv.DictReader((tmp_path / name / "cells.csv").open()))
+        got[name]["log"] = capsys.readouterr().out
+    share = float(got["after"]["startup_slack_prob"])
+    assert share > 0.5 and share == float(got["before"]["slack_prob"])
+    assert np.isnan(float(got["before"]["startup_slack_prob"]))  # its window is the start-up
+    note = [ln for ln in got["after"]["log"].splitlines() if "before [sim] t_eval_start" in ln]
+    assert len(note) == 1 and f"fir-blend: {share:.0%} of the members" in note[0]
+    assert "before [sim] t_eval_start" not in got["before"]["log"]
 
 
 @pytest.mark.parametrize(
