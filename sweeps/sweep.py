@@ -254,6 +254,9 @@ def _runner_key(cell_sc: scn.Scenario, controller=None) -> tuple:
     return controller, sections
 
 
+STARTUP_SLACK = STARTUP_KEEP[0]
+
+
 def summarise(m: dict[str, np.ndarray], crit: dict, reference=None) -> dict:
     """A cell's row from its members' metrics; ``reference``: the uncontrolled plant's rms
     rope extension on the same members (None: no reference run, the amplification is NaN)."""
@@ -281,9 +284,6 @@ def summarise(m: dict[str, np.ndarray], crit: dict, reference=None) -> dict:
             float(np.mean(~ok | (m[STARTUP_SLACK] > 0))) if STARTUP_SLACK in m else float("nan")
         ),
     }
-
-
-STARTUP_SLACK = STARTUP_KEEP[0]
 
 
 def amplification(m, ok, reference) -> dict:
@@ -577,22 +577,29 @@ def main(args) -> int:
     return 0
 
 
+def _worst_cells(rows, column: str) -> dict[str, tuple[int, dict]]:
+    """Each controller (but "none") whose cells have ``column`` above 0 somewhere: (index,
+    row) of its cell with the largest value (NaN counts as none)."""
+    hit: dict[str, tuple[int, dict]] = {}
+    for i, r in enumerate(rows):
+        v, c = r[column], r["controller"]
+        if c != "none" and np.isfinite(v) and v > 0:
+            if c not in hit or v > hit[c][1][column]:
+                hit[c] = (i, r)
+    return hit
+
+
 def startup_note(rows) -> str | None:
     """The closing line naming the controllers under which the rope went slack before the
     window in some member (the cells' figures start at t_eval_start and do not see it), with
     the cell where most did; None when none did (or the window is the whole run)."""
-    hit: dict[str, dict] = {}
-    for r in rows:
-        p, c = r["startup_slack_prob"], r["controller"]
-        if c != "none" and np.isfinite(p) and p > 0:
-            if c not in hit or p > hit[c]["startup_slack_prob"]:
-                hit[c] = r
+    hit = _worst_cells(rows, "startup_slack_prob")
     if not hit:
         return None
     most = "; ".join(
         f"{c}: {r['startup_slack_prob']:.0%} of the members at Hs {r['hs']:g} Tp {r['tp']:g} "
         f"delay {r['delay_s']:g} s"
-        for c, r in sorted(hit.items())
+        for c, (_, r) in sorted(hit.items())
     )
     return (
         f"  note: the rope went slack before [sim] t_eval_start, which the figures above do "
@@ -605,12 +612,7 @@ def amplified_note(rows) -> str | None:
     """The closing line naming the controllers under which some member's rope extension was
     more than NOTE_AMPLIFICATION times the uncontrolled plant's (or failed), with the worst
     cell of each; None when there are none (or no reference was run)."""
-    hit: dict[str, tuple[int, dict]] = {}  # controller: (cell, row) of its worst cell
-    for i, r in enumerate(rows):
-        a, c = r["amplified_frac"], r["controller"]
-        if c != "none" and np.isfinite(a) and a > 0:
-            if c not in hit or a > hit[c][1]["amplified_frac"]:
-                hit[c] = (i, r)
+    hit = _worst_cells(rows, "amplified_frac")  # controller: (cell, row) of its worst cell
     if not hit:
         return None
     worst = "; ".join(

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import numbers
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, NamedTuple
@@ -207,6 +208,12 @@ def check_positive(name: str, v, strict: bool = True) -> None:
     number = not isinstance(v, bool) and isinstance(v, (int, float))
     if not (number and (v > 0 if strict else v >= 0)):
         raise ValueError(f"controller.{name} = {v!r}: must be {'>' if strict else '>='} 0")
+
+
+def check_integer(name: str, v, lo: int) -> None:
+    """ValueError naming ``controller.<name>`` unless ``v`` is an integer >= ``lo``."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo:
+        raise ValueError(f"controller.{name} = {v!r}: must be an integer >= {lo}")
 
 
 def check_control_every(v) -> None:

@@ -55,6 +55,7 @@ from .base import (
     Measurement,
     StaticTable,
     check_control_every,
+    check_integer,
     check_positive,
     sample_phase,
     sample_steps,
@@ -222,16 +223,13 @@ class FIRFeedforward(Controller):
     design_fields: ClassVar = ("basis", "start")
 
     def __post_init__(self):
-        if isinstance(self.n_taps, bool) or not isinstance(self.n_taps, int) or self.n_taps < 1:
-            raise ValueError(f"controller.n_taps = {self.n_taps!r}: must be an integer >= 1")
+        check_integer("n_taps", self.n_taps, 1)
         check_positive("sample_s", self.sample_s)
         check_tune_basis(self.tune_basis)
         check_control_every(self.control_every)
         check_fir_start(self.fir_start, FIR_STARTS)
         check_positive("engage_s", self.engage_s, strict=False)
-        c = self.crane_delay_steps
-        if isinstance(c, bool) or not isinstance(c, int) or c < 0:
-            raise ValueError(f"controller.crane_delay_steps = {c!r}: must be an integer >= 0")
+        check_integer("crane_delay_steps", self.crane_delay_steps, 0)
 
     def designed(self, design: Design) -> FIRFeedforward:
         """Checks the sampling against the control period; ``tune_basis = "whitened"``: the
@@ -273,13 +271,13 @@ class FIRFeedforward(Controller):
         wd_at = jnp.concatenate([meas.wd[None], wd_at])
         wdd_at = jnp.concatenate([meas.wdd[None], wdd_at])
         if self.fir_start == "wiener":
-            v, a = self._filling_start(params, wd_at, wdd_at, t, dt, m)
+            v, a = self._filling_start(params, wd_at, wdd_at, t, dt, m, i)
         else:
             beta = jnp.minimum(t / (self.n_taps * self.sample_s), 1.0)  # the history filled
             v, a = mix(beta, (params.taps @ wd_at, params.taps @ wdd_at), (meas.wd, meas.wdd))
         return (v, a), FIRState(wd_hist, wdd_hist)
 
-    def _filling_start(self, params, wd_at, wdd_at, t, dt, m):
+    def _filling_start(self, params, wd_at, wdd_at, t, dt, m, phase):
         """``fir_start = "wiener"``: row k of ``start`` on the k taps that hold readings
         (:func:`filling_start`), from row 0's zero before the first reading arrives, engaged
         over ``engage_s`` from then; the tuned taps take over from the last row over the
@@ -291,7 +289,7 @@ class FIRFeedforward(Controller):
         # taps j >= 1 count as filled_taps counts them; p + 1 of those: the take-over done
         k = jnp.where(since >= 0, 1 + filled_taps(t, dt, n, m, p + 1), 0)
         # a tap j >= 1 arrives on a sample; tap 0 at τ, which need not be one
-        alpha = sample_phase(t, dt, m).astype(wd_at.dtype) / m
+        alpha = phase.astype(wd_at.dtype) / m
         alpha = jnp.where(k == 1, jnp.clip(since.astype(wd_at.dtype) / m, 0.0, 1.0), alpha)
 
         def by_row(j):

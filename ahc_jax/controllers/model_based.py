@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
@@ -40,6 +39,7 @@ from .base import (
     Design,
     StaticTable,
     check_control_every,
+    check_integer,
     check_positive,
     sample_phase,
     sample_steps,
@@ -209,10 +209,8 @@ class ModelBased(Controller):
         if self.smith not in ("plain", "transition"):
             raise ValueError(f"controller.smith = {self.smith!r}: use 'plain' or 'transition'")
         check_control_every(self.control_every)
-        for name, lo in (("delay_steps", 0), ("crane_delay_steps", -1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo:
-                raise ValueError(f"controller.{name} = {v!r}: must be an integer >= {lo}")
+        check_integer("delay_steps", self.delay_steps, 0)
+        check_integer("crane_delay_steps", self.crane_delay_steps, -1)
         check_positive("u_limit", self.u_limit)
         if self.compensating and self.delay_steps % self.control_every:
             raise ValueError(
@@ -403,7 +401,7 @@ class ModelBased(Controller):
             w, wd, wdd = (params.taps @ at for _, at in lines)
             full = tau + (self.n_taps + 1) * self.sample_s  # real readings from then on
             if self.fir_start == "wiener":
-                crane = self._filling_start(lines, crane, om2, t, dt, m)
+                crane = self._filling_start(lines, crane, om2, t, dt, m, i)
             if self.fir_blend_s > 0:
                 beta = jnp.clip((t - full) / self.fir_blend_s, 0.0, 1.0)
             else:
@@ -421,7 +419,7 @@ class ModelBased(Controller):
             )
         return (crane, om2), CraneFilterState(meas.wdd, s_ww, s_wa, taps, fir)
 
-    def _filling_start(self, lines, crane, om2, t, dt, m):
+    def _filling_start(self, lines, crane, om2, t, dt, m, phase):
         """``fir_start = "wiener"``: while the history fills, row k of ``start`` on the k taps
         that hold readings (:func:`~ahc_jax.controllers.fir.filling_start`); ``crane``, the
         harmonic prediction, while k < START_MIN_TAPS."""
@@ -434,8 +432,7 @@ class ModelBased(Controller):
             w, wd, wdd = (rows @ at for _, at in lines)
             return (w, wd, wdd, -om2 * wd)
 
-        alpha = sample_phase(t, dt, m).astype(table.dtype) / m
-        return filling_start(by_row, k, alpha, crane)
+        return filling_start(by_row, k, phase.astype(table.dtype) / m, crane)
 
     def step(self, params, state: ModelState, meas, plant, t, dt):
         rho = self.relative_degree(plant)
