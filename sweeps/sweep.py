@@ -577,30 +577,32 @@ def main(args) -> int:
     return 0
 
 
-def _worst_cells(rows, column: str) -> dict[str, tuple[int, dict]]:
-    """Each controller (but "none") whose cells have ``column`` above 0 somewhere: (index,
-    row) of its cell with the largest value (NaN counts as none)."""
+def _worst_cells(rows, column: str, more=lambda i, r: "") -> str | None:
+    """For each controller (but "none") whose cells have ``column`` above 0 somewhere, its
+    cell with the largest value, as "name: share of the members at Hs … Tp … delay … s" and
+    ``more(index, row)``, joined by "; "; None when there is none (NaN counts as none)."""
     hit: dict[str, tuple[int, dict]] = {}
     for i, r in enumerate(rows):
         v, c = r[column], r["controller"]
         if c != "none" and np.isfinite(v) and v > 0:
             if c not in hit or v > hit[c][1][column]:
                 hit[c] = (i, r)
-    return hit
+    if not hit:
+        return None
+    return "; ".join(
+        f"{c}: {r[column]:.0%} of the members at Hs {r['hs']:g} Tp {r['tp']:g} delay "
+        f"{r['delay_s']:g} s{more(i, r)}"
+        for c, (i, r) in sorted(hit.items())
+    )
 
 
 def startup_note(rows) -> str | None:
     """The closing line naming the controllers under which the rope went slack before the
     window in some member (the cells' figures start at t_eval_start and do not see it), with
     the cell where most did; None when none did (or the window is the whole run)."""
-    hit = _worst_cells(rows, "startup_slack_prob")
-    if not hit:
+    most = _worst_cells(rows, "startup_slack_prob")
+    if most is None:
         return None
-    most = "; ".join(
-        f"{c}: {r['startup_slack_prob']:.0%} of the members at Hs {r['hs']:g} Tp {r['tp']:g} "
-        f"delay {r['delay_s']:g} s"
-        for c, (_, r) in sorted(hit.items())
-    )
     return (
         f"  note: the rope went slack before [sim] t_eval_start, which the figures above do "
         f"not count, in some members ({most}; cells.csv: startup_slack_prob): the start-up "
@@ -612,14 +614,13 @@ def amplified_note(rows) -> str | None:
     """The closing line naming the controllers under which some member's rope extension was
     more than NOTE_AMPLIFICATION times the uncontrolled plant's (or failed), with the worst
     cell of each; None when there are none (or no reference was run)."""
-    hit = _worst_cells(rows, "amplified_frac")  # controller: (cell, row) of its worst cell
-    if not hit:
-        return None
-    worst = "; ".join(
-        f"{c}: {r['amplified_frac']:.0%} of the members at Hs {r['hs']:g} Tp {r['tp']:g} delay "
-        f"{r['delay_s']:g} s, the worst `--member {i},{r['dl_amp_worst_member']}`"
-        for c, (i, r) in sorted(hit.items())
+    worst = _worst_cells(
+        rows,
+        "amplified_frac",
+        lambda i, r: f", the worst `--member {i},{r['dl_amp_worst_member']}`",
     )
+    if worst is None:
+        return None
     return (
         f"  note: rms rope extension over {osc.NOTE_AMPLIFICATION:g}x the uncontrolled "
         f"plant's on the same sea (or the run failed) in some members ({worst}): a loop "
