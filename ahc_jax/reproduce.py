@@ -18,6 +18,9 @@ from . import simulate_cmd as simc
 
 W1 = {"type": "regular", "amplitudes": [0.5], "omegas": [5.0], "phases": [0.0]}
 W2 = {"type": "regular", "amplitudes": [0.8, -0.8], "omegas": [0.5, 0.5], "phases": [0.0, -0.9]}
+#: W1 grown from still water over 20 s ([wave] ramp_s): a start-up without the jump from rest
+#: into a crane tip already moving at 2.5 m/s
+W1_RAMP = {**W1, "ramp_s": 20.0}
 
 
 def _js(tp):
@@ -58,6 +61,18 @@ CASES: list[tuple[str, dict, Any, Any, float | None, str]] = [
     # the textbook Smith predictor: plant–model mismatch added as it was τ ago (Φ = I)
     ("smc-predict-plain-smith-w1-delay", W1, 1.0, {**_SMC, **_PRED, "smith": "plain"}, None, "-"),
     ("smc-taylor-w1-delay", W1, 1.0, {**_SMC, "predict": "taylor"}, None, "-"),
+    # the thesis's W1 cases with the wave grown over 20 s: their whole-run maxima without the
+    # start-up from rest that sets those above
+    ("pd-w1-ramp", W1_RAMP, 0.0, {"type": "fl_pd", "output": "payload"}, None, "-"),
+    ("smc-w1-ramp", W1_RAMP, 0.0, _SMC, None, "-"),
+    (
+        "smc+ngpc-w1-delay-ramp",
+        W1_RAMP,
+        1.0,
+        {"type": "smc+ngpc", "output": "payload", **_PRED},
+        None,
+        "-",
+    ),
     ("uncontrolled-w2", W2, 0.0, {"type": "none"}, None, "4.5"),
     ("smc-w2", W2, 0.0, _SMC, None, "4.8"),
     ("feedforward-js9-delay", _js(9.0), 1.0, {"type": "feedforward"}, None, "-"),
@@ -207,7 +222,9 @@ def run(out: Path, progress=print) -> list[dict]:
             extra_metrics=extra,
             title=title,
         )
-        wave_name = {str(W1): "W1", str(W2): "W2"}.get(key, f"JONSWAP Hs3 Tp{wave.get('tp')} RAO")
+        wave_name = {str(W1): "W1", str(W2): "W2", str(W1_RAMP): "W1, grown over 20 s"}.get(
+            key, f"JONSWAP Hs3 Tp{wave.get('tp')} RAO"
+        )
         common = {
             "case": name,
             "controller": b.controller.name,

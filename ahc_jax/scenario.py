@@ -40,6 +40,8 @@ class ScenarioError(ValueError):
     """Bad scenario input; the message is one line naming the key."""
 
 
+#: the wave of a scenario without [wave]: the thesis's W1
+W1: dict[str, Any] = {"type": "regular", "amplitudes": [0.5], "omegas": [5.0]}
 SECTIONS = ("plant", "model", "wave", "sensors", "controller", "sim", "tune", "sweep", "meta")
 PLANT_KEYS = set(pl.PARAM_NAMES) | {
     "preset",
@@ -51,11 +53,24 @@ PLANT_KEYS = set(pl.PARAM_NAMES) | {
     "rope_mass_per_length",
 }
 WAVE_KEYS = {
-    "regular": {"type", "amplitudes", "omegas", "phases"},
-    "jonswap": {"type", "hs", "tp", "gamma", "seed", "amplitudes", "rao", "omega_max", "node_dt"},
-    "pm": {"type", "hs", "tp", "seed", "amplitudes", "rao", "omega_max", "node_dt"},
-    "record": {"type", "path", "node_dt"},
+    "regular": {"type", "amplitudes", "omegas", "phases", "ramp_s"},
+    "jonswap": {
+        "type",
+        "hs",
+        "tp",
+        "gamma",
+        "seed",
+        "amplitudes",
+        "rao",
+        "omega_max",
+        "node_dt",
+        "ramp_s",
+    },
+    "pm": {"type", "hs", "tp", "seed", "amplitudes", "rao", "omega_max", "node_dt", "ramp_s"},
+    "record": {"type", "path", "node_dt", "ramp_s"},
 }
+#: node spacing [s] of the table a regular wave becomes when it is grown over a ramp
+REGULAR_RAMP_NODE_DT = 0.05
 SENSOR_KEYS = (
     {"delay", "interpolate", "rate_limit"}
     | {f"delay_{g}" for g in dl.GROUPS}
@@ -434,24 +449,19 @@ def delays(sc: Scenario) -> dict[str, float]:
 
 def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int | None = None):
     """The crane-tip wave for one member (or ``n_members`` stacked, from one key)."""
-    w = sc.section("wave") or {"type": "regular", "amplitudes": [0.5], "omegas": [5.0]}  # W1
+    w = sc.section("wave") or W1
     typ = w.get("type", "regular")
     if typ not in WAVE_KEYS:
         raise ScenarioError(f"[wave] type = {typ!r}: use one of {sorted(WAVE_KEYS)}")
     _check_keys("wave", w, WAVE_KEYS[typ])
     dtype = sc.dtype
+    ramp_s = wave_ramp(sc)
     if typ == "regular":
-        arrs = []
-        for k in ("amplitudes", "omegas", "phases"):
-            v = w.get(k, [0.0] if k == "phases" else None)
-            if v is None:
-                raise ScenarioError(f"[wave] {k}: required for type = 'regular'")
-            if not isinstance(v, list) or not v:
-                raise ScenarioError(f"[wave] {k} = {v!r}: must be a non-empty list of numbers")
-            arrs.append([_num("wave", k, x) for x in v])
-        if len({len(a) for a in arrs}) != 1:
-            raise ScenarioError("[wave] amplitudes, omegas, phases: must have the same length")
-        wave = wv.sine_wave(arrs[0], arrs[1], arrs[2], dtype=dtype)
+        sine = _sine_wave(w, dtype)
+        wave: wv.Wave = sine
+        if ramp_s > 0:
+            table = wv.sine_table(sine, sc.t_final, REGULAR_RAMP_NODE_DT, ramp_s)
+            wave = jax.tree.map(lambda a: a.astype(dtype), table)
         if n_members:
             wave = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_members,) + a.shape), wave)
         return wave
@@ -470,7 +480,7 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
         except (ValueError, KeyError) as e:
             raise ScenarioError(f"[wave] path = '{path}': cannot read columns t, w ({e})") from None
         try:
-            table = wv.record_table(t, x, w.get("node_dt"))
+            table = wv.record_table(t, x, w.get("node_dt"), ramp_s)
         except ValueError as e:
             raise ScenarioError(f"[wave] {str(e).removeprefix('wave.')}") from None
         if wv.table_duration(table) < sc.t_final + sc.dt:
@@ -492,6 +502,27 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
         keys = jax.random.split(key, n_members)
         return jax.vmap(lambda k: wv.synthesize(k, sea, grid, amp))(keys)
     return wv.synthesize(key, sea, grid, amp)
+
+
+def _sine_wave(w: dict, dtype=jnp.float64) -> wv.SineWave:
+    """The sum of sines of a regular [wave] table (without its ramp)."""
+    arrs = []
+    for k in ("amplitudes", "omegas", "phases"):
+        v = w.get(k, [0.0] if k == "phases" else None)
+        if v is None:
+            raise ScenarioError(f"[wave] {k}: required for type = 'regular'")
+        if not isinstance(v, list) or not v:
+            raise ScenarioError(f"[wave] {k} = {v!r}: must be a non-empty list of numbers")
+        arrs.append([_num("wave", k, x) for x in v])
+    if len({len(a) for a in arrs}) != 1:
+        raise ScenarioError("[wave] amplitudes, omegas, phases: must have the same length")
+    return wv.sine_wave(arrs[0], arrs[1], arrs[2], dtype=dtype)
+
+
+def wave_ramp(sc: Scenario) -> float:
+    """``[wave] ramp_s``: the build-up over which the crane tip's motion grows from rest
+    (:func:`ahc_jax.waves.build_up`; 0, the default, starts it at full height)."""
+    return _num("wave", "ramp_s", sc.section("wave").get("ramp_s", 0.0), nonneg=True)
 
 
 #: the [wave] keys a sea state of a mixture may set (the synthesis grid stays the scenario's)
@@ -608,7 +639,7 @@ def synthesis(sc: Scenario) -> tuple[wv.SeaState, wv.SynthesisGrid, str]:
             f"[wave] omega_max = {omega_max:g}: at or above the node grid's Nyquist frequency "
             f"π / node_dt = {math.pi / node_dt:.4g} rad/s (lower it or node_dt)"
         )
-    return sea, wv.synthesis_grid(sc.t_final, omega_max, node_dt), amp
+    return sea, wv.synthesis_grid(sc.t_final, omega_max, node_dt, wave_ramp(sc)), amp
 
 
 def _check_cutoff(sc: Scenario) -> None:
@@ -664,7 +695,7 @@ def _design_sea(sc: Scenario, what: str, instead: str = ""):
     if typ in ("jonswap", "pm"):
         sea = sea_state(sc)
     elif typ == "regular":
-        wave = make_wave(sc)
+        wave = _sine_wave(sc.section("wave") or W1)
         sea = (np.asarray(wave.amplitudes), np.asarray(wave.omegas))
     else:
         raise ScenarioError(

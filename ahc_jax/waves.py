@@ -205,22 +205,26 @@ def variance_above(sea: SeaState, omega_max: float) -> float:
 
 
 class SynthesisGrid(NamedTuple):
-    """Static layout of an FFT synthesis: node spacing h [s], FFT length, components kept."""
+    """Static layout of an FFT synthesis: node spacing h [s], FFT length, components kept, and
+    the build-up ramp's duration [s] (:func:`build_up`; 0: the sea at full height from t = 0)."""
 
     h: float
     n_fft: int
     n_components: int
+    ramp_s: float = 0.0
 
     @property
     def d_omega(self) -> float:
         return 2 * math.pi / (self.n_fft * self.h)
 
 
-def synthesis_grid(t_final: float, omega_max: float = 6.0, h: float = 0.05) -> SynthesisGrid:
+def synthesis_grid(
+    t_final: float, omega_max: float = 6.0, h: float = 0.05, ramp_s: float = 0.0
+) -> SynthesisGrid:
     """Frequencies k·Δω, k = 1..K ≤ ω_max, with a repeat period ≥ 2 t_final (no visible periodicity)."""
     n_fft = 1 << max(4, math.ceil(math.log2(2 * (t_final + 1.0) / h)))
     d_omega = 2 * math.pi / (n_fft * h)
-    return SynthesisGrid(h, n_fft, max(1, int(omega_max / d_omega)))
+    return SynthesisGrid(h, n_fft, max(1, int(omega_max / d_omega)), float(ramp_s))
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "amplitudes"))
@@ -261,17 +265,45 @@ def _table_from_coefficients(coef, omega, grid: SynthesisGrid) -> TableWave:
         return jnp.real(jnp.fft.ifft(full)) * n
 
     values = jnp.stack([series(coef), series(1j * omega * coef), series(-(omega**2) * coef)], -1)
-    return hermite_table(values, grid.h)
+    return hermite_table(ramped(values, grid.h, grid.ramp_s), grid.h)
 
 
-def sine_table(wave: SineWave, t_final: float, h: float) -> TableWave:
-    """A sum of sines as a Hermite table (for mixing with irregular members in one ensemble)."""
+def build_up(t, ramp_s: float):
+    """(r, ṙ, r̈) of the build-up ramp at times t: r = 10x³ − 15x⁴ + 6x⁵ with x = t / ramp_s
+    clipped to [0, 1], which rises from 0 to 1 with ṙ and r̈ zero at both ends (so the ramped
+    crane tip keeps a continuous acceleration)."""
+    x = jnp.clip(jnp.asarray(t) / ramp_s, 0.0, 1.0)
+    r = x**3 * (10 + x * (-15 + 6 * x))
+    rd = 30 * x**2 * (1 - x) ** 2 / ramp_s
+    rdd = 60 * x * (1 - x) * (1 - 2 * x) / ramp_s**2
+    return r, rd, rdd
+
+
+def ramped(values, h: float, ramp_s: float):
+    """Nodal (w, ẇ, ẅ) [n, 3] at t_j = j h multiplied by the build-up ramp (:func:`build_up`),
+    by the product rule; ``values`` itself when ``ramp_s`` is 0.
+
+    Simulations start at rest, and a sea at full height from t = 0 meets a payload that has
+    not yet followed it (the start-up transient of every controlled run). A ramp of a few wave
+    periods grows the sea from still water instead, as hydrodynamic simulators do.
+    """
+    if not ramp_s > 0:
+        return values
+    r, rd, rdd = build_up(h * jnp.arange(values.shape[0], dtype=values.dtype), ramp_s)
+    w, wd, wdd = values[:, 0], values[:, 1], values[:, 2]
+    return jnp.stack([r * w, rd * w + r * wd, rdd * w + 2 * rd * wd + r * wdd], -1)
+
+
+def sine_table(wave: SineWave, t_final: float, h: float, ramp_s: float = 0.0) -> TableWave:
+    """A sum of sines as a Hermite table (for mixing with irregular members in one ensemble,
+    or grown over a build-up ramp of ``ramp_s`` seconds)."""
     t = jnp.arange(int(math.ceil((t_final + 1.0) / h)) + 1) * h
-    return hermite_table(jnp.stack(crane_tip(wave, t), -1), h)
+    return hermite_table(ramped(jnp.stack(crane_tip(wave, t), -1), h, ramp_s), h)
 
 
-def record_table(t, w, h: float | None = None) -> TableWave:
-    """A measured record (t [s], w [m]) as a Hermite table.
+def record_table(t, w, h: float | None = None, ramp_s: float = 0.0) -> TableWave:
+    """A measured record (t [s], w [m]) as a Hermite table (grown over a build-up ramp of
+    ``ramp_s`` seconds from the record's start).
 
     A natural cubic spline through the samples gives ẇ, ẅ consistent with w (continuous ẅ);
     its node values feed the quintic Hermite table, which reproduces the cubic exactly.
@@ -291,7 +323,7 @@ def record_table(t, w, h: float | None = None) -> TableWave:
         h = float(np.min(np.diff(t)))
     nodes = np.arange(int(np.floor(t[-1] / h)) + 1) * h
     vals = _spline_eval(t, w, m2, nodes)
-    return hermite_table(jnp.asarray(vals), h)
+    return hermite_table(ramped(jnp.asarray(vals), h, ramp_s), h)
 
 
 def _natural_spline_second_derivatives(t, y):

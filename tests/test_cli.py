@@ -63,6 +63,7 @@ BAD = [
     ("[sensors]\ndelay = -1.0\n", "delay"),
     ('[wave]\ntype = "record"\npath = "rec.csv"\n', "non-finite"),
     ('[wave]\ntype = "tsunami"\n', "type"),
+    ("[wave]\nramp_s = -2.0\n", "[wave] ramp_s"),
     ('[controller]\ntype = "pd"\nkp = "fast"\n', "kp"),
     ('[controller]\ntype = "pid"\n', "type"),
     ("[bogus]\nx = 1\n", "bogus"),

@@ -216,7 +216,8 @@ def test_sweep_counts_the_start_ups_slack_rope(tmp_path, capsys):
     """With the window from t_eval_start > 0 a cell also gives startup_slack_prob, the share
     of members whose rope went slack before it, and the sweep's closing note names the
     controller: the same share as slack_prob of a window over that start-up alone
-    (t_eval_end). The FIR Tp 9 s taps with their blend start slacken the rope at start-up."""
+    (t_eval_end). The FIR Tp 9 s taps with their blend start slacken the rope at start-up; with
+    the sea grown from still water over the start-up (``[wave] ramp_s``) none does."""
     sweep = {
         **SWEEP,
         "hs": [3.0],
@@ -227,9 +228,14 @@ def test_sweep_counts_the_start_ups_slack_rope(tmp_path, capsys):
         "chunk": 8,
     }
     got = {}
-    for name, sim in (("after", {"t_eval_start": 3.0}), ("before", {"t_eval_end": 3.0})):
+    runs = (
+        ("after", {"t_eval_start": 3.0}, JS),
+        ("before", {"t_eval_end": 3.0}, JS),
+        ("ramped", {"t_eval_start": 3.0}, {**JS, "ramp_s": 3.0}),
+    )
+    for name, sim, wave in runs:
         cfg = tmp_path / f"{name}.toml"
-        raw = {"wave": JS, "sensors": {"delay": 1.0}, "controller": {"type": "feedforward"}}
+        raw = {"wave": wave, "sensors": {"delay": 1.0}, "controller": {"type": "feedforward"}}
         cfg.write_text(toml_dumps({**raw, "sim": {"t_final": 5.0, **sim}, "sweep": sweep}))
         capsys.readouterr()
         assert cli.main(["sweep", str(cfg), "--out", str(tmp_path / name)]) == 0
@@ -241,6 +247,8 @@ def test_sweep_counts_the_start_ups_slack_rope(tmp_path, capsys):
     note = [ln for ln in got["after"]["log"].splitlines() if "before [sim] t_eval_start" in ln]
     assert len(note) == 1 and f"fir-blend: {share:.0%} of the members" in note[0]
     assert "before [sim] t_eval_start" not in got["before"]["log"]
+    assert float(got["ramped"]["startup_slack_prob"]) == 0.0
+    assert "before [sim] t_eval_start" not in got["ramped"]["log"]
 
 
 @pytest.mark.parametrize(

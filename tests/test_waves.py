@@ -174,3 +174,68 @@ def test_wiener_predictor_error_on_synthesized_sea_matches_theory():
     theory = prediction.prediction_error(sea, 1.0, history_s=8.0, sample_dt=0.2)
     assert 0.005 < theory < 0.05
     assert rel == pytest.approx(theory, rel=0.25)
+
+
+def test_build_up_ramp_endpoints_and_derivatives():
+    """r rises 0 → 1 over ramp_s with ṙ, r̈ zero at both ends; ṙ, r̈ are r's derivatives
+    (central differences)."""
+    T = 8.0
+    r, rd, rdd = (np.asarray(v) for v in wv.build_up(jnp.asarray([0.0, T, 2 * T, -1.0]), T))
+    np.testing.assert_allclose(r, [0.0, 1.0, 1.0, 0.0])
+    np.testing.assert_allclose(rd, 0.0, atol=1e-15)
+    np.testing.assert_allclose(rdd, 0.0, atol=1e-15)
+    t, h = np.linspace(0.3, 7.7, 50), 1e-4
+    f = [np.asarray(wv.build_up(jnp.asarray(t + d), T)[0]) for d in (-h, 0.0, h)]
+    got = wv.build_up(jnp.asarray(t), T)
+    np.testing.assert_allclose(np.asarray(got[1]), (f[2] - f[0]) / (2 * h), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(got[2]), (f[2] - 2 * f[1] + f[0]) / h**2, rtol=1e-4)
+
+
+def test_ramped_sea_is_the_sea_times_the_ramp():
+    """A synthesised sea grown over a ramp: (w, ẇ, ẅ) are r·w and its product-rule derivatives
+    at any time (not only the nodes), the same table after the ramp, and ẇ is w's derivative."""
+    sea = wv.sea_state(3.0, 9.0, rao=(0.8, 0.2))
+    T = 12.0
+    full = wv.synthesize(jax.random.key(3), sea, wv.synthesis_grid(40.0))
+    grown = wv.synthesize(jax.random.key(3), sea, wv.synthesis_grid(40.0, ramp_s=T))
+    t = jnp.linspace(0.0, 20.0, 1601)
+    w, wd, wdd = (np.asarray(v) for v in wv.crane_tip(full, t))
+    r, rd, rdd = (np.asarray(v) for v in wv.build_up(t, T))
+    ref = [r * w, rd * w + r * wd, rdd * w + 2 * rd * wd + r * wdd]
+    got = [np.asarray(v) for v in wv.crane_tip(grown, t)]
+    for a, b in zip(got, ref, strict=True):
+        assert np.max(np.abs(a - b)) < 1e-6 * np.max(np.abs(b))
+    assert got[0][0] == 0.0 and got[1][0] == 0.0 and got[2][0] == 0.0
+    after = int(np.ceil(T / 0.05))
+    np.testing.assert_array_equal(np.asarray(grown.coeffs[after:]), np.asarray(full.coeffs[after:]))
+    dt = float(t[1] - t[0])
+    np.testing.assert_allclose(
+        np.gradient(got[0], dt)[1:-1], got[1][1:-1], atol=1e-4 * np.max(np.abs(got[1]))
+    )
+
+
+def test_ramp_on_a_sine_and_a_record():
+    """The ramp applies to a sum of sines and to a measured record in the same way; ramp 0
+    leaves them as they are."""
+    sine = wv.sine_wave([0.5], [5.0], [0.0])
+    tq = jnp.linspace(0.0, 15.0, 601)
+    r, rd, _ = (np.asarray(v) for v in wv.build_up(tq, 10.0))
+    s = 0.5 * np.sin(5.0 * np.asarray(tq))
+    g = wv.crane_tip(wv.sine_table(sine, 20.0, 0.05, 10.0), tq)
+    assert np.max(np.abs(np.asarray(g[0]) - r * s)) < 1e-6
+    ds = 2.5 * np.cos(5.0 * np.asarray(tq))
+    assert np.max(np.abs(np.asarray(g[1]) - (rd * s + r * ds))) < 1e-5
+    t = np.linspace(0, 20, 2001)
+    plain = wv.record_table(t, 0.3 * np.sin(1.3 * t), h=0.05)
+    grown = wv.record_table(t, 0.3 * np.sin(1.3 * t), h=0.05, ramp_s=10.0)
+    tq = jnp.linspace(0.0, 19.0, 300)
+    base = np.asarray(wv.crane_tip(plain, tq)[0])
+    np.testing.assert_allclose(
+        np.asarray(wv.crane_tip(grown, tq)[0]),
+        np.asarray(wv.build_up(tq, 10.0)[0]) * base,
+        atol=1e-6,
+    )
+    np.testing.assert_array_equal(
+        np.asarray(wv.sine_table(sine, 20.0, 0.05, 0.0).coeffs),
+        np.asarray(wv.sine_table(sine, 20.0, 0.05).coeffs),
+    )
