@@ -606,7 +606,8 @@ def startup_note(rows) -> str | None:
     return (
         f"  note: the rope went slack before [sim] t_eval_start, which the figures above do "
         f"not count, in some members ({most}; cells.csv: startup_slack_prob): the start-up "
-        "from rest; t_eval_start = 0 takes it into every figure"
+        "from rest; t_eval_start = 0 takes it into every figure, and [wave] ramp_s grows the "
+        "sea from still water over the start-up"
     )
 
 
