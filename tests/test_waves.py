@@ -239,3 +239,35 @@ def test_ramp_on_a_sine_and_a_record():
         np.asarray(wv.sine_table(sine, 20.0, 0.05, 0.0).coeffs),
         np.asarray(wv.sine_table(sine, 20.0, 0.05).coeffs),
     )
+
+
+@pytest.mark.parametrize("typ", ["regular", "jonswap", "record"])
+def test_every_wave_type_grows_over_its_ramp(tmp_path, typ):
+    """``[wave] ramp_s`` reaches every wave a scenario makes (one member or an ensemble): the
+    crane tip starts at rest and is the unramped wave's once the ramp is over."""
+    from ahc_jax import scenario as scn
+
+    (tmp_path / "rec.csv").write_text(
+        "t,w\n" + "".join(f"{t:.2f},{0.4 * np.sin(0.9 * t):.6f}\n" for t in np.arange(0, 40, 0.1))
+    )
+    wave = {
+        "regular": {"type": "regular", "amplitudes": [0.5], "omegas": [5.0]},
+        "jonswap": {"type": "jonswap", "hs": 3.0, "tp": 9.0},
+        "record": {"type": "record", "path": str(tmp_path / "rec.csv")},
+    }[typ]
+    sims = {"sim": {"t_final": 30.0}}
+    plain = scn.Scenario("s", {"wave": wave, **sims})
+    grown = scn.Scenario("s", {"wave": {**wave, "ramp_s": 8.0}, **sims})
+    scn.validate(grown)
+    t = jnp.linspace(0.0, 29.0, 2901)
+    a = np.asarray(wv.crane_tip(scn.make_wave(plain), t))
+    b = np.asarray(wv.crane_tip(scn.make_wave(grown), t))
+    assert np.all(b[:, 0] == 0.0)
+    late = np.asarray(t) >= 8.0
+    # a regular wave becomes a table when grown: its ẅ is then 1.6e-6 of its peak off the sine
+    for x, y in zip(b[:, late], a[:, late], strict=True):
+        np.testing.assert_allclose(x, y, atol=1e-5 * np.max(np.abs(y)))
+    assert np.max(np.abs(b[0, ~late])) < np.max(np.abs(a[0, ~late]))
+    both = scn.make_wave(grown, jax.random.key(4), n_members=2)
+    first = jax.tree.map(lambda x: x[0], both)
+    assert float(wv.crane_tip(first, 0.0)[1]) == 0.0
