@@ -316,7 +316,7 @@ def validate(sc: Scenario) -> None:
     t_final = _num("sim", "t_final", sim.get("t_final", 100.0), positive=True)
     if t_final < dt:
         raise ScenarioError(f"[sim] t_final = {t_final}: shorter than one step dt = {dt}")
-    t0 = _num("sim", "t_eval_start", sim.get("t_eval_start", 0.0), nonneg=True)
+    t0 = eval_start(sc)
     if t0 >= t_final:
         raise ScenarioError(
             f"[sim] t_eval_start = {t0:g}: not before t_final = {t_final:g} (empty window)"
@@ -517,6 +517,12 @@ def _sine_wave(w: dict, dtype=jnp.float64) -> wv.SineWave:
     if len({len(a) for a in arrs}) != 1:
         raise ScenarioError("[wave] amplitudes, omegas, phases: must have the same length")
     return wv.sine_wave(arrs[0], arrs[1], arrs[2], dtype=dtype)
+
+
+def eval_start(sc: Scenario) -> float:
+    """``[sim] t_eval_start`` [s]: where the evaluation window starts (0, the default: the
+    whole run). Runs that start later count the start-up's metrics too (``build(startup=)``)."""
+    return _num("sim", "t_eval_start", sc.section("sim").get("t_eval_start", 0.0), nonneg=True)
 
 
 def wave_ramp(sc: Scenario) -> float:

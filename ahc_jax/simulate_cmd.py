@@ -19,6 +19,9 @@ from .controllers.base import ROPE_OUTPUT_DRIFT
 #: u, w[3], z, tension) about 3 times over (the engine's block record, its reordered copy and
 #: the host's); measured: peak RSS 351 MB at 100 s and 811 MB at 2000 s of W1, 242 B per step
 RECORD_FLOATS_PER_STEP = 3 * 11
+#: the fraction of the start-up (the run before [sim] t_eval_start) with the rope slack:
+#: metrics.json's one start-up figure, which the window's own metrics do not see
+STARTUP_SLACK = ro.mt.STARTUP + "slack_fraction"
 #: floats per step a finished run's trajectory holds while the next one runs (the uncontrolled
 #: reference of `ahc simulate`)
 HELD_FLOATS_PER_STEP = 11
@@ -54,7 +57,7 @@ def run_scenario(sc: scn.Scenario, controller: str | None = None, held: int = 0)
     """Simulate a scenario: (Built, Result) with the trajectory recorded (``held``: as for
     :func:`check_record_fits`)."""
     check_record_fits(sc, held=held)
-    b = scn.build(sc, controller)
+    b = scn.build(sc, controller, startup=scn.eval_start(sc) > 0)
     return b, ro.simulate(*b.args())
 
 
@@ -65,6 +68,8 @@ def metrics_dict(res, extra=None) -> dict:
     out.update({k: m[k] for k in ro.mt.EXTRA_KEYS if np.isfinite(m[k])})
     out["t_fail"] = float(res.t_fail) if int(res.status) else None
     out["slack_rope"] = bool(m["slack_fraction"] > 0)
+    if STARTUP_SLACK in m:  # a window from t_eval_start > 0: the start-up's slack rope as well
+        out[STARTUP_SLACK] = m[STARTUP_SLACK]
     out.update(extra or {})
     return out
 
@@ -206,6 +211,13 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
         out.append(
             f"the command exceeds the winch limit {100 * m['saturation_fraction']:.1f} % "
             "of the time (the winch runs at its limit then)"
+        )
+    if m.get(STARTUP_SLACK, 0) > 0:
+        out.append(
+            f"the rope goes slack {100 * m[STARTUP_SLACK]:.1f} % of the time before [sim] "
+            f"t_eval_start = {scn.eval_start(sc):g} s, which the metrics above do not count "
+            f"({STARTUP_SLACK} in metrics.json): the start-up from rest; [wave] ramp_s grows "
+            "the sea from still water over it"
         )
     eta = m["compensation_efficiency"]
     if m["status"] == "ok" and controller.name != "none" and eta < 0:

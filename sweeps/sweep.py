@@ -346,7 +346,7 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
         """(every member's metrics, wall s, kept) of the scenario: from its file when that holds
         the same run of this config (kept), else run (the member axis over the devices) and
         written."""
-        startup = float(csc.raw.get("sim", {}).get("t_eval_start", 0.0)) > 0
+        startup = scn.eval_start(csc) > 0
         need = (*KEEP, "status", *(STARTUP_KEEP if startup else ()))
         if path.exists():
             z = np.load(path)

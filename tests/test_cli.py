@@ -223,6 +223,37 @@ def test_delay_longer_than_the_run_is_reported(tmp_path, capsys):
     assert len(note) == 1 and "payload 0.5 s" in note[0] and "crane" not in note[0]
 
 
+def test_slack_rope_before_the_window_is_reported(tmp_path, capsys):
+    """Physics first: a window from t_eval_start > 0 does not hide the start-up's slack rope.
+    The FIR Tp 9 s taps with their blend start slacken it in the first seconds (in 95 % of
+    prediction.toml's members); `ahc simulate` writes the fraction of the start-up with the
+    rope slack, the same as the trajectory's, and says so. Grown over the start-up
+    ([wave] ramp_s), the sea leaves the rope taut and nothing is said."""
+    base = (
+        '[plant]\nmax_winch_speed = 4.0\n[wave]\ntype = "jonswap"\nseed = 1\n'
+        "rao = { omega_n = 0.8, zeta = 0.2 }\n"
+    )
+    rest = (
+        '[sensors]\ndelay = 1.0\n[controller]\ntuned = "fir-js9-delay"\n'
+        "[sim]\nt_final = 10.0\nt_eval_start = 8.0\n"
+    )
+    got = {}
+    for name, extra in (("plain", ""), ("ramped", "ramp_s = 8.0\n")):
+        path = _toml(tmp_path, base + extra + rest, f"{name}.toml")
+        assert cli.main(["simulate", path, "--out", str(tmp_path / name)]) == 0
+        m = json.loads((tmp_path / name / "metrics.json").read_text())
+        tr = np.load(tmp_path / name / "trajectory.npz")
+        before = tr["t"] < 8.0
+        assert m["startup_slack_fraction"] == pytest.approx(np.mean(tr["tension"][before] <= 0))
+        got[name] = (m, capsys.readouterr().out)
+    m, out = got["plain"]
+    assert m["startup_slack_fraction"] > 0.1
+    note = [ln for ln in out.splitlines() if "before [sim] t_eval_start = 8 s" in ln]
+    assert len(note) == 1 and f"{100 * m['startup_slack_fraction']:.1f} %" in note[0]
+    m, out = got["ramped"]
+    assert m["startup_slack_fraction"] == 0.0 and "before [sim] t_eval_start" not in out
+
+
 def test_a_law_that_amplifies_the_heave_is_reported(tmp_path, capsys):
     """Physics first: SMC+NGPC on its default output, the rope extension, holds Δl (constant
     tension) and lets the payload drift, so on a JONSWAP sea it heaves more than the crane tip
