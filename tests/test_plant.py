@@ -17,14 +17,23 @@ from ahc_jax import waves as wv
 from ahc_jax.controllers import Controller, NoControl
 
 
-def _rhs(p, u_of_t, wave, rope_model="linear"):
-    """SPEC M1-M9 written out again in NumPy: an independent reference for the JAX plant."""
+def _rhs(p, u_of_t, wave, rope_model="linear", ramp_s=0.0):
+    """SPEC M1-M9 written out again in NumPy: an independent reference for the JAX plant
+    (``ramp_s``: the sines grown by r = 10x³ − 15x⁴ + 6x⁵, x = t / ramp_s, differentiated here
+    by hand)."""
     v = {k: float(getattr(p, k)) for k in pl.PARAM_NAMES}
     a, om, ph = (np.asarray(q, float) for q in wave)
 
     def f(t, x):
         wd = np.sum(a * om * np.cos(om * t + ph))
         wdd = -np.sum(a * om**2 * np.sin(om * t + ph))
+        if ramp_s > 0 and t < ramp_s:
+            w = np.sum(a * np.sin(om * t + ph))
+            q = t / ramp_s
+            r = q**3 * (10 - 15 * q + 6 * q * q)
+            rd = 30 * q**2 * (1 - q) ** 2 / ramp_s
+            rdd = 60 * q * (1 - q) * (1 - 2 * q) / ramp_s**2
+            wd, wdd = rd * w + r * wd, rdd * w + 2 * rd * wd + r * wdd
         c = v["youngs_modulus"] * v["rope_area"] / (v["rope_length0"] + v["winch_radius"] * x[2])
         zd = v["winch_radius"] * x[3] + x[1] + wd
         fd = 0.5 * v["water_density"] * v["drag_coefficient"] * v["payload_area"] * zd * abs(zd)
@@ -36,6 +45,32 @@ def _rhs(p, u_of_t, wave, rope_model="linear"):
         return [x[1], dldd, x[3], psidd]
 
     return f
+
+
+def test_uncontrolled_w1_grown_over_a_ramp_matches_solve_ivp():
+    """``[wave] ramp_s`` through the whole scenario path (the sines become a ramped Hermite
+    table, then the rollout) against solve_ivp on the ramp's derivatives taken by hand."""
+    from ahc_jax import rollout as ro
+    from ahc_jax import scenario as scn
+
+    T, ramp = 8.0, 5.0
+    wave = {"type": "regular", "amplitudes": [0.5], "omegas": [5.0], "ramp_s": ramp}
+    raw = {"wave": wave, "plant": {"rope_model": "linear"}, "sim": {"t_final": T}}
+    sc = scn.Scenario("s", {**raw, "controller": {"type": "none"}})
+    scn.validate(sc)
+    b = scn.build(sc)
+    res = ro.simulate(*b.args())
+    sol = solve_ivp(
+        _rhs(b.plant, lambda t: 0.0, wv.thesis_w1(), "linear", ramp_s=ramp),
+        (0, T - 1e-3),
+        np.zeros(4),
+        rtol=1e-10,
+        atol=1e-12,
+        t_eval=np.asarray(res.traj.t[:-1], float),
+        method="DOP853",
+    )
+    x = np.asarray(res.traj.x[:-1, 0], float)
+    assert np.max(np.abs(x - sol.y[0])) < 1e-6 * np.max(np.abs(sol.y[0]))
 
 
 class SquareParams(NamedTuple):
