@@ -528,7 +528,13 @@ def eval_start(sc: Scenario) -> float:
 def wave_ramp(sc: Scenario) -> float:
     """``[wave] ramp_s``: the build-up over which the crane tip's motion grows from rest
     (:func:`ahc_jax.waves.build_up`; 0, the default, starts it at full height)."""
-    return _num("wave", "ramp_s", sc.section("wave").get("ramp_s", 0.0), nonneg=True)
+    ramp = _num("wave", "ramp_s", sc.section("wave").get("ramp_s", 0.0), nonneg=True)
+    if ramp > sc.t_final:
+        raise ScenarioError(
+            f"[wave] ramp_s = {ramp:g}: longer than sim.t_final = {sc.t_final:g} (the sea "
+            "would never reach its height)"
+        )
+    return ramp
 
 
 #: the [wave] keys a sea state of a mixture may set (the synthesis grid stays the scenario's)

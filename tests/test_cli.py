@@ -64,6 +64,7 @@ BAD = [
     ('[wave]\ntype = "record"\npath = "rec.csv"\n', "non-finite"),
     ('[wave]\ntype = "tsunami"\n', "type"),
     ("[wave]\nramp_s = -2.0\n", "[wave] ramp_s"),
+    ("[wave]\nramp_s = 200.0\n", "[wave] ramp_s = 200: longer than sim.t_final = 100"),
     ('[controller]\ntype = "pd"\nkp = "fast"\n', "kp"),
     ('[controller]\ntype = "pid"\n', "type"),
     ("[bogus]\nx = 1\n", "bogus"),
