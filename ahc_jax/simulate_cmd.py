@@ -215,9 +215,9 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
     if m.get(STARTUP_SLACK, 0) > 0:
         out.append(
             f"the rope goes slack {100 * m[STARTUP_SLACK]:.1f} % of the time before [sim] "
-            f"t_eval_start = {scn.eval_start(sc):g} s, which the metrics above do not count "
-            f"({STARTUP_SLACK} in metrics.json): the start-up from rest; [wave] ramp_s grows "
-            "the sea from still water over it"
+            f"t_eval_start = {scn.eval_start(sc):g} s, which the window's metrics do not "
+            f"count ({STARTUP_SLACK}): the start-up from rest; [wave] ramp_s grows the sea "
+            "from still water over it"
         )
     eta = m["compensation_efficiency"]
     if m["status"] == "ok" and controller.name != "none" and eta < 0:

@@ -27,6 +27,7 @@ TUNED_RUN_KEYS = (
     "rms_payload_heave",
     "compensation_efficiency",
     "slack_fraction",
+    simc.STARTUP_SLACK,
     "saturation_fraction",
     "max_abs_u",
 ) + osc.KEYS
@@ -346,7 +347,8 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
     # them) go into result.json. Its wave runs on the scenario's [plant], as tuned.toml runs
     # it, also under [tune] plants (where held-out member 0 ran on the first plant) and
     # plant_spread (where it ran on a drawn one)
-    b = scn.build(sc, record=True, n_members=None, key=jax.random.key(c.heldout_seed))
+    startup = scn.eval_start(sc) > 0  # the start-up's slack rope, which the window leaves out
+    b = scn.build(sc, record=True, key=jax.random.key(c.heldout_seed), startup=startup)
     wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
     wave = jax.tree.map(lambda a: a[0], wave)
     runs = {

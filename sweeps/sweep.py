@@ -517,7 +517,7 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
     def run_one(csc, held):
         # the member's sea, noise keys and plant, as the sweep's engine draws them
         sim.check_record_fits(csc, held=held)
-        b = scn.build(csc)
+        b = scn.build(csc, startup=scn.eval_start(csc) > 0)
         _, grid, amp = scn.synthesis(csc)
         wave, noise = member_inputs(key, scn.sea_state(csc), grid, amp)
         plant = member_plant(key, b.plant, spread)

@@ -249,6 +249,14 @@ def test_sweep_counts_the_start_ups_slack_rope(tmp_path, capsys):
     assert "before [sim] t_eval_start" not in got["before"]["log"]
     assert float(got["ramped"]["startup_slack_prob"]) == 0.0
     assert "before [sim] t_eval_start" not in got["ramped"]["log"]
+    # one member run again (--member) reports its own start-up slack, as the sweep counted it
+    per_member = np.load(tmp_path / "after" / "cells" / "cell_0000.npz")["startup_slack_fraction"]
+    mi = int(np.argmax(per_member))
+    argv = ["sweep", str(tmp_path / "after.toml"), "--out", str(tmp_path / "after")]
+    assert cli.main([*argv, "--member", f"0,{mi}"]) == 0
+    m = json.loads((tmp_path / "after" / f"member_0000_{mi:04d}" / "metrics.json").read_text())
+    assert m["startup_slack_fraction"] == pytest.approx(float(per_member[mi]), rel=1e-9)
+    assert "before [sim] t_eval_start = 3 s" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
