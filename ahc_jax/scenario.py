@@ -69,7 +69,9 @@ WAVE_KEYS = {
     "pm": {"type", "hs", "tp", "seed", "amplitudes", "rao", "omega_max", "node_dt", "ramp_s"},
     "record": {"type", "path", "node_dt", "ramp_s"},
 }
-#: node spacing [s] of the table a regular wave becomes when it is grown over a ramp
+#: node spacing [s] of the table a regular wave becomes when it is grown over a ramp, at most
+#: (and at most 0.25 / ω of its fastest line: on W1, ω h = 0.25, the table's ẅ is within
+#: 1.6e-6 of its peak of the sine's, w within 5e-9)
 REGULAR_RAMP_NODE_DT = 0.05
 SENSOR_KEYS = (
     {"delay", "interpolate", "rate_limit"}
@@ -460,7 +462,9 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
         sine = _sine_wave(w, dtype)
         wave: wv.Wave = sine
         if ramp_s > 0:
-            table = wv.sine_table(sine, sc.t_final, REGULAR_RAMP_NODE_DT, ramp_s)
+            fastest = float(np.max(np.abs(np.asarray(sine.omegas))))
+            h = min(REGULAR_RAMP_NODE_DT, 0.25 / fastest) if fastest > 0 else REGULAR_RAMP_NODE_DT
+            table = wv.sine_table(sine, sc.t_final, h, ramp_s)
             wave = jax.tree.map(lambda a: a.astype(dtype), table)
         if n_members:
             wave = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_members,) + a.shape), wave)

@@ -241,10 +241,11 @@ def test_ramp_on_a_sine_and_a_record():
     )
 
 
-@pytest.mark.parametrize("typ", ["regular", "jonswap", "record"])
+@pytest.mark.parametrize("typ", ["regular", "regular-fast", "jonswap", "record"])
 def test_every_wave_type_grows_over_its_ramp(tmp_path, typ):
     """``[wave] ramp_s`` reaches every wave a scenario makes (one member or an ensemble): the
-    crane tip starts at rest and is the unramped wave's once the ramp is over."""
+    crane tip starts at rest and is the unramped wave's once the ramp is over (a faster sine
+    on finer nodes, as accurately)."""
     from ahc_jax import scenario as scn
 
     (tmp_path / "rec.csv").write_text(
@@ -252,6 +253,12 @@ def test_every_wave_type_grows_over_its_ramp(tmp_path, typ):
     )
     wave = {
         "regular": {"type": "regular", "amplitudes": [0.5], "omegas": [5.0]},
+        "regular-fast": {
+            "type": "regular",
+            "amplitudes": [0.1, 0.5],
+            "omegas": [25.0, 5.0],
+            "phases": [0.0, 0.0],
+        },
         "jonswap": {"type": "jonswap", "hs": 3.0, "tp": 9.0},
         "record": {"type": "record", "path": str(tmp_path / "rec.csv")},
     }[typ]
