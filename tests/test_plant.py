@@ -47,6 +47,22 @@ def _rhs(p, u_of_t, wave, rope_model="linear", ramp_s=0.0):
     return f
 
 
+def _uncontrolled_w1_reference(p, res, rope_model, ramp_s=0.0):
+    """Δl of the uncontrolled plant on W1 by solve_ivp (DOP853, rtol 1e-10) at the rows of the
+    rollout ``res`` but its last."""
+    t = np.asarray(res.traj.t[:-1], float)
+    sol = solve_ivp(
+        _rhs(p, lambda t: 0.0, wv.thesis_w1(), rope_model, ramp_s=ramp_s),
+        (0, t[-1]),
+        np.zeros(4),
+        rtol=1e-10,
+        atol=1e-12,
+        t_eval=t,
+        method="DOP853",
+    )
+    return sol.y[0]
+
+
 def test_uncontrolled_w1_grown_over_a_ramp_matches_solve_ivp():
     """``[wave] ramp_s`` through the whole scenario path (the sines become a ramped Hermite
     table, then the rollout) against solve_ivp on the ramp's derivatives taken by hand."""
@@ -60,17 +76,9 @@ def test_uncontrolled_w1_grown_over_a_ramp_matches_solve_ivp():
     scn.validate(sc)
     b = scn.build(sc)
     res = ro.simulate(*b.args())
-    sol = solve_ivp(
-        _rhs(b.plant, lambda t: 0.0, wv.thesis_w1(), "linear", ramp_s=ramp),
-        (0, T - 1e-3),
-        np.zeros(4),
-        rtol=1e-10,
-        atol=1e-12,
-        t_eval=np.asarray(res.traj.t[:-1], float),
-        method="DOP853",
-    )
+    ref = _uncontrolled_w1_reference(b.plant, res, "linear", ramp_s=ramp)
     x = np.asarray(res.traj.x[:-1, 0], float)
-    assert np.max(np.abs(x - sol.y[0])) < 1e-6 * np.max(np.abs(sol.y[0]))
+    assert np.max(np.abs(x - ref)) < 1e-6 * np.max(np.abs(ref))
 
 
 class SquareParams(NamedTuple):
@@ -100,17 +108,8 @@ def _square(t):
 def test_uncontrolled_w1_matches_solve_ivp(dtype, rope_model):
     T = 8.0
     res = run(NoControl(), T, dtype=dtype, rope_model=rope_model)
-    p = pl.make_params()
-    sol = solve_ivp(
-        _rhs(p, lambda t: 0.0, wv.thesis_w1(), rope_model),
-        (0, T - 1e-3),
-        np.zeros(4),
-        rtol=1e-10,
-        atol=1e-12,
-        t_eval=np.asarray(res.traj.t[:-1], float),
-        method="DOP853",
-    )
-    err = np.max(np.abs(np.asarray(res.traj.x[:-1, 0], float) - sol.y[0]))
+    ref = _uncontrolled_w1_reference(pl.make_params(), res, rope_model)
+    err = np.max(np.abs(np.asarray(res.traj.x[:-1, 0], float) - ref))
     tol = 1e-6 if dtype == jnp.float64 else 5e-4  # float32: rounding (~1e-3 of the amplitude)
     if rope_model == "slack":
         # the rope force has a kink where the rope goes slack: fixed-step RK4 is only first-order
