@@ -216,8 +216,7 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
         out.append(
             f"the rope goes slack {100 * m[STARTUP_SLACK]:.1f} % of the time before [sim] "
             f"t_eval_start = {scn.eval_start(sc):g} s, which the window's metrics do not "
-            f"count ({STARTUP_SLACK}): the start-up from rest; [wave] ramp_s grows the sea "
-            "from still water over it"
+            f"count ({STARTUP_SLACK}): {startup_cause(sc)}"
         )
     eta = m["compensation_efficiency"]
     if m["status"] == "ok" and controller.name != "none" and eta < 0:
@@ -242,6 +241,18 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             f"run failed ({m['status']}) at t = {m['t_fail']:.3f} s; metrics cover the part before"
         )
     return out
+
+
+def startup_cause(sc: scn.Scenario) -> str:
+    """What the notes on the start-up's slack rope give as its cause: the run starting at rest,
+    into a sea at full height unless ``[wave] ramp_s`` grows it (and then, how long it took)."""
+    ramp = scn.wave_ramp(sc)
+    if ramp > 0:
+        return (
+            f"the start-up from rest, the sea grown over [wave] ramp_s = {ramp:g} s (a longer "
+            "ramp starts it more gently)"
+        )
+    return "the start-up from rest; [wave] ramp_s grows the sea from still water over it"
 
 
 def efficiency_bound_for(sc: scn.Scenario):

@@ -571,7 +571,7 @@ def main(args) -> int:
             f"tip) in some cells of {', '.join(worse)}; on a law's output = 'rope' (the "
             f"model-based laws' default): {ROPE_OUTPUT_DRIFT}"
         )
-    for note in (amplified_note(rows), startup_note(rows)):
+    for note in (amplified_note(rows), startup_note(rows, sim.startup_cause(sc))):
         if note:
             print(note)
     return 0
@@ -596,18 +596,18 @@ def _worst_cells(rows, column: str, more=lambda i, r: "") -> str | None:
     )
 
 
-def startup_note(rows) -> str | None:
+def startup_note(rows, cause: str) -> str | None:
     """The closing line naming the controllers under which the rope went slack before the
     window in some member (the cells' figures start at t_eval_start and do not see it), with
-    the cell where most did; None when none did (or the window is the whole run)."""
+    the cell where most did, and its ``cause`` (:func:`ahc_jax.simulate_cmd.startup_cause`);
+    None when none did (or the window is the whole run)."""
     most = _worst_cells(rows, "startup_slack_prob")
     if most is None:
         return None
     return (
         f"  note: the rope went slack before [sim] t_eval_start, which the figures above do "
-        f"not count, in some members ({most}; cells.csv: startup_slack_prob): the start-up "
-        "from rest; t_eval_start = 0 takes it into every figure, and [wave] ramp_s grows the "
-        "sea from still water over the start-up"
+        f"not count, in some members ({most}; cells.csv: startup_slack_prob): {cause}; "
+        "t_eval_start = 0 takes it into every figure"
     )
 
 

@@ -229,7 +229,8 @@ def test_slack_rope_before_the_window_is_reported(tmp_path, capsys):
     The FIR Tp 9 s taps with their blend start slacken it in the first seconds (in 95 % of
     prediction.toml's members); `ahc simulate` writes the fraction of the start-up with the
     rope slack, the same as the trajectory's, and says so. Grown over the start-up
-    ([wave] ramp_s), the sea leaves the rope taut and nothing is said."""
+    ([wave] ramp_s), the sea leaves the rope taut and nothing is said; grown too fast, the note
+    says over how long."""
     base = (
         '[plant]\nmax_winch_speed = 4.0\n[wave]\ntype = "jonswap"\nseed = 1\n'
         "rao = { omega_n = 0.8, zeta = 0.2 }\n"
@@ -239,7 +240,7 @@ def test_slack_rope_before_the_window_is_reported(tmp_path, capsys):
         "[sim]\nt_final = 10.0\nt_eval_start = 8.0\n"
     )
     got = {}
-    for name, extra in (("plain", ""), ("ramped", "ramp_s = 8.0\n")):
+    for name, extra in (("plain", ""), ("ramped", "ramp_s = 8.0\n"), ("short", "ramp_s = 2.0\n")):
         path = _toml(tmp_path, base + extra + rest, f"{name}.toml")
         assert cli.main(["simulate", path, "--out", str(tmp_path / name)]) == 0
         m = json.loads((tmp_path / name / "metrics.json").read_text())
@@ -251,8 +252,13 @@ def test_slack_rope_before_the_window_is_reported(tmp_path, capsys):
     assert m["startup_slack_fraction"] > 0.1
     note = [ln for ln in out.splitlines() if "before [sim] t_eval_start = 8 s" in ln]
     assert len(note) == 1 and f"{100 * m['startup_slack_fraction']:.1f} %" in note[0]
+    assert "ramp_s grows the sea from still water" in note[0]
     m, out = got["ramped"]
     assert m["startup_slack_fraction"] == 0.0 and "before [sim] t_eval_start" not in out
+    # a ramp too short for this law: still slack, and the note says how long the ramp was
+    m, out = got["short"]
+    note = [ln for ln in out.splitlines() if "before [sim] t_eval_start = 8 s" in ln]
+    assert m["startup_slack_fraction"] > 0 and "the sea grown over [wave] ramp_s = 2 s" in note[0]
 
 
 def test_a_law_that_amplifies_the_heave_is_reported(tmp_path, capsys):
