@@ -186,6 +186,9 @@ def _smooth(lse, n, tau):
 #: the metrics over the start-up, the run before the evaluation window (``SimSpec.startup``),
 #: carry this prefix: ``startup_max_abs_rope_extension`` etc.
 STARTUP = "startup_"
+#: the fraction of the start-up with the rope slack: what every command reports of the start-up
+#: when the window leaves it out (simulate's metrics.json, the sweep's startup_slack_prob)
+STARTUP_SLACK = STARTUP + "slack_fraction"
 
 
 def finalize_all(accs: tuple[Acc, ...], dt: float, tau) -> dict[str, jax.Array]:

@@ -52,22 +52,14 @@ PLANT_KEYS = set(pl.PARAM_NAMES) | {
     "added_mass",
     "rope_mass_per_length",
 }
+#: keys of every [wave] type: its type and the build-up ramp (:func:`wave_ramp`)
+_EVERY_WAVE = {"type", "ramp_s"}
 WAVE_KEYS = {
-    "regular": {"type", "amplitudes", "omegas", "phases", "ramp_s"},
-    "jonswap": {
-        "type",
-        "hs",
-        "tp",
-        "gamma",
-        "seed",
-        "amplitudes",
-        "rao",
-        "omega_max",
-        "node_dt",
-        "ramp_s",
-    },
-    "pm": {"type", "hs", "tp", "seed", "amplitudes", "rao", "omega_max", "node_dt", "ramp_s"},
-    "record": {"type", "path", "node_dt", "ramp_s"},
+    "regular": _EVERY_WAVE | {"amplitudes", "omegas", "phases"},
+    "jonswap": _EVERY_WAVE
+    | {"hs", "tp", "gamma", "seed", "amplitudes", "rao", "omega_max", "node_dt"},
+    "pm": _EVERY_WAVE | {"hs", "tp", "seed", "amplitudes", "rao", "omega_max", "node_dt"},
+    "record": _EVERY_WAVE | {"path", "node_dt"},
 }
 #: node spacing [s] of the table a regular wave becomes when it is grown over a ramp, at most
 #: (and at most 0.25 / ω of its fastest line: on W1, ω h = 0.25, the table's ẅ is within

@@ -19,9 +19,8 @@ from .controllers.base import ROPE_OUTPUT_DRIFT
 #: u, w[3], z, tension) about 3 times over (the engine's block record, its reordered copy and
 #: the host's); measured: peak RSS 351 MB at 100 s and 811 MB at 2000 s of W1, 242 B per step
 RECORD_FLOATS_PER_STEP = 3 * 11
-#: the fraction of the start-up (the run before [sim] t_eval_start) with the rope slack:
-#: metrics.json's one start-up figure, which the window's own metrics do not see
-STARTUP_SLACK = ro.mt.STARTUP + "slack_fraction"
+#: metrics.json's one start-up figure (the run before [sim] t_eval_start with the rope slack)
+STARTUP_SLACK = ro.mt.STARTUP_SLACK
 #: floats per step a finished run's trajectory holds while the next one runs (the uncontrolled
 #: reference of `ahc simulate`)
 HELD_FLOATS_PER_STEP = 11

@@ -29,7 +29,7 @@ from ahc_jax import waves as wv
 KEEP = mt.METRIC_KEYS + ("max_winch_speed", "saturation_fraction", "rms_crane_heave")
 #: kept as well when the window starts after t = 0 (``make_runner(startup=True)``): the
 #: start-up's slack rope, which the window's metrics do not see
-STARTUP_KEEP = (mt.STARTUP + "slack_fraction",)
+STARTUP_KEEP = (mt.STARTUP_SLACK,)
 
 
 def member_keys(seed: int, n: int) -> np.ndarray:

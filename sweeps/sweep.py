@@ -254,7 +254,7 @@ def _runner_key(cell_sc: scn.Scenario, controller=None) -> tuple:
     return controller, sections
 
 
-STARTUP_SLACK = STARTUP_KEEP[0]
+STARTUP_SLACK = ro.mt.STARTUP_SLACK
 
 
 def summarise(m: dict[str, np.ndarray], crit: dict, reference=None) -> dict:
