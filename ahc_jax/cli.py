@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -17,6 +18,33 @@ COMMANDS = {
     "sensitivity": "sweeps.sensitivity",
     "reproduce": "ahc_jax.reproduce",
 }
+
+
+#: what each command's memory grows with, named when XLA cannot allocate what a run needs
+MEMORY_KNOBS = {
+    "simulate": "a shorter [sim] t_final or a larger dt",
+    "bench": "a smaller --n-traj or a shorter --t-final",
+    "tune": "fewer [tune] n_members (or heldout_members) or a shorter [sim] t_final",
+    "sweep": "a smaller [sweep] chunk or a shorter [sim] t_final",
+    "sensitivity": "fewer --n-members or a shorter [sim] t_final",
+    "reproduce": "a machine with more memory",
+}
+
+
+def out_of_memory(cmd: str, e: BaseException) -> str | None:
+    """XLA's failed allocation as one line naming what to lower (None: another error)."""
+    text = str(e)
+    if type(e).__name__ != "JaxRuntimeError" or not re.search(
+        "RESOURCE_EXHAUSTED|out of memory", text, re.IGNORECASE
+    ):
+        return None
+    from .host import physical_memory
+
+    asked = re.search(r"allocating (\d+) bytes", text)
+    size = f" for {int(asked.group(1)) / 2**30:.3g} GiB" if asked else ""
+    memory = physical_memory()
+    has = f" (this machine has {memory / 2**30:.3g} GiB)" if memory else ""
+    return f"out of memory: the run asked{size}{has}; use {MEMORY_KNOBS[cmd]}"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -163,6 +191,12 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"ahc {args.cmd}: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:  # XLA's allocation failure (its error type needs JAX imported)
+        line = out_of_memory(args.cmd, e)
+        if line is None:
+            raise
+        print(f"ahc {args.cmd}: error: {line}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +13,7 @@ from . import plant as pl
 from . import rollout as ro
 from . import scenario as scn
 from .controllers.base import ROPE_OUTPUT_DRIFT
+from .host import physical_memory
 
 #: bytes a recorded step holds at its peak, per float: the 11 floats of trajectory.npz (t, x[4],
 #: u, w[3], z, tension) about 3 times over (the engine's block record, its reordered copy and
@@ -24,14 +24,6 @@ STARTUP_SLACK = ro.mt.STARTUP_SLACK
 #: floats per step a finished run's trajectory holds while the next one runs (the uncontrolled
 #: reference of `ahc simulate`)
 HELD_FLOATS_PER_STEP = 11
-
-
-def physical_memory() -> int | None:
-    """This machine's memory in bytes (None where the OS does not say)."""
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (AttributeError, ValueError, OSError):
-        return None
 
 
 def check_record_fits(sc: scn.Scenario, memory: int | None = None, held: int = 0) -> None:

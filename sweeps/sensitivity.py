@@ -46,7 +46,10 @@ def _members(sc, b, n, seed):
 
 
 def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=0, model="fixed"):
-    """(f(s) -> (mean metric, aux), names, nominal values) with s the [n] scale factors."""
+    """(f(s, waves, keys) -> (mean metric, aux), names, nominal values, the build, the
+    ensemble's (waves, keys)) with s the [n] scale factors. The ensemble is f's argument, not
+    closed over: a jitted f would bake it into the program as constants, n_members·t_final of
+    them (1.97 TB captured, and XLA aborted, at 10⁷ members of 100 s)."""
     key = SMOOTH.get(metric, metric)
     if key not in mt.ALL_KEYS:
         raise scn.ScenarioError(
@@ -77,7 +80,7 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     lanes = 1 + len(names) if gradient_mode(b) == "forward" else 1
     spec = dataclasses.replace(b.spec, prefilter=True, lanes=lanes)
 
-    def f(s):
+    def f(s, waves, keys):
         def scaled(p):
             return p._replace(
                 **{n: getattr(p, n) * s[i] for i, n in enumerate(names) if n != DELAY}
@@ -98,7 +101,7 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
         v = res.metrics[key]
         return jnp.mean(v), {"failed": jnp.mean((res.status != 0).astype(dtype)), "per_member": v}
 
-    return f, names, nominal, b
+    return f, names, nominal, b, (waves, keys)
 
 
 def gradient_mode(b) -> str:
@@ -107,10 +110,11 @@ def gradient_mode(b) -> str:
 
 
 def sensitivity(sc, metric, params=None, n_members=8, seed=0, model="fixed") -> dict:
-    f, names, nominal, b = make_function(sc, metric, params, n_members, seed, model)
+    f, names, nominal, b, ensemble = make_function(sc, metric, params, n_members, seed, model)
     s0 = jnp.ones(len(names), b.plant.equivalent_mass.dtype)
     mode = gradient_mode(b)
-    (val, aux), ds = jax.jit(value_and_grad(f, mode, max_forward=len(names)))(s0)
+    vg = jax.jit(value_and_grad(f, mode, max_forward=len(names)))
+    (val, aux), ds = vg(s0, *ensemble)
     val, ds = float(val), np.asarray(ds)
     out = {}
     for i, n in enumerate(names):

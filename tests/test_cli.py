@@ -595,3 +595,30 @@ def test_a_model_section_sets_the_controllers_model_not_the_plant(tmp_path):
     t = np.asarray(res.traj.t)
     mine = np.sqrt(np.mean(dl_[(t >= 4.0)] ** 2))
     assert mine == pytest.approx(runs["off"][key], rel=1e-6)
+
+
+def test_out_of_memory_is_one_line_naming_what_to_lower(monkeypatch, capsys):
+    """XLA's failed allocation ends the command with one line naming the knobs, not a
+    traceback; other errors still propagate."""
+    import jax
+    import jax.numpy as jnp
+
+    from sweeps import sensitivity
+
+    def too_big(args):  # 4 TiB: more than any machine the tests run on
+        return jax.block_until_ready(jnp.zeros(2**42, jnp.uint8) + 1)
+
+    monkeypatch.setattr(sensitivity, "main", too_big)
+    assert cli.main(["sensitivity", "thesis-w1"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ahc sensitivity: error: out of memory"), err
+    assert "4.1e+03 GiB" in err[0] and "--n-members" in err[0], err
+    assert cli.out_of_memory("tune", jax.errors.JaxRuntimeError("INTERNAL: other")) is None
+    assert cli.out_of_memory("tune", ValueError("out of memory")) is None
+    oom = jax.errors.JaxRuntimeError(
+        "RESOURCE_EXHAUSTED: Out of memory allocating 38654690616 bytes."
+    )
+    assert "36 GiB" in cli.out_of_memory("tune", oom) and "n_members" in cli.out_of_memory(
+        "tune", oom
+    )
+    assert set(cli.MEMORY_KNOBS) == set(cli.COMMANDS)

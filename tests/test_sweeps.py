@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -354,18 +355,51 @@ def test_sensitivities_match_finite_differences():
     scn.validate(sc)
     names = ["equivalent_mass", "rope_damping", "winch_time_constant", "drag_coefficient", "delay"]
     res = sn.sensitivity(sc, "rms_payload_heave", names, n_members=2)
-    f, names2, nominal, _ = sn.make_function(sc, "rms_payload_heave", names, 2)
-    g = jax.jit(lambda s: f(s)[0])
+    f, names2, nominal, _, ensemble = sn.make_function(sc, "rms_payload_heave", names, 2)
+    g = jax.jit(lambda s, waves, keys: f(s, waves, keys)[0])
     h = 1e-4
     for i, n in enumerate(names2):
         e = jnp.zeros(len(names2)).at[i].set(h)
-        fd = (float(g(1 + e)) - float(g(1 - e))) / (2 * h) / nominal[i]
+        fd = (float(g(1 + e, *ensemble)) - float(g(1 - e, *ensemble))) / (2 * h) / nominal[i]
         d = res["sensitivity"][n]["derivative"]
         assert d == pytest.approx(fd, rel=0.01, abs=1e-12), n
         assert res["sensitivity"][n]["elasticity"] == pytest.approx(
             d * nominal[i] / res["metric_value"]
         )
     assert all(abs(v["derivative"]) > 0 for v in res["sensitivity"].values())
+
+
+def _captured_constants(lower, threshold: int) -> bool:
+    """Whether lowering ``lower()`` warns of more than ``threshold`` bytes of captured
+    constants (JAX's own check)."""
+    old = jax.config.jax_captured_constants_warn_bytes
+    jax.config.update("jax_captured_constants_warn_bytes", threshold)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            lower()
+    finally:
+        jax.config.update("jax_captured_constants_warn_bytes", old)
+    return any("constants were captured" in str(w.message) for w in caught)
+
+
+def test_sensitivity_passes_its_ensemble_not_constants():
+    """The ensemble is an argument of the compiled derivative: closed over, it was baked into
+    the program (1.97 TB of constants, and XLA aborted, at 10⁷ members of 100 s)."""
+    from optimize.objective import value_and_grad
+
+    raw = {"plant": {"preset": "thesis"}, "wave": JS, "sim": {"t_final": 20.0}}
+    sc = scn.Scenario("s", {**raw, "controller": {"type": "feedforward"}})
+    scn.validate(sc)
+    f, names, _, _, ensemble = sn.make_function(sc, "rms_payload_heave", ["winch_gain"], 16)
+    nbytes = sum(x.nbytes for x in jax.tree.leaves(ensemble[0]))
+    assert nbytes > 1e5
+    s0 = jnp.ones(1)
+    vg = value_and_grad(f, "forward")
+    assert not _captured_constants(lambda: jax.jit(vg).lower(s0, *ensemble), nbytes // 4)
+    # the check sees the closed-over form
+    closed = value_and_grad(lambda s: f(s, *ensemble), "forward")
+    assert _captured_constants(lambda: jax.jit(closed).lower(s0), nbytes // 4)
 
 
 def test_sensitivity_cli_and_bad_param(tmp_path, capsys):
