@@ -12,6 +12,7 @@ import difflib
 import math
 import os
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -471,10 +472,15 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
         if not p.exists():
             raise ScenarioError(f"[wave] path = '{path}': no such file")
         try:
-            data = np.genfromtxt(p, delimiter=",", names=True)
+            with warnings.catch_warnings():  # an empty file: its warning, then an IndexError
+                warnings.simplefilter("ignore", UserWarning)
+                data = np.genfromtxt(p, delimiter=",", names=True)
             t, x = np.asarray(data["t"], float), np.asarray(data["w"], float)
-        except (ValueError, KeyError) as e:
-            raise ScenarioError(f"[wave] path = '{path}': cannot read columns t, w ({e})") from None
+        except (ValueError, KeyError, IndexError, OSError) as e:
+            why = " ".join(str(e).split()) if not isinstance(e, IndexError) else "empty file"
+            raise ScenarioError(
+                f"[wave] path = '{path}': cannot read columns t, w ({why})"
+            ) from None
         try:
             table = wv.record_table(t, x, w.get("node_dt"), ramp_s)
         except ValueError as e:

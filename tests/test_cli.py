@@ -62,6 +62,8 @@ BAD = [
     ("[sensors]\ndelay = 0.0105\ninterpolate = false\n", "delay_payload"),
     ("[sensors]\ndelay = -1.0\n", "delay"),
     ('[wave]\ntype = "record"\npath = "rec.csv"\n', "non-finite"),
+    ('[wave]\ntype = "record"\npath = "empty.csv"\n', "path = 'empty.csv': cannot read"),
+    ('[wave]\ntype = "record"\npath = "wide.csv"\n', "got 3 columns instead of 2"),
     ('[wave]\ntype = "tsunami"\n', "type"),
     ("[wave]\nramp_s = -2.0\n", "[wave] ramp_s"),
     ("[wave]\nramp_s = 200.0\n", "[wave] ramp_s = 200: longer than sim.t_final = 100"),
@@ -94,6 +96,8 @@ BAD = [
 def test_bad_input_one_line_naming_the_key(tmp_path, text, key):
     (tmp_path / "rec.csv").write_text("t,w\n0,0\n0.1,0.1\n0.2,nan\n0.3,0.0\n0.4,0.1\n")
     (tmp_path / "ok.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
+    (tmp_path / "empty.csv").write_text("")  # numpy: a warning, then an IndexError
+    (tmp_path / "wide.csv").write_text("t,w\n0,0\n1,1,5\n2,0\n3,1\n")  # numpy: two lines
     out = tmp_path / "out"
     out.mkdir()
     (out / "metrics.json").write_text("precious")
@@ -190,6 +194,8 @@ def test_fir_start_wiener_needs_a_design_spectrum(tmp_path, ctrl, other):
     """fir_start = "wiener" on a recorded sea (no spectrum to design from): one line naming
     the setting and the way out, the controller's other start."""
     (tmp_path / "ok.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
+    (tmp_path / "empty.csv").write_text("")  # numpy: a warning, then an IndexError
+    (tmp_path / "wide.csv").write_text("t,w\n0,0\n1,1,5\n2,0\n3,1\n")  # numpy: two lines
     text = (
         '[wave]\ntype = "record"\npath = "ok.csv"\n[sensors]\ndelay = 1.0\n'
         f'[controller]\n{ctrl}\nfir_start = "wiener"\n'
