@@ -1,6 +1,7 @@
 """XLA CPU settings the tool runs with. They are read from ``XLA_FLAGS`` when JAX starts its
 backends (its first computation), so they are set before that: on ``import ahc_jax`` and by the
-command line. Flags a user already put in ``XLA_FLAGS`` are respected.
+command line. Flags a user already put in ``XLA_FLAGS`` are respected. Also the machine's
+memory, which the commands' memory checks and messages quote.
 """
 
 from __future__ import annotations
