@@ -194,8 +194,6 @@ def test_fir_start_wiener_needs_a_design_spectrum(tmp_path, ctrl, other):
     """fir_start = "wiener" on a recorded sea (no spectrum to design from): one line naming
     the setting and the way out, the controller's other start."""
     (tmp_path / "ok.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
-    (tmp_path / "empty.csv").write_text("")  # numpy: a warning, then an IndexError
-    (tmp_path / "wide.csv").write_text("t,w\n0,0\n1,1,5\n2,0\n3,1\n")  # numpy: two lines
     text = (
         '[wave]\ntype = "record"\npath = "ok.csv"\n[sensors]\ndelay = 1.0\n'
         f'[controller]\n{ctrl}\nfir_start = "wiener"\n'

@@ -394,12 +394,11 @@ def test_sensitivity_passes_its_ensemble_not_constants():
     f, names, _, _, ensemble = sn.make_function(sc, "rms_payload_heave", ["winch_gain"], 16)
     nbytes = sum(x.nbytes for x in jax.tree.leaves(ensemble[0]))
     assert nbytes > 1e5
-    s0 = jnp.ones(1)
-    vg = value_and_grad(f, "forward")
-    assert not _captured_constants(lambda: jax.jit(vg).lower(s0, *ensemble), nbytes // 4)
-    # the check sees the closed-over form
+    run = lambda: sn.sensitivity(sc, "rms_payload_heave", ["winch_gain"], n_members=16)  # noqa: E731
+    assert not _captured_constants(run, nbytes // 4)
+    # the check sees the ensemble when it is closed over
     closed = value_and_grad(lambda s: f(s, *ensemble), "forward")
-    assert _captured_constants(lambda: jax.jit(closed).lower(s0), nbytes // 4)
+    assert _captured_constants(lambda: jax.jit(closed).lower(jnp.ones(1)), nbytes // 4)
 
 
 def test_sensitivity_cli_and_bad_param(tmp_path, capsys):
