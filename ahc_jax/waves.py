@@ -205,13 +205,15 @@ def variance_above(sea: SeaState, omega_max: float) -> float:
 
 
 class SynthesisGrid(NamedTuple):
-    """Static layout of an FFT synthesis: node spacing h [s], FFT length, components kept, and
-    the build-up ramp's duration [s] (:func:`build_up`; 0: the sea at full height from t = 0)."""
+    """Static layout of an FFT synthesis: node spacing h [s], FFT length, components kept, the
+    build-up ramp's duration [s] (:func:`build_up`; 0: the sea at full height from t = 0), and
+    the nodes the table keeps (the run's, from t = 0; 0: the whole FFT period)."""
 
     h: float
     n_fft: int
     n_components: int
     ramp_s: float = 0.0
+    n_nodes: int = 0
 
     @property
     def d_omega(self) -> float:
@@ -221,10 +223,14 @@ class SynthesisGrid(NamedTuple):
 def synthesis_grid(
     t_final: float, omega_max: float = 6.0, h: float = 0.05, ramp_s: float = 0.0
 ) -> SynthesisGrid:
-    """Frequencies k·Δω, k = 1..K ≤ ω_max, with a repeat period ≥ 2 t_final (no visible periodicity)."""
+    """Frequencies k·Δω, k = 1..K ≤ ω_max, with a repeat period ≥ 2 t_final (no visible
+    periodicity); the table keeps the nodes up to t_final + 1 s (as :func:`sine_table`), 1/4
+    to 1/2 of the period: the rest was never read, and at DNV's 3-hour sea state the tables
+    of a chunk of members are what fills the memory."""
     n_fft = 1 << max(4, math.ceil(math.log2(2 * (t_final + 1.0) / h)))
     d_omega = 2 * math.pi / (n_fft * h)
-    return SynthesisGrid(h, n_fft, max(1, int(omega_max / d_omega)), float(ramp_s))
+    n_nodes = min(n_fft, int(math.ceil((t_final + 1.0) / h)) + 1)
+    return SynthesisGrid(h, n_fft, max(1, int(omega_max / d_omega)), float(ramp_s), n_nodes)
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "amplitudes"))
@@ -265,6 +271,7 @@ def _table_from_coefficients(coef, omega, grid: SynthesisGrid) -> TableWave:
         return jnp.real(jnp.fft.ifft(full)) * n
 
     values = jnp.stack([series(coef), series(1j * omega * coef), series(-(omega**2) * coef)], -1)
+    values = values[: grid.n_nodes or None]
     return hermite_table(ramped(values, grid.h, grid.ramp_s), grid.h)
 
 

@@ -80,7 +80,9 @@ def make_runner(
 
     def local(plant, cp, sea, key_data):
         keys = jax.vmap(jax.random.wrap_key_data)(key_data)
-        waves, noise = jax.vmap(lambda k: member_inputs(k, sea, grid, amp))(keys)
+        # one member's synthesis at a time: vmapped, the whole chunk's FFT temporaries were
+        # live at once (3.6x the tables themselves)
+        waves, noise = jax.lax.map(lambda k: member_inputs(k, sea, grid, amp), keys)
         model = b.model
         if spread:
             model = plant if model is None else model

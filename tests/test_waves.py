@@ -86,6 +86,23 @@ def test_synthesis_variance_matches_m0(amplitudes):
     assert 4 * np.sqrt(m0_grid) == pytest.approx(3.0, rel=0.02)
 
 
+@pytest.mark.parametrize("t_final", [30.0, 100.0, 250.0])
+def test_the_table_keeps_the_runs_nodes_of_the_period(t_final):
+    """The synthesised table ends 1 s after t_final (as a sine table does), and its rows are
+    those of the whole FFT period's table: the period's other half or more was never read."""
+    sea = wv.sea_state(3.0, 9.0, rao=(0.8, 0.2))
+    grid = wv.synthesis_grid(t_final, ramp_s=5.0)
+    kept = wv.synthesize(jax.random.key(2), sea, grid)
+    whole = wv.synthesize(jax.random.key(2), sea, grid._replace(n_nodes=0))
+    n = kept.coeffs.shape[0]
+    assert t_final + 1.0 <= wv.table_duration(kept) < t_final + 1.0 + 2 * grid.h
+    assert whole.coeffs.shape[0] == grid.n_fft - 1 and 4 * n > grid.n_fft - 4
+    np.testing.assert_array_equal(np.asarray(kept.coeffs), np.asarray(whole.coeffs[:n]))
+    t = jnp.linspace(0.0, t_final + 0.5, 1001)
+    for a, b in zip(wv.crane_tip(kept, t), wv.crane_tip(whole, t), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_same_key_same_series_and_keys_differ():
     sea = wv.sea_state(3.0, 9.0)
     grid = wv.synthesis_grid(50.0)
