@@ -501,8 +501,7 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
     if key is None:
         key = jax.random.key(int(w.get("seed", 0)))
     if n_members:
-        keys = jax.random.split(key, n_members)
-        return jax.vmap(lambda k: wv.synthesize(k, sea, grid, amp))(keys)
+        return wv.synthesize_members(jax.random.split(key, n_members), sea, grid, amp)
     return wv.synthesize(key, sea, grid, amp)
 
 
@@ -588,8 +587,7 @@ def mixture_wave(sc: Scenario, seas: wv.SeaState, key, n_members: int):
     _, grid, amp = synthesis(sc)
     which, _ = mixture_index(n_members, int(seas.hs.shape[0]), 1)
     per_member = jax.tree.map(lambda a: a[which], seas)
-    keys = jax.random.split(key, n_members)
-    return jax.vmap(lambda k, s: wv.synthesize(k, s, grid, amp))(keys, per_member)
+    return wv.synthesize_members(jax.random.split(key, n_members), per_member, grid, amp)
 
 
 def plant_mixture(sc: Scenario, variants, where: str) -> pl.PlantParams:

@@ -261,6 +261,19 @@ def synthesize(
     return _table_from_coefficients(coef, omega, grid)
 
 
+def synthesize_members(
+    keys, sea: SeaState, grid: SynthesisGrid, amplitudes: str = "random_phase"
+) -> TableWave:
+    """Member i's :func:`synthesize` from ``keys[i]`` (tables [n, ...]) in sea state ``sea``,
+    or in ``sea``'s member i where its leaves are [n]. One member at a time (``lax.map``):
+    under ``vmap`` every member's complex FFTs and Hermite intermediates were live at once
+    (a sweep's chunk of 256 members of a 3-hour sea state peaked at 13.2 GB, its tables, then
+    over the whole FFT period, 3.2 GB of it)."""
+    n = keys.shape[0]
+    seas = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)) if jnp.ndim(a) == 0 else a, sea)
+    return jax.lax.map(lambda ks: synthesize(ks[0], ks[1], grid, amplitudes), (keys, seas))
+
+
 def _table_from_coefficients(coef, omega, grid: SynthesisGrid) -> TableWave:
     """w(t) = Re Σ_k c_k e^{iω_k t} on t_j = j h, with ẇ, ẅ from the same sum, by iFFT."""
     n = grid.n_fft

@@ -80,8 +80,8 @@ def make_runner(
 
     def local(plant, cp, sea, key_data):
         keys = jax.vmap(jax.random.wrap_key_data)(key_data)
-        # one member's synthesis at a time: vmapped, the whole chunk's FFT temporaries were
-        # live at once (3.6x the tables themselves)
+        # one member at a time, as wv.synthesize_members (vmapped, a chunk's FFT
+        # temporaries were live at once)
         waves, noise = jax.lax.map(lambda k: member_inputs(k, sea, grid, amp), keys)
         model = b.model
         if spread:

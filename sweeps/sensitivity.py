@@ -38,7 +38,7 @@ def _members(sc, b, n, seed):
     if sc.section("wave").get("type") in ("jonswap", "pm"):
         sea, grid, amp = scn.synthesis(sc)
         keys = jax.vmap(jax.random.wrap_key_data)(jnp.asarray(member_keys(seed, n)))
-        waves = jax.vmap(lambda k: wv.synthesize(k, sea, grid, amp))(keys)
+        waves = wv.synthesize_members(keys, sea, grid, amp)
     else:
         waves = scn.make_wave(sc, n_members=n)
         keys = jax.random.split(jax.random.key(seed), n)
