@@ -321,6 +321,11 @@ def sine_table(wave: SineWave, t_final: float, h: float, ramp_s: float = 0.0) ->
     return hermite_table(ramped(jnp.stack(crane_tip(wave, t), -1), h, ramp_s), h)
 
 
+#: the largest crane-tip heave [m] a record may hold: twice the highest wave measured at sea
+#: (about 30 m crest to trough); beyond it the record is in other units or corrupt
+MAX_RECORD_HEAVE = 60.0
+
+
 def record_table(t, w, h: float | None = None, ramp_s: float = 0.0) -> TableWave:
     """A measured record (t [s], w [m]) as a Hermite table (grown over a build-up ramp of
     ``ramp_s`` seconds from the record's start).
@@ -335,6 +340,12 @@ def record_table(t, w, h: float | None = None, ramp_s: float = 0.0) -> TableWave
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(w))):
         bad = int(np.flatnonzero(~(np.isfinite(t) & np.isfinite(w)))[0])
         raise ValueError(f"wave.path: non-finite value in the record at row {bad + 1}")
+    if np.max(np.abs(w)) > MAX_RECORD_HEAVE:
+        bad = int(np.argmax(np.abs(w)))
+        raise ValueError(
+            f"wave.path: w = {w[bad]:g} m at row {bad + 1}: beyond ±{MAX_RECORD_HEAVE:g} m, not "
+            "a crane-tip heave (w in metres, positive down; a record in mm?)"
+        )
     if np.any(np.diff(t) <= 0):
         raise ValueError("wave.path: record times t must be strictly increasing")
     t = t - t[0]

@@ -64,6 +64,7 @@ BAD = [
     ('[wave]\ntype = "record"\npath = "rec.csv"\n', "non-finite"),
     ('[wave]\ntype = "record"\npath = "empty.csv"\n', "path = 'empty.csv': cannot read"),
     ('[wave]\ntype = "record"\npath = "wide.csv"\n', "got 3 columns instead of 2"),
+    ('[wave]\ntype = "record"\npath = "mm.csv"\n', "w = 1500 m at row 3"),
     ('[wave]\ntype = "tsunami"\n', "type"),
     ("[wave]\nramp_s = -2.0\n", "[wave] ramp_s"),
     ("[wave]\nramp_s = 200.0\n", "[wave] ramp_s = 200: longer than sim.t_final = 100"),
@@ -98,6 +99,7 @@ def test_bad_input_one_line_naming_the_key(tmp_path, text, key):
     (tmp_path / "ok.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
     (tmp_path / "empty.csv").write_text("")  # numpy: a warning, then an IndexError
     (tmp_path / "wide.csv").write_text("t,w\n0,0\n1,1,5\n2,0\n3,1\n")  # numpy: two lines
+    (tmp_path / "mm.csv").write_text("t,w\n0,0\n1,-800\n2,1500\n3,100\n")  # in mm
     out = tmp_path / "out"
     out.mkdir()
     (out / "metrics.json").write_text("precious")
