@@ -33,10 +33,11 @@ MEMORY_KNOBS = {
 
 def out_of_memory(cmd: str, e: BaseException) -> str | None:
     """XLA's failed allocation as one line naming what to lower (None: another error)."""
+    jax = sys.modules.get("jax")  # not imported yet: not one of its errors
     text = str(e)
-    if type(e).__name__ != "JaxRuntimeError" or not re.search(
-        "RESOURCE_EXHAUSTED|out of memory", text, re.IGNORECASE
-    ):
+    if jax is None or not isinstance(e, jax.errors.JaxRuntimeError):
+        return None
+    if not re.search("RESOURCE_EXHAUSTED|out of memory", text, re.IGNORECASE):
         return None
     from .host import physical_memory
 

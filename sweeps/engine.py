@@ -44,11 +44,22 @@ def member_plant(key, plant, spread: tuple = ()):
     return pl.drawn(plant, jax.random.fold_in(key, 2), spread)
 
 
+def member_noise(key):
+    """The sensor-noise key of the member with PRNG key ``key``."""
+    return jax.random.fold_in(key, 1)
+
+
 def member_inputs(key, sea, grid: wv.SynthesisGrid, amplitudes: str):
     """(crane-tip wave, noise key) of the member with PRNG key ``key``: how every sweep and
     sensitivity member is drawn (its sea phases from the key, its sensor noise from
-    ``fold_in(key, 1)``)."""
-    return wv.synthesize(key, sea, grid, amplitudes), jax.random.fold_in(key, 1)
+    :func:`member_noise`)."""
+    return wv.synthesize(key, sea, grid, amplitudes), member_noise(key)
+
+
+def ensemble_inputs(keys, sea, grid: wv.SynthesisGrid, amplitudes: str):
+    """:func:`member_inputs` of every key [n], the waves synthesised one member at a time
+    (:func:`ahc_jax.waves.synthesize_members`)."""
+    return wv.synthesize_members(keys, sea, grid, amplitudes), jax.vmap(member_noise)(keys)
 
 
 @dataclass
@@ -80,9 +91,7 @@ def make_runner(
 
     def local(plant, cp, sea, key_data):
         keys = jax.vmap(jax.random.wrap_key_data)(key_data)
-        # one member at a time, as wv.synthesize_members (vmapped, a chunk's FFT
-        # temporaries were live at once)
-        waves, noise = jax.lax.map(lambda k: member_inputs(k, sea, grid, amp), keys)
+        waves, noise = ensemble_inputs(keys, sea, grid, amp)
         model = b.model
         if spread:
             model = plant if model is None else model

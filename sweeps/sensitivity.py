@@ -26,23 +26,21 @@ from ahc_jax import outputs as io
 from ahc_jax import plant as pl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
-from ahc_jax import waves as wv
 from optimize.objective import SMOOTH, value_and_grad
 
-from .engine import member_keys
+from .engine import ensemble_inputs, member_keys, member_noise
 
 DELAY = "delay"
 
 
 def _members(sc, b, n, seed):
+    """(waves, noise keys) of n members: on an irregular sea the sweep's members of ``seed``."""
     if sc.section("wave").get("type") in ("jonswap", "pm"):
         sea, grid, amp = scn.synthesis(sc)
         keys = jax.vmap(jax.random.wrap_key_data)(jnp.asarray(member_keys(seed, n)))
-        waves = wv.synthesize_members(keys, sea, grid, amp)
-    else:
-        waves = scn.make_wave(sc, n_members=n)
-        keys = jax.random.split(jax.random.key(seed), n)
-    return waves, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+        return ensemble_inputs(keys, sea, grid, amp)
+    keys = jax.random.split(jax.random.key(seed), n)
+    return scn.make_wave(sc, n_members=n), jax.vmap(member_noise)(keys)
 
 
 def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=0, model="fixed"):
