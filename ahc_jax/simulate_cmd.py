@@ -12,6 +12,7 @@ from . import outputs as io
 from . import plant as pl
 from . import rollout as ro
 from . import scenario as scn
+from . import waves as wv
 from .controllers.base import ROPE_OUTPUT_DRIFT
 from .host import physical_memory
 
@@ -160,7 +161,7 @@ def main(args) -> int:
     reference = None
     if b.controller.name != "none":
         reference = trajectory_arrays(run_scenario(sc, "none", held=1)[1])
-    extra = {}
+    extra = sea_steepness(sc)
     bound = efficiency_bound_for(sc)
     if bound is not None:
         extra["efficiency_bound"] = bound
@@ -209,6 +210,9 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             f"t_eval_start = {scn.eval_start(sc):g} s, which the window's metrics do not "
             f"count ({STARTUP_SLACK}): {startup_cause(sc)}"
         )
+    sea = sea_note(sc)
+    if sea is not None:
+        out.append(sea)
     eta = m["compensation_efficiency"]
     if m["status"] == "ok" and controller.name != "none" and eta < 0:
         out.append(
@@ -232,6 +236,29 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             f"run failed ({m['status']}) at t = {m['t_fail']:.3f} s; metrics cover the part before"
         )
     return out
+
+
+def _hs_tp(sc: scn.Scenario) -> tuple[float, float] | None:
+    if sc.section("wave").get("type") not in ("jonswap", "pm"):
+        return None
+    sea = scn.sea_state(sc)
+    return float(sea.hs), float(sea.tp)
+
+
+def sea_steepness(sc: scn.Scenario) -> dict[str, float]:
+    """metrics.json's ``sea_steepness`` (S_p = 2π Hs / g Tp²) and ``sea_steepness_limit``
+    (DNV-RP-C205's, :func:`ahc_jax.waves.steepness_limit`) of an irregular sea; {} otherwise."""
+    sea = _hs_tp(sc)
+    if sea is None:
+        return {}
+    return {"sea_steepness": wv.steepness(*sea), "sea_steepness_limit": wv.steepness_limit(sea[1])}
+
+
+def sea_note(sc: scn.Scenario) -> str | None:
+    """:func:`ahc_jax.waves.breaking_note` for the scenario's irregular sea; None for other
+    waves, or a sea within DNV-RP-C205's steepness limit."""
+    sea = _hs_tp(sc)
+    return None if sea is None else wv.breaking_note(*sea)
 
 
 def startup_cause(sc: scn.Scenario) -> str:

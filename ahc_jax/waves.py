@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ahc_jax.plant import GRAVITY
+
 
 class SineWave(NamedTuple):
     """w(t) = Σ a_i sin(ω_i t + φ_i). Arrays [n_components]: m, rad/s, rad."""
@@ -138,6 +140,41 @@ def dnv_gamma(hs, tp):
     """DNV-RP-C205 peak-enhancement rule: γ = 5 for Tp/√Hs ≤ 3.6, 1 for ≥ 5, else exp(5.75 − 1.15 Tp/√Hs)."""
     r = tp / jnp.sqrt(hs)
     return jnp.where(r <= 3.6, 5.0, jnp.where(r >= 5.0, 1.0, jnp.exp(5.75 - 1.15 * r)))
+
+
+#: DNV-RP-C205's limiting sea-state steepness S_p = 2π Hs / (g Tp²) (§3.5.5, "sea state
+#: steepness criteria"): 1/15 for Tp <= 8 s, 1/25 for Tp >= 15 s, linear between. A steeper
+#: sea breaks; linear (Airy) synthesis, which the tool uses, does not describe it.
+STEEPNESS_LIMIT = ((8.0, 1 / 15), (15.0, 1 / 25))
+
+
+def steepness(hs: float, tp: float) -> float:
+    """A sea state's steepness S_p = Hs / λ_p, λ_p = g Tp² / 2π its peak's deep-water wavelength."""
+    return 2 * math.pi * hs / (GRAVITY * tp**2)
+
+
+def steepness_limit(tp: float) -> float:
+    """The steepest sea that does not break at peak period ``tp`` (:data:`STEEPNESS_LIMIT`)."""
+    (t0, s0), (t1, s1) = STEEPNESS_LIMIT
+    return float(np.interp(tp, [t0, t1], [s0, s1]))
+
+
+def breaking(hs: float, tp: float) -> bool:
+    """Whether (Hs, Tp) is steeper than DNV-RP-C205's limit: a sea that breaks."""
+    return steepness(hs, tp) > steepness_limit(tp)
+
+
+def breaking_note(hs: float, tp: float) -> str | None:
+    """The line telling a user that the sea (Hs, Tp) is beyond the steepness limit, with the
+    highest Hs that Tp allows; None when it is not."""
+    if not breaking(hs, tp):
+        return None
+    s, lim = steepness(hs, tp), steepness_limit(tp)
+    return (
+        f"Hs {hs:g} m at Tp {tp:g} s is steeper (S_p = 2π Hs / g Tp² = 1/{1 / s:.3g}) than "
+        f"DNV-RP-C205's limit for that Tp (1/{1 / lim:.3g}, Hs <= {hs * lim / s:.3g} m): such a "
+        "sea breaks, and the linear wave synthesis used here does not describe it"
+    )
 
 
 def jonswap(omega, hs, tp, gamma=None):

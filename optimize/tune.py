@@ -67,6 +67,7 @@ import optax
 
 from ahc_jax import outputs as io
 from ahc_jax import scenario as scn
+from ahc_jax import simulate_cmd as simc
 from ahc_jax.bench import fastest_in_turn
 from ahc_jax.progress import Progress
 
@@ -713,6 +714,17 @@ def tune(
     return result
 
 
+def _breaking_seas(sc, c: TuneConfig) -> list[str]:
+    """A warning for each sea state of ``[tune] sea_states`` steeper than DNV-RP-C205's limit
+    (the scenario's own sea gets its note with the tuned run's, from simulate_cmd.notes)."""
+    out = []
+    for i, st in enumerate(c.sea_states or ()):
+        note = simc.sea_note(sc.with_overrides(wave=st))
+        if note is not None:
+            out.append(f"[tune] sea_states[{i}]: {note}")
+    return out
+
+
 def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wall: float):
     """result.json's dict (less the baseline and meta) for the parameters handed over: the last
     step's, or those of the evaluated step with the lowest validation loss (the first such; the
@@ -797,7 +809,7 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         **best,
         "margins": margins,
         **({"plant_margins": plant_margins} if f.plant_margins else {}),
-        "warnings": warnings + margin_warnings,
+        "warnings": warnings + margin_warnings + _breaking_seas(sc, c),
     }
     for mix in report.MIXES:
         if getattr(c, mix):

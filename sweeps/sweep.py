@@ -60,6 +60,7 @@ from ahc_jax import outputs as io
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax import simulate_cmd as sim
+from ahc_jax import waves as wv
 from ahc_jax.controllers import REGISTRY
 from ahc_jax.controllers.base import ROPE_OUTPUT_DRIFT
 from ahc_jax.progress import Progress
@@ -110,6 +111,8 @@ COLUMNS = [
     "dl_amp_worst_member",
     "wall_s",
     "startup_slack_prob",
+    "steepness",
+    "breaking",
 ]
 HIGHER_IS_BETTER = {"compensation_efficiency", "min_tension"}
 
@@ -431,6 +434,8 @@ def _row(cell, cfg, label, m, wall, reference=None) -> dict:
         "plant_set": cfg["plant_sets"][cell["plant_set"]][0],
         **summarise(m, cfg["criterion"], reference),
         "wall_s": wall,
+        "steepness": wv.steepness(cell["hs"], cell["tp"]),
+        "breaking": wv.breaking(cell["hs"], cell["tp"]),
     }
 
 
@@ -445,11 +450,13 @@ def write_csv(out: Path, rows) -> None:
 
 def plot_operability(out: Path, cfg, rows) -> None:
     """One chart per controller (and plant set): Hs down, Tp across, colour P(criterion),
-    one panel per delay (and γ); the cells that pass are marked."""
+    one panel per delay (and γ); the cells that pass are marked, and those whose sea is
+    steeper than DNV-RP-C205's limit (a sea that breaks) hatched."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
 
     crit = cfg["criterion"]
     hs, tp = sorted(cfg["hs"]), sorted(cfg["tp"])
@@ -471,14 +478,21 @@ def plot_operability(out: Path, cfg, rows) -> None:
                 for (a, c), v in np.ndenumerate(grid):
                     if np.isfinite(v):
                         ok = v >= crit["probability"]
+                        breaks = wv.breaking(hs[a], tp[c])
                         ax.text(
                             c,
                             a,
-                            f"{v:.2f}\n{'OK' if ok else 'no'}",
+                            f"{v:.2f}\n{'OK' if ok else 'no'}" + ("\nbreaks" if breaks else ""),
                             ha="center",
                             va="center",
                             fontsize=8,
                         )
+                        if breaks:  # a sea steeper than DNV's limit: hatched
+                            ax.add_patch(
+                                Rectangle(
+                                    (c - 0.5, a - 0.5), 1, 1, fill=False, hatch="//", color="0.35"
+                                )
+                            )
                 ax.set_xticks(range(len(tp)), [f"{t:g}" for t in tp])
                 ax.set_yticks(range(len(hs)), [f"{h:g}" for h in hs])
                 ax.set(xlabel="Tp [s]", ylabel="Hs [m]", title=f"delay {d:g} s, gamma {g}")
@@ -571,7 +585,11 @@ def main(args) -> int:
             f"tip) in some cells of {', '.join(worse)}; on a law's output = 'rope' (the "
             f"model-based laws' default): {ROPE_OUTPUT_DRIFT}"
         )
-    for note in (amplified_note(rows), startup_note(rows, sim.startup_cause(sc))):
+    for note in (
+        amplified_note(rows),
+        startup_note(rows, sim.startup_cause(sc)),
+        breaking_sea_note(rows),
+    ):
         if note:
             print(note)
     return 0
@@ -608,6 +626,23 @@ def startup_note(rows, cause: str) -> str | None:
         f"  note: the rope went slack before [sim] t_eval_start, which the figures above do "
         f"not count, in some members ({most}; cells.csv: startup_slack_prob): {cause}; "
         "t_eval_start = 0 takes it into every figure"
+    )
+
+
+def breaking_sea_note(rows) -> str | None:
+    """The closing line naming the grid's sea states steeper than DNV-RP-C205's limit
+    (:func:`ahc_jax.waves.breaking`); None when there are none."""
+    seas = sorted({(r["hs"], r["tp"]) for r in rows if r["breaking"]})
+    if not seas:
+        return None
+    n = len({(r["hs"], r["tp"]) for r in rows})
+    return (
+        f"  note: {len(seas)} of the grid's {n} sea states {'is' if len(seas) == 1 else 'are'} "
+        "steeper than DNV-RP-C205's limit (S_p = 2π Hs / g Tp² over 1/15 at Tp <= 8 s, "
+        f"1/25 at Tp >= 15 s, linear between): "
+        f"{', '.join(f'Hs {h:g} Tp {t:g}' for h, t in seas)}; such seas break, and the linear "
+        "synthesis does not describe them, so their cells are not of a sea that occurs "
+        "(cells.csv: steepness, breaking; hatched on the charts)"
     )
 
 

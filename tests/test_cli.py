@@ -267,6 +267,29 @@ def test_slack_rope_before_the_window_is_reported(tmp_path, capsys):
     assert m["startup_slack_fraction"] > 0 and "the sea grown over [wave] ramp_s = 2 s" in note[0]
 
 
+def test_a_sea_steeper_than_dnvs_limit_is_reported(tmp_path, capsys):
+    """Physics first: Hs 4 m at Tp 6 s is steeper than DNV-RP-C205 allows (it breaks); the run
+    goes on (linear synthesis) but says so and records the steepness; Hs 3 m there is quiet."""
+    for hs, breaks in ((4.0, True), (3.0, False)):
+        text = f'[wave]\ntype = "jonswap"\nhs = {hs}\ntp = 6.0\n[sim]\nt_final = 1.0\n'
+        out = tmp_path / f"hs{hs:g}"
+        assert (
+            cli.main(["simulate", _toml(tmp_path, text, f"hs{hs:g}.toml"), "--out", str(out)]) == 0
+        )
+        log = capsys.readouterr().out
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["sea_steepness"] == pytest.approx(2 * np.pi * hs / (9.81 * 36.0))
+        assert m["sea_steepness_limit"] == pytest.approx(1 / 15)
+        note = [ln for ln in log.splitlines() if "DNV-RP-C205's limit" in ln]
+        assert len(note) == int(breaks)
+        if breaks:
+            assert "Hs 4 m at Tp 6 s" in note[0] and "breaks" in note[0]
+    # a regular wave has no sea state, so no steepness
+    regular = _toml(tmp_path, "[sim]\nt_final = 1.0\n", "regular.toml")
+    assert cli.main(["simulate", regular, "--out", str(tmp_path / "w1")]) == 0
+    assert "sea_steepness" not in json.loads((tmp_path / "w1" / "metrics.json").read_text())
+
+
 def test_a_law_that_amplifies_the_heave_is_reported(tmp_path, capsys):
     """Physics first: SMC+NGPC on its default output, the rope extension, holds Δl (constant
     tension) and lets the payload drift, so on a JONSWAP sea it heaves more than the crane tip

@@ -245,6 +245,10 @@ def test_a_mix_of_sea_states_draws_each_member_in_its_own_state():
     ):
         with pytest.raises(scn.ScenarioError, match=needle):
             make_objective(sc, None, None, 4, sea_states=bad)
+    # a state of the mix steeper than DNV-RP-C205's limit is a warning of the result
+    c = dataclasses.replace(tn.TuneConfig(), sea_states=[{"tp": 9.0}, {"hs": 4.0, "tp": 6.0}])
+    (warning,) = tn._breaking_seas(sc, c)
+    assert warning.startswith("[tune] sea_states[1]: Hs 4 m at Tp 6 s is steeper")
 
 
 def test_a_mix_of_plants_runs_each_member_on_its_own_plant_under_the_nominal_model():

@@ -470,3 +470,19 @@ def test_shipped_configs_parse_and_build():
         c = tn.TuneConfig.from_scenario(sc)
         b = scn.build(sc, record=False)
         assert make_param_map(b.controller, b.ctrl_params, c.params, c.bounds).size >= 4
+
+
+def test_a_sea_that_breaks_is_marked_in_a_sweep(tmp_path, capsys):
+    """Physics first: a grid cell steeper than DNV-RP-C205's limit (Hs 2 m at Tp 4 s) is run,
+    but cells.csv marks it (steepness, breaking) and the closing note names it; Hs 1 m at
+    Tp 4 s is within the limit."""
+    sweep = {**SWEEP, "hs": [1.0, 2.0], "tp": [4.0], "controllers": ["none"], "n_members": 2}
+    sweep["reference"] = False
+    out = tmp_path / "o"
+    assert cli.main(["sweep", str(_write(tmp_path, sweep, t_final=2.0)), "--out", str(out)]) == 0
+    rows = {float(r["hs"]): r for r in csv.DictReader((out / "cells.csv").open())}
+    assert rows[2.0]["breaking"] == "True" and rows[1.0]["breaking"] == "False"
+    assert float(rows[2.0]["steepness"]) == pytest.approx(2 * np.pi * 2.0 / (9.81 * 16.0), 1e-5)
+    note = [ln for ln in capsys.readouterr().out.splitlines() if "DNV-RP-C205" in ln]
+    assert len(note) == 1 and "1 of the grid's 2 sea states is" in note[0]
+    assert "Hs 2 Tp 4" in note[0] and "Hs 1 Tp 4" not in note[0]

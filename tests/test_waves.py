@@ -295,3 +295,25 @@ def test_every_wave_type_grows_over_its_ramp(tmp_path, typ):
     both = scn.make_wave(grown, jax.random.key(4), n_members=2)
     first = jax.tree.map(lambda x: x[0], both)
     assert float(wv.crane_tip(first, 0.0)[1]) == 0.0
+
+
+def test_steepness_against_the_dispersion_relation():
+    """S_p = Hs / λ_p with λ_p from deep-water dispersion ω² = g k at ω_p = 2π / Tp; DNV-RP-C205's
+    limit is 1/15 up to Tp 8 s, 1/25 from 15 s, linear between; the Hs the note gives as the
+    highest for the Tp is where the steepness meets the limit."""
+    from ahc_jax.plant import GRAVITY
+
+    for hs, tp in ((3.0, 9.0), (4.0, 6.0), (1.0, 12.0)):
+        k = (2 * np.pi / tp) ** 2 / GRAVITY
+        assert wv.steepness(hs, tp) == pytest.approx(hs / (2 * np.pi / k), rel=1e-14)
+    assert wv.steepness_limit(4.0) == wv.steepness_limit(8.0) == pytest.approx(1 / 15)
+    assert wv.steepness_limit(15.0) == wv.steepness_limit(20.0) == pytest.approx(1 / 25)
+    assert wv.steepness_limit(11.5) == pytest.approx((1 / 15 + 1 / 25) / 2)
+    # the operability sweep's grid: Hs 4 m at Tp 6 s breaks (1/14.1), Hs 3 m there does not
+    assert wv.breaking(4.0, 6.0) and not wv.breaking(3.0, 6.0) and not wv.breaking(4.0, 8.0)
+    assert wv.breaking_note(3.0, 9.0) is None
+    note = wv.breaking_note(4.0, 6.0)
+    assert note is not None and "1/14.1" in note and "Hs <= 3.75 m" in note
+    for tp in (6.0, 10.0, 16.0):
+        hs_max = wv.steepness_limit(tp) * GRAVITY * tp**2 / (2 * np.pi)
+        assert not wv.breaking(hs_max * (1 - 1e-9), tp) and wv.breaking(hs_max * (1 + 1e-9), tp)
