@@ -526,6 +526,12 @@ def eval_start(sc: Scenario) -> float:
     return _num("sim", "t_eval_start", sc.section("sim").get("t_eval_start", 0.0), nonneg=True)
 
 
+def has_startup(sc: Scenario) -> bool:
+    """Whether the window starts after t = 0, leaving a start-up whose metrics are counted
+    apart (``build(startup=has_startup(sc))``, ``metrics.STARTUP_SLACK``)."""
+    return eval_start(sc) > 0
+
+
 def wave_ramp(sc: Scenario) -> float:
     """``[wave] ramp_s``: the build-up over which the crane tip's motion grows from rest
     (:func:`ahc_jax.waves.build_up`; 0, the default, starts it at full height)."""

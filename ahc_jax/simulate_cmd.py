@@ -15,13 +15,12 @@ from . import scenario as scn
 from . import waves as wv
 from .controllers.base import ROPE_OUTPUT_DRIFT
 from .host import physical_memory
+from .metrics import STARTUP_SLACK  # metrics.json's one start-up figure
 
 #: bytes a recorded step holds at its peak, per float: the 11 floats of trajectory.npz (t, x[4],
 #: u, w[3], z, tension) about 3 times over (the engine's block record, its reordered copy and
 #: the host's); measured: peak RSS 351 MB at 100 s and 811 MB at 2000 s of W1, 242 B per step
 RECORD_FLOATS_PER_STEP = 3 * 11
-#: metrics.json's one start-up figure (the run before [sim] t_eval_start with the rope slack)
-STARTUP_SLACK = ro.mt.STARTUP_SLACK
 #: floats per step a finished run's trajectory holds while the next one runs (the uncontrolled
 #: reference of `ahc simulate`)
 HELD_FLOATS_PER_STEP = 11
@@ -49,7 +48,7 @@ def run_scenario(sc: scn.Scenario, controller: str | None = None, held: int = 0)
     """Simulate a scenario: (Built, Result) with the trajectory recorded (``held``: as for
     :func:`check_record_fits`)."""
     check_record_fits(sc, held=held)
-    b = scn.build(sc, controller, startup=scn.eval_start(sc) > 0)
+    b = scn.build(sc, controller, startup=scn.has_startup(sc))
     return b, ro.simulate(*b.args())
 
 

@@ -16,6 +16,7 @@ from ahc_jax import oscillation as osc
 from ahc_jax import outputs as io
 from ahc_jax import scenario as scn
 from ahc_jax import simulate_cmd as simc
+from ahc_jax.metrics import STARTUP_SLACK
 
 from .baselines import METHOD_LABELS
 
@@ -27,7 +28,7 @@ TUNED_RUN_KEYS = (
     "rms_payload_heave",
     "compensation_efficiency",
     "slack_fraction",
-    simc.STARTUP_SLACK,
+    STARTUP_SLACK,
     "saturation_fraction",
     "max_abs_u",
 ) + osc.KEYS
@@ -347,7 +348,7 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
     # them) go into result.json. Its wave runs on the scenario's [plant], as tuned.toml runs
     # it, also under [tune] plants (where held-out member 0 ran on the first plant) and
     # plant_spread (where it ran on a drawn one)
-    startup = scn.eval_start(sc) > 0  # the start-up's slack rope, which the window leaves out
+    startup = scn.has_startup(sc)  # the start-up's slack rope, which the window leaves out
     b = scn.build(sc, record=True, key=jax.random.key(c.heldout_seed), startup=startup)
     wave, keys = obj.members(jax.random.key(c.heldout_seed), 1)
     wave = jax.tree.map(lambda a: a[0], wave)

@@ -63,6 +63,7 @@ from ahc_jax import simulate_cmd as sim
 from ahc_jax import waves as wv
 from ahc_jax.controllers import REGISTRY
 from ahc_jax.controllers.base import ROPE_OUTPUT_DRIFT
+from ahc_jax.metrics import STARTUP_SLACK
 from ahc_jax.progress import Progress
 
 from .engine import (
@@ -257,9 +258,6 @@ def _runner_key(cell_sc: scn.Scenario, controller=None) -> tuple:
     return controller, sections
 
 
-STARTUP_SLACK = ro.mt.STARTUP_SLACK
-
-
 def summarise(m: dict[str, np.ndarray], crit: dict, reference=None) -> dict:
     """A cell's row from its members' metrics; ``reference``: the uncontrolled plant's rms
     rope extension on the same members (None: no reference run, the amplification is NaN)."""
@@ -349,7 +347,7 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
         """(every member's metrics, wall s, kept) of the scenario: from its file when that holds
         the same run of this config (kept), else run (the member axis over the devices) and
         written."""
-        startup = scn.eval_start(csc) > 0
+        startup = scn.has_startup(csc)
         need = (*KEEP, "status", *(STARTUP_KEEP if startup else ()))
         if path.exists():
             z = np.load(path)
@@ -531,7 +529,7 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
     def run_one(csc, held):
         # the member's sea, noise keys and plant, as the sweep's engine draws them
         sim.check_record_fits(csc, held=held)
-        b = scn.build(csc, startup=scn.eval_start(csc) > 0)
+        b = scn.build(csc, startup=scn.has_startup(csc))
         _, grid, amp = scn.synthesis(csc)
         wave, noise = member_inputs(key, scn.sea_state(csc), grid, amp)
         plant = member_plant(key, b.plant, spread)
