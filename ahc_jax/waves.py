@@ -142,9 +142,9 @@ def dnv_gamma(hs, tp):
     return jnp.where(r <= 3.6, 5.0, jnp.where(r >= 5.0, 1.0, jnp.exp(5.75 - 1.15 * r)))
 
 
-#: DNV-RP-C205's limiting sea-state steepness S_p = 2π Hs / (g Tp²) (§3.5.5, "sea state
-#: steepness criteria"): 1/15 for Tp <= 8 s, 1/25 for Tp >= 15 s, linear between. A steeper
-#: sea breaks; linear (Airy) synthesis, which the tool uses, does not describe it.
+#: DNV-RP-C205's limiting sea-state steepness S_p = 2π Hs / (g Tp²) (its sea-state steepness
+#: criteria, for want of site data): 1/15 for Tp <= 8 s, 1/25 for Tp >= 15 s, linear between.
+#: A steeper sea breaks; linear (Airy) synthesis, which the tool uses, does not describe it.
 STEEPNESS_LIMIT = ((8.0, 1 / 15), (15.0, 1 / 25))
 
 
