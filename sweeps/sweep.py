@@ -16,6 +16,7 @@ CONFIG is a scenario (SPEC §9) plus::
     chunk = 256                   # members per vmapped call (memory is flat in n_members)
     criterion = { metric = "max_abs_payload_heave", limit = 0.2, probability = 0.95 }
     reference = true              # the uncontrolled plant on each sea state (default true)
+    scatter = "site.csv"          # optional: the site's scatter diagram (hs, tp, probability)
 
 A controller given by name alone uses the [controller] table when the type matches, else that
 controller's defaults. With ``plant_spread`` every member runs on its own true plant: each named
@@ -25,7 +26,10 @@ controller's model stays the plant set ([model] where the scenario has one); the
 hold each member's drawn values (``plant_<name>``), and ``--member`` runs that member's plant.
 Writes ``DIR/cells.csv``, ``DIR/cells/cell_NNNN.npz`` (every member's
 metrics; a finished cell is never recomputed, so a killed sweep resumes where it stopped),
-``DIR/operability_<controller>.png`` and ``DIR/meta.json``.
+``DIR/operability_<controller>.png`` and ``DIR/meta.json``. With ``scatter`` also
+``DIR/operability.csv``: the share of the time each controller can operate at the site, its
+cells' verdicts weighted by the diagram (:mod:`sweeps.scatter`); the diagram does not enter
+the cells' digest, so one added to a finished sweep reuses every cell.
 
 With ``reference = true`` the uncontrolled plant (no control, no delay) also runs on each sea
 state and plant set, on the same members (``DIR/cells/reference_NNNN.npz``, kept on resume as
@@ -66,6 +70,7 @@ from ahc_jax.controllers.base import ROPE_OUTPUT_DRIFT
 from ahc_jax.metrics import STARTUP_SLACK
 from ahc_jax.progress import Progress
 
+from . import scatter
 from .engine import (
     KEEP,
     STARTUP_KEEP,
@@ -90,6 +95,7 @@ SWEEP_KEYS = {
     "chunk",
     "criterion",
     "reference",
+    "scatter",
 }
 COLUMNS = [
     "hs",
@@ -210,6 +216,10 @@ def parse(sc: scn.Scenario) -> dict:
         "probability": prob,
         "op": op,
     }
+    cfg["scatter"] = None
+    if "scatter" in sw:
+        cfg["scatter"] = scatter.load(sw["scatter"], sc.base_dir)
+        scatter.check_grid(cfg["scatter"], cfg["hs"], cfg["tp"])
     # every cell must be a valid scenario: check them all before anything runs
     for cell in cells(cfg):
         cell_scenario(sc, cfg, cell)
@@ -314,10 +324,18 @@ def reference_scenario(sc, cfg, cell) -> scn.Scenario:
     return cell_scenario(sc, cfg, dict(cell, delay_s=0.0), controller={"type": "none"})
 
 
+def cells_digest(sc: scn.Scenario) -> str:
+    """:func:`ahc_jax.scenario.digest` of the config less ``[sweep] scatter``, which weighs the
+    cells' verdicts and changes none of them: a diagram added to a finished sweep keeps its
+    cells."""
+    sweep = {k: v for k, v in sc.section("sweep").items() if k != "scatter"}
+    return scn.digest(scn.Scenario(sc.name, {**sc.raw, "sweep": sweep}, sc.base_dir))
+
+
 def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
     out = Path(out)
     cfg = parse(sc)
-    digest = scn.digest(sc)
+    digest = cells_digest(sc)
     meta_path = out / "meta.json"
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
@@ -330,6 +348,7 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
         scenario=sc.name,
         config_digest=digest,
         seed=cfg["seed"],
+        **({"scatter": cfg["scatter"]._asdict()} if cfg["scatter"] else {}),
         devices=[str(d) for d in jax.devices()],
     )
     io.write_json(meta_path, meta)
@@ -417,6 +436,8 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
         )
         write_csv(out, rows)
     write_csv(out, rows)
+    if cfg["scatter"]:
+        scatter.write_csv(out, scatter.operability(cfg["scatter"], rows))
     plot_operability(out, cfg, rows)
     io.write_json(meta_path, {**meta, "wall_s": time.perf_counter() - t0, "n_cells": len(rows)})
     return rows
@@ -590,6 +611,10 @@ def main(args) -> int:
     ):
         if note:
             print(note)
+    if "scatter" in sc.section("sweep"):
+        diagram = scatter.load(sc.section("sweep")["scatter"], sc.base_dir)
+        for line in scatter.summary(diagram, scatter.operability(diagram, rows)):
+            print(line)
     return 0
 
 

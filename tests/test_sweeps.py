@@ -95,6 +95,23 @@ def test_sweep_cells_csv_and_resume(tmp_path, capsys):
     worse = sorted({r["controller"] for r in again if float(r["eff_mean"]) < 0})
     note = [ln for ln in log.splitlines() if "efficiency < 0" in ln]
     assert len(note) == int(bool(worse)) and all(c in note[0] for c in worse)
+    # a scatter diagram added to the finished sweep: every cell kept (it is not in the cells'
+    # digest), and each controller's operability is the diagram's weight on its passing cells;
+    # Hs 5 m is off the grid and counts as not operable
+    (tmp_path / "site.csv").write_text("hs,tp,probability\n2,8,30\n3,8,50\n5,8,20\n")
+    sweep = {**SWEEP, "scatter": "site.csv"}
+    assert cli.main(["sweep", str(_write(tmp_path, sweep)), "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    assert log.count("kept from") == 6
+    ops = {r["controller"]: r for r in csv.DictReader((out / "operability.csv").open())}
+    for c, r in ops.items():
+        passed = {float(x["hs"]) for x in again if x["controller"] == c and x["pass"] == "True"}
+        want = 0.3 * (2.0 in passed) + 0.5 * (3.0 in passed)
+        assert float(r["operability"]) == pytest.approx(want)
+        assert float(r["on_grid"]) == pytest.approx(0.8) and float(r["breaking"]) == 0
+        assert f"{c}, delay 0.2 s: {100 * want:.1f} % of the time" in log
+    assert "20.0 % of the scatter diagram's probability lies off the grid" in log
+    assert json.loads((out / "meta.json").read_text())["scatter"]["weight"] == [0.3, 0.5, 0.2]
 
 
 def test_a_controller_that_amplifies_the_heave_is_noted(tmp_path, capsys):
@@ -486,3 +503,53 @@ def test_a_sea_that_breaks_is_marked_in_a_sweep(tmp_path, capsys):
     note = [ln for ln in capsys.readouterr().out.splitlines() if "DNV-RP-C205" in ln]
     assert len(note) == 1 and "1 of the grid's 2 sea states is" in note[0]
     assert "Hs 2 Tp 4" in note[0] and "Hs 1 Tp 4" not in note[0]
+
+
+def test_scatter_diagram_is_checked_and_weighs_the_cells(tmp_path):
+    """`[sweep] scatter`: a bad diagram is refused with one line naming the row and value; the
+    operability is the normalised weight on passing cells, per controller and delay, with the
+    weight off the grid and on breaking seas reported."""
+    from sweeps import scatter as sct
+
+    def load(text):
+        (tmp_path / "s.csv").write_text(text)
+        return sct.load("s.csv", tmp_path)
+
+    for text, needle in (
+        ("hs,tp\n1,2\n", r"the header must be hs, tp, probability \(got hs, tp\)"),
+        ("", "got an empty file"),
+        ("hs,tp,probability\n1,6\n", "row 2 has 2 values, not 3"),
+        ("hs,tp,probability\n1,6,1\n2,6,-1\n", r"row 3: probability = '-1' is not a number >= 0"),
+        ("hs,tp,probability\n0,6,1\n", r"row 2: hs = '0' is not a number > 0"),
+        ("hs,tp,probability\n1,x,1\n", r"row 2: tp = 'x' is not a number > 0"),
+        ("hs,tp,probability\n1,6,nan\n", "row 2: probability = 'nan'"),
+        ("hs,tp,probability\n1,6,1\n1.0,6,2\n", "row 3: Hs 1 Tp 6 is listed twice"),
+        ("hs,tp,probability\n1,6,0\n", "its probabilities sum to 0"),
+    ):
+        with pytest.raises(scn.ScenarioError, match=needle):
+            load(text)
+    with pytest.raises(scn.ScenarioError, match="no such file"):
+        sct.load("missing.csv", tmp_path)
+    diagram = load("hs,tp,probability\n2,6,1\n4,6,1\n2,8,2\n9,9,4\n")
+    with pytest.raises(scn.ScenarioError, match="none of its sea states is a cell of the grid"):
+        sct.check_grid(diagram, [1.0], [6.0])
+    sct.check_grid(diagram, [2.0], [6.0])
+    rows = [
+        {"controller": c, "plant_set": "nominal", "delay_s": d, "gamma": "dnv", "hs": h, "tp": t}
+        | {"pass": ok, "breaking": h == 4.0}
+        for c, d, h, t, ok in (
+            ("a", 1.0, 2.0, 6.0, True),
+            ("a", 1.0, 4.0, 6.0, True),
+            ("a", 1.0, 2.0, 8.0, False),
+            ("b", 0.1, 2.0, 6.0, False),
+            ("b", 0.1, 4.0, 6.0, False),
+            ("b", 0.1, 2.0, 8.0, True),
+        )
+    ]
+    (a, b) = sct.operability(diagram, rows)
+    assert (a["operability"], a["on_grid"], a["breaking"]) == pytest.approx((0.25, 0.5, 0.125))
+    assert (b["operability"], b["on_grid"]) == pytest.approx((0.25, 0.5))
+    lines = sct.summary(diagram, [a, b])
+    assert "a, delay 1 s: 25.0 % of the time" in lines[0] and "b, delay 0.1 s: 25.0 %" in lines[1]
+    assert "50.0 % of the scatter diagram's probability lies off the grid" in lines[2]
+    assert "12.5 % of the scatter diagram's probability is on sea states steeper" in lines[3]
