@@ -248,15 +248,21 @@ def merge(base: dict, over: dict) -> dict:
     return out
 
 
+#: the (section, key)s that name a file, relative to the scenario's folder
+PATH_KEYS = (("wave", "path"), ("sweep", "scatter"))
+
+
 def _rebase(raw: dict, src_dir: Path, dst_dir: Path) -> dict:
-    """``raw`` with its relative [wave] path, read from src_dir, made relative to dst_dir."""
-    wave = raw.get("wave")
-    if not (isinstance(wave, dict) and isinstance(wave.get("path"), str)):
-        return raw
-    p = Path(wave["path"])
-    if p.is_absolute() or src_dir == dst_dir:
-        return raw
-    return raw | {"wave": wave | {"path": os.path.relpath(src_dir / p, dst_dir)}}
+    """``raw`` with its relative file paths (:data:`PATH_KEYS`), read from src_dir, made
+    relative to dst_dir."""
+    for section, key in PATH_KEYS:
+        table = raw.get(section)
+        if not (isinstance(table, dict) and isinstance(table.get(key), str)):
+            continue
+        p = Path(table[key])
+        if not p.is_absolute() and src_dir != dst_dir:
+            raw = raw | {section: table | {key: os.path.relpath(src_dir / p, dst_dir)}}
+    return raw
 
 
 def _load_raw(src: str, base_dir: Path, chain: tuple[str, ...]) -> tuple[dict, Path, str]:

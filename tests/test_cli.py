@@ -126,15 +126,16 @@ def test_scenario_overrides_and_builtins():
 
 def test_extends_starts_a_scenario_from_another(tmp_path):
     """``extends``: the parent's sections key by key under the file's own, a chain followed,
-    a [wave] or [controller] of another type replacing the parent's, a record's path kept
-    pointing at the parent's file; raw is the merged scenario, the same (to its digest) as the
+    a [wave] or [controller] of another type replacing the parent's, a record's (and a sweep's
+    scatter diagram's) path kept pointing at the parent's file; raw is the merged scenario, the same (to its digest) as the
     same scenario written out whole."""
     (tmp_path / "sub").mkdir()
     (tmp_path / "rec.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
     _toml(
         tmp_path,
         '[wave]\ntype = "record"\npath = "rec.csv"\n[controller]\ntype = "smc"\nlam = 2.0\n'
-        "k = 0.1\n[sim]\nt_final = 20.0\n[tune]\nweights = { rms_u = 0.1, rms_saturation_excess = 1.0 }\n",
+        "k = 0.1\n[sim]\nt_final = 20.0\n[tune]\nweights = { rms_u = 0.1, rms_saturation_excess = 1.0 }\n"
+        '[sweep]\nscatter = "site.csv"\n',
         "base.toml",
     )
     _toml(tmp_path / "sub", 'extends = "../base.toml"\n[controller]\nlam = 3.0\n', "mid.toml")
@@ -151,6 +152,7 @@ def test_extends_starts_a_scenario_from_another(tmp_path):
     assert sc.section("wave")["path"] == "rec.csv" and sc.base_dir == tmp_path.resolve()
     mid = scn.load(tmp_path / "sub" / "mid.toml")
     assert mid.section("wave")["path"] == os.path.join("..", "rec.csv")
+    assert mid.section("sweep")["scatter"] == os.path.join("..", "site.csv")  # and a scatter's
     scn.make_wave(mid, check_only=True)  # the record is found from sub/ as well
     flat = _toml(tmp_path, io.toml_dumps(sc.raw), "flat.toml")
     assert scn.digest(scn.load(flat)) == scn.digest(sc)
