@@ -53,9 +53,10 @@ def load(path: str, base_dir: Path) -> Scatter:
     if not p.is_file():
         raise scn.ScenarioError(f"{WHERE} = '{path}': no such file")
     raw = p.read_bytes()
-    rows = list(csv.reader(_io.StringIO(raw.decode("utf-8", errors="replace"))))
+    # utf-8-sig: a spreadsheet's byte-order mark is not part of the first column's name
+    rows = list(csv.reader(_io.StringIO(raw.decode("utf-8-sig", errors="replace"))))
     rows = [r for r in rows if any(c.strip() for c in r)]
-    if not rows or [c.strip() for c in rows[0]] != list(COLUMNS):
+    if not rows or [c.strip().lower() for c in rows[0]] != list(COLUMNS):
         got = ", ".join(c.strip() for c in rows[0]) if rows else "an empty file"
         raise scn.ScenarioError(
             f"{WHERE} = '{path}': the header must be {', '.join(COLUMNS)} (got {got})"

@@ -530,7 +530,8 @@ def test_scatter_diagram_is_checked_and_weighs_the_cells(tmp_path):
             load(text)
     with pytest.raises(scn.ScenarioError, match="no such file"):
         sct.load("missing.csv", tmp_path)
-    diagram = load("hs,tp,probability\n2,6,1\n4,6,1\n2,8,2\n9,9,4\n")
+    # a spreadsheet's export: byte-order mark, CRLF, capitals and spaces in the header
+    diagram = load("\ufeffHs, Tp ,probability\r\n2,6,1\r\n4,6,1\r\n2,8,2\r\n9,9,4\r\n")
     with pytest.raises(scn.ScenarioError, match="none of its sea states is a cell of the grid"):
         sct.check_grid(diagram, [1.0], [6.0])
     sct.check_grid(diagram, [2.0], [6.0])
