@@ -26,7 +26,7 @@ MEMORY_KNOBS = {
     "bench": "a smaller --n-traj or a shorter --t-final",
     "tune": "fewer [tune] n_members (or heldout_members) or a shorter [sim] t_final",
     "sweep": "a smaller [sweep] chunk or a shorter [sim] t_final",
-    "sensitivity": "fewer --n-members or a shorter [sim] t_final",
+    "sensitivity": "a smaller --chunk (or fewer --n-members) or a shorter [sim] t_final",
     "reproduce": "a machine with more memory",
 }
 
@@ -145,6 +145,12 @@ def _parser() -> argparse.ArgumentParser:
         "--n-members", type=_at_least(1, int), default=8, help="sea realisations (default 8)"
     )
     e.add_argument("--seed", type=_at_least(0, int), default=0, help="of the ensemble (default 0)")
+    e.add_argument(
+        "--chunk",
+        type=_at_least(1, int),
+        default=1024,
+        help="members per compiled call: memory is flat in --n-members (default 1024)",
+    )
     e.add_argument(
         "--model",
         default="fixed",

@@ -26,6 +26,7 @@ from ahc_jax import outputs as io
 from ahc_jax import plant as pl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
+from ahc_jax.progress import Progress
 from optimize.objective import SMOOTH, value_and_grad
 
 from .engine import ensemble_inputs, member_keys, member_noise
@@ -33,21 +34,25 @@ from .engine import ensemble_inputs, member_keys, member_noise
 DELAY = "delay"
 
 
-def _members(sc, b, n, seed):
-    """(waves, noise keys) of n members: on an irregular sea the sweep's members of ``seed``."""
+def _members(sc, n: int, seed: int, lo: int = 0, hi: int | None = None):
+    """(waves, noise keys) of members lo..hi-1 of the n-member ensemble of ``seed``, the same
+    members whatever the slice: on an irregular sea the sweep's members of ``seed``."""
+    hi = n if hi is None else hi
     if sc.section("wave").get("type") in ("jonswap", "pm"):
         sea, grid, amp = scn.synthesis(sc)
-        keys = jax.vmap(jax.random.wrap_key_data)(jnp.asarray(member_keys(seed, n)))
+        keys = jax.vmap(jax.random.wrap_key_data)(jnp.asarray(member_keys(seed, n)[lo:hi]))
         return ensemble_inputs(keys, sea, grid, amp)
-    keys = jax.random.split(jax.random.key(seed), n)
-    return scn.make_wave(sc, n_members=n), jax.vmap(member_noise)(keys)
+    keys = jax.random.split(jax.random.key(seed), n)[lo:hi]
+    return scn.make_wave(sc, n_members=hi - lo), jax.vmap(member_noise)(keys)
 
 
 def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=0, model="fixed"):
-    """(f(s, waves, keys) -> (mean metric, aux), names, nominal values, the build, the
-    ensemble's (waves, keys)) with s the [n] scale factors. The ensemble is f's argument, not
-    closed over: a jitted f would bake it into the program as constants, n_members·t_final of
-    them (1.97 TB captured, and XLA aborted, at 10⁷ members of 100 s)."""
+    """(f(s, waves, keys[, weight]) -> (mean metric, aux), names, nominal values, the build,
+    members(lo=0, hi=n_members) -> (waves, keys)) with s the [n] scale factors; with
+    ``weight`` [m] f gives Σ weight·metric instead of the mean (a chunk's share of the
+    ensemble's mean; a padding member weighs 0). The ensemble is f's argument, not closed
+    over: a jitted f would bake it into the program as constants, n_members·t_final of them
+    (1.97 TB captured, and XLA aborted, at 10⁷ members of 100 s)."""
     key = SMOOTH.get(metric, metric)
     if key not in mt.ALL_KEYS:
         raise scn.ScenarioError(
@@ -69,7 +74,6 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     tau0 = np.asarray([dly[g] for g in dl.GROUPS])
     steps = np.asarray(b.spec.layout.steps)
     nominal = [float(getattr(b.plant, n)) if n != DELAY else float(max(tau0)) for n in names]
-    waves, keys = _members(sc, b, n_members, seed)
     dtype = b.plant.equivalent_mass.dtype
     mask = np.zeros(4)
     mask[delayed] = 1.0
@@ -78,7 +82,7 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     lanes = 1 + len(names) if gradient_mode(b) == "forward" else 1
     spec = dataclasses.replace(b.spec, prefilter=True, lanes=lanes)
 
-    def f(s, waves, keys):
+    def f(s, waves, keys, weight=None):
         def scaled(p):
             return p._replace(
                 **{n: getattr(p, n) * s[i] for i, n in enumerate(names) if n != DELAY}
@@ -96,10 +100,17 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
         res = ro._ensemble(
             b.controller, spec, plant, b.ctrl_params, waves, sens, b.window, keys, ctrl_model
         )
-        v = res.metrics[key]
-        return jnp.mean(v), {"failed": jnp.mean((res.status != 0).astype(dtype)), "per_member": v}
+        v, failed = res.metrics[key], (res.status != 0).astype(dtype)
+        if weight is None:
+            return jnp.mean(v), {"failed": jnp.mean(failed), "per_member": v}
+        # where, not a product: a padding member's NaN (a failed copy) must not reach the sum
+        share = lambda x: jnp.sum(jnp.where(weight > 0, weight * x, 0.0))  # noqa: E731
+        return share(v), {"failed": share(failed), "per_member": v}
 
-    return f, names, nominal, b, (waves, keys)
+    def members(lo: int = 0, hi: int = n_members):
+        return _members(sc, n_members, seed, lo, hi)
+
+    return f, names, nominal, b, members
 
 
 def gradient_mode(b) -> str:
@@ -107,13 +118,36 @@ def gradient_mode(b) -> str:
     return "forward" if b.spec.adjoint == "same" else "reverse"
 
 
-def sensitivity(sc, metric, params=None, n_members=8, seed=0, model="fixed") -> dict:
-    f, names, nominal, b, ensemble = make_function(sc, metric, params, n_members, seed, model)
-    s0 = jnp.ones(len(names), b.plant.equivalent_mass.dtype)
+def sensitivity(
+    sc, metric, params=None, n_members=8, seed=0, model="fixed", chunk=1024, progress=False
+) -> dict:
+    """The derivatives over ``n_members`` members, run ``chunk`` at a time (one compilation:
+    the last chunk is padded with weightless copies), so memory does not grow with the
+    ensemble; each chunk's weighted sum adds to the mean and its derivative. Measured on
+    4096 members of 100 s (``--params winch_gain``): in one call 45.6 s and 824 MB peak
+    resident memory, in chunks of 1024 44.2 s and 575 MB, of 256 53.7 s and 558 MB; the
+    figures equal to 15 digits."""
+    f, names, nominal, b, members = make_function(sc, metric, params, n_members, seed, model)
+    dtype = b.plant.equivalent_mass.dtype
+    s0 = jnp.ones(len(names), dtype)
     mode = gradient_mode(b)
     vg = jax.jit(value_and_grad(f, mode, max_forward=len(names)))
-    (val, aux), ds = vg(s0, *ensemble)
-    val, ds = float(val), np.asarray(ds)
+    chunk = min(chunk, n_members)
+    bar = Progress(n_members, "sensitivity") if progress and chunk < n_members else None
+    val, failed, ds = 0.0, 0.0, np.zeros(len(names))
+    for lo in range(0, n_members, chunk):
+        m = min(chunk, n_members - lo)
+        waves, keys = members(lo, lo + m)
+        if m < chunk:  # padded with copies of the chunk's first member, weighing nothing
+            extra = chunk - m
+            waves, keys = jax.tree.map(
+                lambda a, e=extra: jnp.concatenate([a, jnp.repeat(a[:1], e, 0)]), (waves, keys)
+            )
+        weight = jnp.where(jnp.arange(chunk) < m, 1.0 / n_members, 0.0).astype(dtype)
+        (v, aux), d = vg(s0, waves, keys, weight)
+        val, failed, ds = val + float(v), failed + float(aux["failed"]), ds + np.asarray(d)
+        if bar:
+            bar.update(lo + m)
     out = {}
     for i, n in enumerate(names):
         out[n] = {
@@ -124,8 +158,9 @@ def sensitivity(sc, metric, params=None, n_members=8, seed=0, model="fixed") -> 
     return {
         "metric": metric,
         "metric_value": val,
-        "failed_fraction": float(aux["failed"]),
+        "failed_fraction": failed,
         "n_members": n_members,
+        "chunk": chunk,
         "seed": seed,
         "controller_model": model,
         "gradient_mode": mode,
@@ -165,7 +200,9 @@ def main(args) -> int:
     params = [p.strip() for p in args.params.split(",")] if args.params else None
     if params and (len(set(params)) != len(params) or "" in params):
         raise scn.ScenarioError(f"--params {args.params!r}: a name is empty or repeated")
-    res = sensitivity(sc, args.metric, params, args.n_members, args.seed, args.model)
+    res = sensitivity(
+        sc, args.metric, params, args.n_members, args.seed, args.model, args.chunk, progress=True
+    )
     out = Path(args.out)
     io.write_json(out / "sensitivity.json", {**res, "meta": io.meta(sc.raw, scenario=sc.name)})
     tornado(out / "tornado.png", res)

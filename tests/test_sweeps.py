@@ -371,8 +371,9 @@ def test_sensitivities_match_finite_differences():
     sc = scn.Scenario("s", raw)
     scn.validate(sc)
     names = ["equivalent_mass", "rope_damping", "winch_time_constant", "drag_coefficient", "delay"]
-    res = sn.sensitivity(sc, "rms_payload_heave", names, n_members=2)
-    f, names2, nominal, _, ensemble = sn.make_function(sc, "rms_payload_heave", names, 2)
+    res = sn.sensitivity(sc, "rms_payload_heave", names, n_members=3)
+    f, names2, nominal, _, members = sn.make_function(sc, "rms_payload_heave", names, 3)
+    ensemble = members()
     g = jax.jit(lambda s, waves, keys: f(s, waves, keys)[0])
     h = 1e-4
     for i, n in enumerate(names2):
@@ -384,6 +385,12 @@ def test_sensitivities_match_finite_differences():
             d * nominal[i] / res["metric_value"]
         )
     assert all(abs(v["derivative"]) > 0 for v in res["sensitivity"].values())
+    # in chunks of 2 (the second padded with a weightless copy): the same mean and derivatives
+    chunked = sn.sensitivity(sc, "rms_payload_heave", names, n_members=3, chunk=2)
+    assert chunked["metric_value"] == pytest.approx(res["metric_value"], rel=1e-13)
+    for n in names:
+        got, want = chunked["sensitivity"][n]["derivative"], res["sensitivity"][n]["derivative"]
+        assert got == pytest.approx(want, rel=1e-12), n
 
 
 def _captured_constants(lower, threshold: int) -> bool:
@@ -408,7 +415,8 @@ def test_sensitivity_passes_its_ensemble_not_constants():
     raw = {"plant": {"preset": "thesis"}, "wave": JS, "sim": {"t_final": 20.0}}
     sc = scn.Scenario("s", {**raw, "controller": {"type": "feedforward"}})
     scn.validate(sc)
-    f, names, _, _, ensemble = sn.make_function(sc, "rms_payload_heave", ["winch_gain"], 16)
+    f, names, _, _, members = sn.make_function(sc, "rms_payload_heave", ["winch_gain"], 16)
+    ensemble = members()
     nbytes = sum(x.nbytes for x in jax.tree.leaves(ensemble[0]))
     assert nbytes > 1e5
     run = lambda: sn.sensitivity(sc, "rms_payload_heave", ["winch_gain"], n_members=16)  # noqa: E731
