@@ -4,6 +4,7 @@ clobbers a good one)."""
 
 from __future__ import annotations
 
+import csv
 import io
 import json
 import os
@@ -76,6 +77,17 @@ def write_json(path: Path, obj) -> None:
 
 def write_text(path: Path, text: str) -> None:
     _atomic_bytes(Path(path), text.encode())
+
+
+def write_csv(path: Path, columns, rows) -> None:
+    """``rows`` (dicts keyed by ``columns``) as a CSV with a header, floats to 6 digits,
+    written atomically."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(columns))
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    write_text(path, buf.getvalue())
 
 
 def write_npz(path: Path, **arrays) -> None:

@@ -151,12 +151,7 @@ def operability(sc: Scatter, rows: list[dict]) -> list[dict]:
 
 
 def write_csv(out: Path, rows: list[dict]) -> None:
-    buf = _io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=OUT_COLUMNS)
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-    io.write_text(out / "operability.csv", buf.getvalue())
+    io.write_csv(out / "operability.csv", OUT_COLUMNS, rows)
 
 
 def summary(sc: Scatter, rows: list[dict]) -> list[str]:

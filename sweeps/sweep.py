@@ -48,8 +48,6 @@ which no other column sees. A closing line names the controllers where it is abo
 
 from __future__ import annotations
 
-import csv
-import io as _io
 import itertools
 import json
 import time
@@ -459,12 +457,7 @@ def _row(cell, cfg, label, m, wall, reference=None) -> dict:
 
 
 def write_csv(out: Path, rows) -> None:
-    buf = _io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=COLUMNS)
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-    io.write_text(out / "cells.csv", buf.getvalue())
+    io.write_csv(out / "cells.csv", COLUMNS, rows)
 
 
 def plot_operability(out: Path, cfg, rows) -> None:
