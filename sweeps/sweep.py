@@ -28,8 +28,9 @@ Writes ``DIR/cells.csv``, ``DIR/cells/cell_NNNN.npz`` (every member's
 metrics; a finished cell is never recomputed, so a killed sweep resumes where it stopped),
 ``DIR/operability_<controller>.png`` and ``DIR/meta.json``. With ``scatter`` also
 ``DIR/operability.csv``: the share of the time each controller can operate at the site, its
-cells' verdicts weighted by the diagram (:mod:`sweeps.scatter`); the diagram does not enter
-the cells' digest, so one added to a finished sweep reuses every cell.
+cells' verdicts weighted by the diagram (:mod:`sweeps.scatter`). Neither the diagram nor the
+criterion enters the cells' digest: a finished sweep judged by another criterion, or given a
+diagram, reuses every cell.
 
 With ``reference = true`` the uncontrolled plant (no control, no delay) also runs on each sea
 state and plant set, on the same members (``DIR/cells/reference_NNNN.npz``, kept on resume as
@@ -322,11 +323,16 @@ def reference_scenario(sc, cfg, cell) -> scn.Scenario:
     return cell_scenario(sc, cfg, dict(cell, delay_s=0.0), controller={"type": "none"})
 
 
+#: [sweep] keys read only from the cells' kept metrics (every KEEP metric of every member):
+#: the criterion judges them, the scatter diagram weighs the verdicts
+VERDICT_KEYS = ("criterion", "scatter")
+
+
 def cells_digest(sc: scn.Scenario) -> str:
-    """:func:`ahc_jax.scenario.digest` of the config less ``[sweep] scatter``, which weighs the
-    cells' verdicts and changes none of them: a diagram added to a finished sweep keeps its
-    cells."""
-    sweep = {k: v for k, v in sc.section("sweep").items() if k != "scatter"}
+    """:func:`ahc_jax.scenario.digest` of the config less :data:`VERDICT_KEYS`, which change
+    no cell's runs: a sweep judged by another criterion, or weighed by a scatter diagram added
+    afterwards, keeps every finished cell and recomputes only the verdicts."""
+    sweep = {k: v for k, v in sc.section("sweep").items() if k not in VERDICT_KEYS}
     return scn.digest(scn.Scenario(sc.name, {**sc.raw, "sweep": sweep}, sc.base_dir))
 
 

@@ -95,14 +95,22 @@ def test_sweep_cells_csv_and_resume(tmp_path, capsys):
     worse = sorted({r["controller"] for r in again if float(r["eff_mean"]) < 0})
     note = [ln for ln in log.splitlines() if "efficiency < 0" in ln]
     assert len(note) == int(bool(worse)) and all(c in note[0] for c in worse)
-    # a scatter diagram added to the finished sweep: every cell kept (it is not in the cells'
-    # digest), and each controller's operability is the diagram's weight on its passing cells;
+    # a scatter diagram added to the finished sweep, and another criterion: every cell kept
+    # (neither is in the cells' digest), the verdicts those of the new criterion on the kept
+    # members, and each controller's operability the diagram's weight on its passing cells;
     # Hs 5 m is off the grid and counts as not operable
     (tmp_path / "site.csv").write_text("hs,tp,probability\n2,8,30\n3,8,50\n5,8,20\n")
-    sweep = {**SWEEP, "scatter": "site.csv"}
+    crit = {"metric": "max_abs_payload_heave", "limit": 0.3, "probability": 0.6}
+    sweep = {**SWEEP, "scatter": "site.csv", "criterion": crit}
     assert cli.main(["sweep", str(_write(tmp_path, sweep)), "--out", str(out)]) == 0
     log = capsys.readouterr().out
     assert log.count("kept from") == 6
+    again = list(csv.DictReader((out / "cells.csv").open()))
+    for i, r in enumerate(again):
+        z = np.load(out / "cells" / f"cell_{i:04d}.npz")
+        p = np.mean((z["status"] == 0) & (z["max_abs_payload_heave"] <= 0.3))
+        assert float(r["p_criterion"]) == pytest.approx(p) and r["pass"] == str(bool(p >= 0.6))
+    assert any(a["p_criterion"] != b["p_criterion"] for a, b in zip(rows, again, strict=True))
     ops = {r["controller"]: r for r in csv.DictReader((out / "operability.csv").open())}
     for c, r in ops.items():
         passed = {float(x["hs"]) for x in again if x["controller"] == c and x["pass"] == "True"}
