@@ -340,10 +340,13 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
     out = Path(out)
     cfg = parse(sc)
     digest = cells_digest(sc)
+    # the digest of the whole config, which the cells of earlier versions carry: theirs too
+    # are this config's (with its criterion and diagram)
+    ours = {digest, scn.digest(sc)}
     meta_path = out / "meta.json"
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
-        if old.get("config_digest") != digest:
+        if old.get("config_digest") not in ours:
             raise scn.ScenarioError(
                 f"--out {out}: holds cells of a different sweep config; choose another --out"
             )
@@ -375,7 +378,7 @@ def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
         if path.exists():
             z = np.load(path)
             # (a file of an older version without the start-up's metrics is run again)
-            if str(z["cell"]) == desc and str(z["digest"]) == digest and set(need) <= set(z.files):
+            if str(z["cell"]) == desc and str(z["digest"]) in ours and set(need) <= set(z.files):
                 say(f"[sweep] {name} kept from {path}")
                 return {k: z[k] for k in need}, float(z["wall_s"]), True
         b = scn.build(csc, record=False)

@@ -95,6 +95,16 @@ def test_sweep_cells_csv_and_resume(tmp_path, capsys):
     worse = sorted({r["controller"] for r in again if float(r["eff_mean"]) < 0})
     note = [ln for ln in log.splitlines() if "efficiency < 0" in ln]
     assert len(note) == int(bool(worse)) and all(c in note[0] for c in worse)
+    # a cell and meta.json of an earlier version carry the whole config's digest: kept too
+    whole = scn.digest(scn.load(cfg))
+    assert whole != sw.cells_digest(scn.load(cfg))
+    z = dict(np.load(out / "cells" / "cell_0000.npz"))
+    np.savez(out / "cells" / "cell_0000.npz", **{**z, "digest": np.asarray(whole)})
+    meta = json.loads((out / "meta.json").read_text())
+    (out / "meta.json").write_text(json.dumps({**meta, "config_digest": whole}))
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
+    assert capsys.readouterr().out.count("kept from") == 6
+    np.savez(out / "cells" / "cell_0000.npz", **z)  # (kept, so not written again)
     # a scatter diagram added to the finished sweep, and another criterion: every cell kept
     # (neither is in the cells' digest), the verdicts those of the new criterion on the kept
     # members, and each controller's operability the diagram's weight on its passing cells;
