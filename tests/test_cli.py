@@ -127,8 +127,8 @@ def test_scenario_overrides_and_builtins():
 def test_extends_starts_a_scenario_from_another(tmp_path):
     """``extends``: the parent's sections key by key under the file's own, a chain followed,
     a [wave] or [controller] of another type replacing the parent's, a record's (and a sweep's
-    scatter diagram's) path kept pointing at the parent's file; raw is the merged scenario, the same (to its digest) as the
-    same scenario written out whole."""
+    scatter diagram's) path kept pointing at the parent's file; raw is the merged scenario,
+    the same (to its digest) as the same scenario written out whole."""
     (tmp_path / "sub").mkdir()
     (tmp_path / "rec.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
     _toml(
