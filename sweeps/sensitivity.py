@@ -34,21 +34,34 @@ from .engine import ensemble_inputs, member_keys, member_noise
 DELAY = "delay"
 
 
-def _members(sc, n: int, seed: int, lo: int = 0, hi: int | None = None):
-    """(waves, noise keys) of members lo..hi-1 of the n-member ensemble of ``seed``, the same
-    members whatever the slice: on an irregular sea the sweep's members of ``seed``."""
-    hi = n if hi is None else hi
+def _member_source(sc, n: int, seed: int):
+    """members(idx=None) -> (waves, noise keys) of the members ``idx`` (an index array; None:
+    all n) of the n-member ensemble of ``seed``, each the same member whatever else is drawn
+    with it: on an irregular sea the sweep's members of ``seed``."""
     if sc.section("wave").get("type") in ("jonswap", "pm"):
         sea, grid, amp = scn.synthesis(sc)
-        keys = jax.vmap(jax.random.wrap_key_data)(jnp.asarray(member_keys(seed, n)[lo:hi]))
-        return ensemble_inputs(keys, sea, grid, amp)
-    keys = jax.random.split(jax.random.key(seed), n)[lo:hi]
-    return scn.make_wave(sc, n_members=hi - lo), jax.vmap(member_noise)(keys)
+        key_data = member_keys(seed, n)
+
+        def members(idx=None):
+            kd = key_data if idx is None else key_data[np.asarray(idx)]
+            return ensemble_inputs(
+                jax.vmap(jax.random.wrap_key_data)(jnp.asarray(kd)), sea, grid, amp
+            )
+
+        return members
+    keys = jax.random.split(jax.random.key(seed), n)
+
+    def same_wave(idx=None):
+        ks = keys if idx is None else keys[np.asarray(idx)]
+        return scn.make_wave(sc, n_members=ks.shape[0]), jax.vmap(member_noise)(ks)
+
+    return same_wave
 
 
 def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=0, model="fixed"):
     """(f(s, waves, keys[, weight]) -> (mean metric, aux), names, nominal values, the build,
-    members(lo=0, hi=n_members) -> (waves, keys)) with s the [n] scale factors; with
+    members(idx=None) -> (waves, keys) of those members, all by default) with s the [n] scale
+    factors; with
     ``weight`` [m] f gives Σ weight·metric instead of the mean (a chunk's share of the
     ensemble's mean; a padding member weighs 0). The ensemble is f's argument, not closed
     over: a jitted f would bake it into the program as constants, n_members·t_final of them
@@ -107,10 +120,7 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
         share = lambda x: jnp.sum(jnp.where(weight > 0, weight * x, 0.0))  # noqa: E731
         return share(v), {"failed": share(failed), "per_member": v}
 
-    def members(lo: int = 0, hi: int = n_members):
-        return _members(sc, n_members, seed, lo, hi)
-
-    return f, names, nominal, b, members
+    return f, names, nominal, b, _member_source(sc, n_members, seed)
 
 
 def gradient_mode(b) -> str:
@@ -122,11 +132,11 @@ def sensitivity(
     sc, metric, params=None, n_members=8, seed=0, model="fixed", chunk=1024, progress=False
 ) -> dict:
     """The derivatives over ``n_members`` members, run ``chunk`` at a time (one compilation:
-    the last chunk is padded with weightless copies), so memory does not grow with the
-    ensemble; each chunk's weighted sum adds to the mean and its derivative. Measured on
-    4096 members of 100 s (``--params winch_gain``): in one call 45.6 s and 824 MB peak
-    resident memory, in chunks of 1024 44.2 s and 575 MB, of 256 53.7 s and 558 MB; the
-    figures equal to 15 digits."""
+    the last chunk is padded with weightless copies of the last member), so memory does not
+    grow with the ensemble; each chunk's weighted sum adds to the mean and its derivative.
+    Measured on 4096 members of 100 s (``--params winch_gain``): in one call 45.6 s and
+    824 MB peak resident memory, in chunks of 1024 44.2 s and 575 MB, of 256 53.7 s and
+    558 MB; the figures equal to 15 digits."""
     f, names, nominal, b, members = make_function(sc, metric, params, n_members, seed, model)
     dtype = b.plant.equivalent_mass.dtype
     s0 = jnp.ones(len(names), dtype)
@@ -136,18 +146,13 @@ def sensitivity(
     bar = Progress(n_members, "sensitivity") if progress and chunk < n_members else None
     val, failed, ds = 0.0, 0.0, np.zeros(len(names))
     for lo in range(0, n_members, chunk):
-        m = min(chunk, n_members - lo)
-        waves, keys = members(lo, lo + m)
-        if m < chunk:  # padded with copies of the chunk's first member, weighing nothing
-            extra = chunk - m
-            waves, keys = jax.tree.map(
-                lambda a, e=extra: jnp.concatenate([a, jnp.repeat(a[:1], e, 0)]), (waves, keys)
-            )
-        weight = jnp.where(jnp.arange(chunk) < m, 1.0 / n_members, 0.0).astype(dtype)
+        idx = np.arange(lo, lo + chunk)
+        weight = jnp.asarray(np.where(idx < n_members, 1.0 / n_members, 0.0), dtype)
+        waves, keys = members(np.minimum(idx, n_members - 1))  # the last chunk padded
         (v, aux), d = vg(s0, waves, keys, weight)
         val, failed, ds = val + float(v), failed + float(aux["failed"]), ds + np.asarray(d)
         if bar:
-            bar.update(lo + m)
+            bar.update(min(lo + chunk, n_members))
     out = {}
     for i, n in enumerate(names):
         out[n] = {
