@@ -3,8 +3,6 @@ of the thesis's figure beside ours, plus rows the thesis lacks (irregular seas, 
 
 from __future__ import annotations
 
-import csv
-import io as _io
 import time
 from pathlib import Path
 from typing import Any
@@ -307,12 +305,7 @@ def _fmt(v):
 
 def write_table(out: Path, rows: list[dict]) -> None:
     cols = ["case", "controller", "wave", "delay_s", "metric", "thesis", "ours", "gains"]
-    buf = _io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=cols)
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: _fmt(r[k]) for k in cols})
-    io.write_text(out / "table.csv", buf.getvalue())
+    io.write_csv(out / "table.csv", cols, [{k: _fmt(r[k]) for k in cols} for r in rows])
     md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     md += ["| " + " | ".join(_fmt(r[k]) for k in cols) + " |" for r in rows]
     io.write_text(out / "table.md", "\n".join(md) + "\n")

@@ -336,9 +336,11 @@ def cells_digest(sc: scn.Scenario) -> str:
     return scn.digest(scn.Scenario(sc.name, {**sc.raw, "sweep": sweep}, sc.base_dir))
 
 
-def run(sc: scn.Scenario, out: Path, progress=True) -> list[dict]:
+def run(sc: scn.Scenario, out: Path, progress=True, cfg: dict | None = None) -> list[dict]:
+    """Every cell of the sweep (``cfg``: :func:`parse`'s, else parsed here), kept or run;
+    returns cells.csv's rows."""
     out = Path(out)
-    cfg = parse(sc)
+    cfg = parse(sc) if cfg is None else cfg
     digest = cells_digest(sc)
     # the digest of the whole config, which the cells of earlier versions carry: theirs too
     # are this config's (with its criterion and diagram)
@@ -592,7 +594,8 @@ def main(args) -> int:
             print(f"  note: {note}")
         print(f"  wrote {m['dir']}/trajectory.npz, metrics.json, plot.png")
         return 0
-    rows = run(sc, Path(args.out))
+    cfg = parse(sc)
+    rows = run(sc, Path(args.out), cfg=cfg)
     n_pass = sum(r["pass"] for r in rows)
     print(
         f"[sweep] {len(rows)} cells, {n_pass} pass; wrote {args.out}/cells.csv, operability_*.png"
@@ -613,9 +616,8 @@ def main(args) -> int:
     ):
         if note:
             print(note)
-    if "scatter" in sc.section("sweep"):
-        diagram = scatter.load(sc.section("sweep")["scatter"], sc.base_dir)
-        for line in scatter.summary(diagram, scatter.operability(diagram, rows)):
+    if cfg["scatter"]:
+        for line in scatter.summary(cfg["scatter"], scatter.operability(cfg["scatter"], rows)):
             print(line)
     return 0
 
