@@ -77,6 +77,19 @@ def _at_least(lo, kind=float, strict=False):
 OUT = "output directory (default %(default)s)"
 
 
+def _settable(p: argparse.ArgumentParser) -> None:
+    """``--set SECTION.KEY=VALUE``, repeatable: a scenario key set on the command line, on top
+    of the file (scenario.with_settings); every output records the merged scenario."""
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="set a scenario key on top of the file, e.g. --set tune.seed=1 --set wave.hs=2.5 "
+        "(VALUE as in TOML; a bare word is a string); repeatable",
+    )
+
+
 def _builtin() -> str:
     from .scenario import BUILTIN
 
@@ -91,6 +104,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help=f"a scenario TOML file or a built-in name {_builtin()}")
     s.add_argument("--controller", default=None, help="override [controller] type")
     s.add_argument("--out", default="out/simulate", help=OUT)
+    _settable(s)
 
     b = sub.add_parser("bench", help="throughput against a vectorised NumPy baseline")
     b.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
@@ -115,6 +129,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("config", help="scenario TOML with a [tune] section")
     t.add_argument("--out", default="out/tune", help=OUT)
     t.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
+    _settable(t)
     t.add_argument(
         "--one-device",
         action="store_true",
@@ -124,6 +139,7 @@ def _parser() -> argparse.ArgumentParser:
     w = sub.add_parser("sweep", help="Monte Carlo sea-state sweep and operability charts ([sweep])")
     w.add_argument("config", help="scenario TOML with a [sweep] section")
     w.add_argument("--out", default="out/sweep", help=OUT + "; finished cells are kept")
+    _settable(w)
     w.add_argument(
         "--one-device", action="store_true", help="do not split the CPU into one device per core"
     )
@@ -158,6 +174,7 @@ def _parser() -> argparse.ArgumentParser:
         help="the controller's model stays nominal (fixed) or moves with the plant",
     )
     e.add_argument("--out", default="out/sensitivity", help=OUT)
+    _settable(e)
 
     r = sub.add_parser("reproduce", help="the thesis's cases, figures and table")
     r.add_argument("--out", default="out/reproduce", help=OUT)

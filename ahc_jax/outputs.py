@@ -9,6 +9,7 @@ import io
 import json
 import os
 import platform
+import shlex
 import sys
 import time
 from importlib import metadata
@@ -39,7 +40,7 @@ def meta(config: dict[str, Any] | None = None, **extra) -> dict[str, Any]:
     sets = used_by(config or {})
     return {
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "command": " ".join(sys.argv),
+        "command": shlex.join(sys.argv),  # quoted: it can be pasted back into a shell
         "config": config or {},
         "versions": versions(),
         "device": str(jax.devices()[0]),

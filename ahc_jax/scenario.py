@@ -291,12 +291,59 @@ def _load_raw(src: str, base_dir: Path, chain: tuple[str, ...]) -> tuple[dict, P
     return merge(_rebase(base, base_here, here), raw), here, name
 
 
-def load(source: str | Path) -> Scenario:
+#: the command line's ``--set``, as its help and its errors name it
+SET_FORM = "SECTION.KEY=VALUE"
+
+
+def setting(text: str) -> tuple[tuple[str, ...], Any]:
+    """``--set SECTION.KEY[.SUBKEY…]=VALUE`` as (the key's path, the value). VALUE is read as a
+    TOML value (``3``, ``0.5``, ``true``, ``[1, 2]``, ``{ rms_u = 0.01 }``, ``"dnv"``); what
+    TOML does not read is taken as a string, so ``controller.type=smc`` needs no quotes."""
+    key, eq, value = text.partition("=")
+    path = tuple(k.strip() for k in key.split("."))
+    if not eq or len(path) < 2 or "" in path or not value.strip():
+        raise ScenarioError(f"--set {text!r}: use {SET_FORM}, e.g. tune.seed=1")
+    try:
+        return path, tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return path, value.strip()
+
+
+def with_settings(raw: dict, settings, cwd: Path, base_dir: Path) -> dict:
+    """``raw`` with each ``--set`` (:func:`setting`) on top, in order. A section's key is set
+    as a file's ``extends`` would set it (:func:`merge`: a [wave] or [controller] ``type``
+    other than the section's starts that section afresh); a deeper key, such as
+    ``tune.weights.rms_u``, inside that table, the others kept. A relative file path
+    (:data:`PATH_KEYS`) is read from ``cwd``, where the command was typed."""
+    for text in settings:
+        (section, key, *deeper), value = setting(text)
+        if (section, key) in PATH_KEYS and not deeper and isinstance(value, str):
+            value = _rebase({section: {key: value}}, cwd, base_dir)[section][key]
+        if deeper:
+            table = raw.get(section, {})
+            table = table.get(key, {}) if isinstance(table, dict) else {}
+            value = _put(table, deeper, value, f"--set {text!r}: [{section}] {key}")
+        raw = merge(raw, {section: {key: value}})
+    return raw
+
+
+def _put(table, path, value, where: str) -> dict:
+    """``table`` with ``value`` at the key path ``path`` inside it, its other keys kept;
+    ``where`` names ``table`` in the error for one that is not a table."""
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where} = {table!r} is not a table")
+    head, *rest = path
+    inner = _put(table.get(head, {}), rest, value, f"{where}.{head}") if rest else value
+    return table | {head: inner}
+
+
+def load(source: str | Path, settings=()) -> Scenario:
     """A built-in scenario by name, or a TOML file path; a file's top-level ``extends = PATH``
     starts it from another scenario (:func:`merge`), whose own ``extends`` is followed too.
+    ``settings``: the command line's ``--set`` strings, on top (:func:`with_settings`).
     ``raw`` is the merged scenario, so every output records what ran, not the chain."""
     raw, base, name = _load_raw(str(source), Path.cwd(), ())
-    sc = Scenario(name, raw, base)
+    sc = Scenario(name, with_settings(raw, settings, Path.cwd(), base), base)
     validate(sc)
     return sc
 
@@ -476,7 +523,8 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
             )
         p = Path(path) if Path(path).is_absolute() else sc.base_dir / path
         if not p.exists():
-            raise ScenarioError(f"[wave] path = '{path}': no such file")
+            # the path as resolved: a relative one is read from the scenario file's folder
+            raise ScenarioError(f"[wave] path = '{path}': no such file ({p.resolve()})")
         try:
             with warnings.catch_warnings():  # an empty file: its warning, then an IndexError
                 warnings.simplefilter("ignore", UserWarning)
@@ -749,15 +797,22 @@ def _controller_call(fn, *args):
         raise ScenarioError(f"[controller] {str(e).removeprefix('controller.')}") from None
 
 
+def with_controller_type(sc: Scenario, typ: str | None) -> Scenario:
+    """``sc`` with the [controller] that :func:`make_controller` builds under the override
+    ``typ`` (``ahc simulate --controller``): another type than the section's starts it afresh,
+    so that what a run records is what it ran; None or the section's own type: ``sc``."""
+    if typ is None or typ == sc.section("controller").get("type", "none"):
+        return sc
+    return Scenario(sc.name, {**sc.raw, "controller": {"type": typ}}, sc.base_dir)
+
+
 def make_controller(sc: Scenario, override: str | None = None):
     """(controller, params) from [controller]: ``type``, static options, and params leaves."""
-    c = sc.section("controller")
-    typ = override or c.get("type", "none")
+    # another type than the section's starts it afresh: the section's gains would not fit
+    c = with_controller_type(sc, override).section("controller")
+    typ = c.pop("type", "none")
     if typ not in REGISTRY:
         raise ScenarioError(f"[controller] type = {typ!r}: unknown (use one of {sorted(REGISTRY)})")
-    if override and override != c.get("type", "none"):
-        c = {}  # another controller's gains would not fit
-    c.pop("type", None)
     cls = REGISTRY[typ]
     static_names = {f.name for f in dataclasses.fields(cls)}
     param_names = set(cls.Params._fields)
@@ -765,11 +820,15 @@ def make_controller(sc: Scenario, override: str | None = None):
         c = leaf_names(c, param_names, "[controller]")
     except ValueError as e:
         raise ScenarioError(str(e)) from None
-    _check_keys(
-        "controller",
-        c,
-        (static_names - set(cls.design_fields) - {"control_every"}) | param_names | {"type"},
-    )
+    allowed = (static_names - set(cls.design_fields) - {"control_every"}) | param_names
+    try:
+        _check_keys("controller", c, allowed | {"type"})
+    except ScenarioError as e:
+        # a key of another type's (lam on type = "none") is named with the type's own keys,
+        # a near miss with its hint alone
+        keys = f" (its keys: {', '.join(sorted(allowed)) or 'none'})"
+        keys = "" if "did you mean" in str(e) else keys
+        raise ScenarioError(f"{e} for type = {typ!r}{keys}") from None
     static = {k: v for k, v in c.items() if k in static_names}
     dsg = design(sc)
     d = dsg.delays

@@ -103,6 +103,11 @@ MARGIN_FACTORS = tuple(float(np.exp(d)) for d in (-0.5, -0.25, 0.25, 0.5))
 #: edge does (the harmonic JONSWAP gains: λ ×1.28 gives 37×). A feedforward's gain error costs
 #: a few times (×0.78 leaves 22 % of the motion uncompensated: the FIR taps 5.5×, 2.9×)
 FRAGILE = 10.0
+#: a factor within e^±0.25 that lowers the held-out loss below this fraction of the tuned
+#: one's is warned of too: the set handed over is not at a minimum along that leaf, as after a
+#: run stopped short of one, or one whose last steps crossed a stability edge (the harmonic
+#: JONSWAP gains on training seed 2: λ ×0.78 gave 0.38×), or CMA-ES's mean wandered off it
+BETTER = 0.8
 
 
 def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[dict, list]:
@@ -111,7 +116,9 @@ def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[
     ratio, failed_fraction}]}, leaving out a factor that takes the leaf out of its bounds,
     with a warning for each leaf that a factor within e^±0.25 makes :data:`FRAGILE` times
     worse. A tuned optimum can sit at the edge of the closed loop's stability with the delay,
-    where a modest change of one gain makes the loop ring or diverge; the tuner says so."""
+    where a modest change of one gain makes the loop ring or diverge; the tuner says so. A
+    leaf that such a factor makes better than :data:`BETTER` times the loss is warned of too:
+    the set is not at a minimum along it."""
     pm, base = obj.param_map, obj.built.ctrl_params
     dtype = obj.sc.dtype
     tuned = pm.to_params(jnp.asarray(theta, dtype), base)
@@ -130,22 +137,35 @@ def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[
             rows.append(_margin_row(f, value, members, loss, fail_loss))
         out[name] = rows
         near = [r for r in rows if r["factor"] in MARGIN_FACTORS[1:3]]
+
+        scalar = own.ndim == 0
+        tuned_is = f"the tuned {name}" + (f" = {float(own):.4g}" if scalar else "")
         worst = max(near, key=lambda r: r["ratio"], default=None)
         if worst is not None and worst["ratio"] > FRAGILE:
             failed = worst["failed_fraction"]
-            what = (
-                f"the tuned {name} = {float(own):.4g} has little margin: {name} = "
-                f"{worst['value']:.4g} (x{worst['factor']:.3g})"
-                if own.ndim == 0
-                else f"the tuned {name} have little margin: {name} x{worst['factor']:.3g}"
-            )
             warnings.append(
-                f"{what} alone raises the held-out loss {worst['ratio']:.3g}x ({loss:.5g} -> "
-                f"{worst['heldout_loss']:.5g}"
+                f"{tuned_is} {'has' if scalar else 'have'} little margin: "
+                f"{_moved(name, own, worst)} alone raises the held-out loss "
+                f"{worst['ratio']:.3g}x ({loss:.5g} -> {worst['heldout_loss']:.5g}"
                 + (f"; {100 * failed:.0f} % of the members diverge" if failed else "")
                 + ") (result.json: margins)"
             )
+        best = min(near, key=lambda r: r["ratio"], default=None)
+        if best is not None and best["ratio"] < BETTER:
+            warnings.append(
+                f"{tuned_is} {'is' if scalar else 'are'} not at a minimum along {name}: "
+                f"{_moved(name, own, best)} alone lowers the held-out loss to "
+                f"{best['ratio']:.3g}x ({loss:.5g} -> {best['heldout_loss']:.5g}) (result.json: "
+                "margins)"
+            )
     return out, warnings
+
+
+def _moved(name: str, own, row: dict) -> str:
+    """A margins row's move of leaf ``name`` (tuned value ``own``), as a warning names it."""
+    if np.ndim(own) == 0:
+        return f"{name} = {row['value']:.4g} (x{row['factor']:.3g})"
+    return f"{name} x{row['factor']:.3g}"
 
 
 def _margin_row(factor: float, value, members, loss: float, fail_loss: float) -> dict:

@@ -469,7 +469,7 @@ def _checkpoint(ck_path: Path, resume: bool, digest: str, theta0, say) -> dict |
     ck = dict(np.load(ck_path, allow_pickle=False))
     if str(ck["digest"]) != digest:
         raise scn.ScenarioError(
-            f"--resume: {ck_path} was written for a different CONFIG; use another --out"
+            f"--resume: {ck_path} was written for a different CONFIG (or --set); use another --out"
         )
     if not np.array_equal(ck["thetas"][0], np.asarray(theta0)):
         # the same CONFIG, another start in θ: the tuner's coordinates (e.g. the FIR taps'
@@ -925,7 +925,7 @@ def package_default_heldout(obj, heldout_losses, fail_loss: float, c: TuneConfig
 
 
 def main(args) -> int:
-    sc = scn.load(args.config)
+    sc = scn.load(args.config, args.set)
     res = tune(sc, Path(args.out), resume=args.resume)
     chosen = f" (step {res['selected']['step']}, best on validation)" if "selected" in res else ""
     msg = (

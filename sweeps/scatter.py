@@ -92,7 +92,8 @@ def load(path: str, base_dir: Path, match: str = "corners") -> Scatter:
         )
     p = Path(path) if Path(path).is_absolute() else base_dir / path
     if not p.is_file():
-        raise scn.ScenarioError(f"{WHERE} = '{path}': no such file")
+        # the path as resolved: a relative one is read from the scenario file's folder
+        raise scn.ScenarioError(f"{WHERE} = '{path}': no such file ({p.resolve()})")
     raw = p.read_bytes()
     # utf-8-sig: a spreadsheet's byte-order mark is not part of the first column's name
     rows = list(csv.reader(_io.StringIO(raw.decode("utf-8-sig", errors="replace"))))

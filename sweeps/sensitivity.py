@@ -201,7 +201,7 @@ def tornado(path, res) -> None:
 
 
 def main(args) -> int:
-    sc = scn.load(args.scenario)
+    sc = scn.load(args.scenario, args.set)
     params = [p.strip() for p in args.params.split(",")] if args.params else None
     if params and (len(set(params)) != len(params) or "" in params):
         raise scn.ScenarioError(f"--params {args.params!r}: a name is empty or repeated")

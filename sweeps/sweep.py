@@ -160,6 +160,13 @@ def parse(sc: scn.Scenario) -> dict:
         cfg[k] = scn._int("sweep", k, v, 0 if k == "seed" else 1)
     ctrl_section = sc.section("controller")
     ctrls = []
+    for key in ("controllers", "plant_sets"):
+        if key in sw and not (isinstance(sw[key], list) and sw[key]):
+            # an empty list would sweep no cells, and a string would be read letter by letter
+            raise scn.ScenarioError(
+                f"[sweep] {key} = {sw[key]!r}: must be a non-empty list (omit it for the "
+                + ("scenario's [controller])" if key == "controllers" else "nominal plant)")
+            )
     for c in sw.get("controllers", [ctrl_section.get("type", "none")]):
         given = c
         if isinstance(c, str):
@@ -608,7 +615,7 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
 
 
 def main(args) -> int:
-    sc = scn.load(args.config)
+    sc = scn.load(args.config, args.set)
     if args.member is not None:
         m = show_member(sc, Path(args.out), args.member)
         print(f"[sweep] member {args.member}: status {m['status']}")

@@ -191,6 +191,64 @@ def test_bad_extends_one_line(tmp_path, a, b, needle):
     assert needle in str(e.value) and "\n" not in str(e.value)
 
 
+def test_set_keys_on_the_command_line(tmp_path, monkeypatch):
+    """``--set SECTION.KEY=VALUE``: TOML values (a bare word a string), later ones on top, a
+    deeper key inside its table, another type starting the section afresh as ``extends``
+    does, a relative path read from where the command runs; raw (and so every output's
+    record) is the merged scenario, the same to its digest as the scenario written out whole;
+    ahc simulate runs it and ahc tune reads its [tune] from it."""
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "rec.csv").write_text("t,w\n" + "".join(f"{i},{i % 2}\n" for i in range(200)))
+    base = _toml(
+        tmp_path / "sub",
+        '[controller]\ntype = "smc"\nlam = 2.0\n[sim]\nt_final = 20.0\n'
+        "[tune]\nweights = { rms_u = 0.1, rms_saturation_excess = 1.0 }\n",
+        "base.toml",
+    )
+    monkeypatch.chdir(tmp_path)
+    sets = [
+        "controller.lam=3",
+        "controller.switching=sat",
+        "tune.weights.rms_u=0.5",
+        "tune.params=['lam', 'k']",
+        "sim.t_final = 1e1",
+        "sim.t_final=12.5",
+        "wave.type=record",
+        "wave.path=rec.csv",
+    ]
+    sc = scn.load(base, sets)
+    assert sc.section("controller") == {"type": "smc", "lam": 3, "switching": "sat"}
+    assert sc.section("tune") == {
+        "weights": {"rms_u": 0.5, "rms_saturation_excess": 1.0},
+        "params": ["lam", "k"],
+    }
+    assert sc.section("sim") == {"t_final": 12.5}
+    assert sc.section("wave")["path"] == os.path.join("..", "rec.csv")
+    scn.make_wave(sc, check_only=True)  # found from the scenario's folder
+    # a missing one is named as resolved, which is where the user typed it from
+    with pytest.raises(scn.ScenarioError) as e:
+        scn.load(base, ["wave.type=record", "wave.path=missing.csv"])
+    assert str(e.value).endswith(f": no such file ({tmp_path.resolve() / 'missing.csv'})")
+    flat = _toml(tmp_path / "sub", io.toml_dumps(sc.raw), "flat.toml")
+    assert scn.digest(scn.load(flat)) == scn.digest(sc)
+    assert scn.load(base, ["controller.type=pd"]).section("controller") == {"type": "pd"}
+    from optimize.tune import TuneConfig
+
+    tc = TuneConfig.from_scenario(scn.load(base, ["tune.seed=4", "tune.n_members=3"]))
+    assert (tc.seed, tc.n_members) == (4, 3)
+    argv = ["simulate", "thesis-w1", "--set", "sim.t_final=2", "--set", "controller.type=pd"]
+    assert cli.main([*argv, "--out", str(tmp_path / "o")]) == 0
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["meta"]["config"]["sim"]["t_final"] == 2
+    assert m["meta"]["config"]["controller"] == {"type": "pd"}
+    assert np.load(tmp_path / "o" / "trajectory.npz")["t"].shape == (2000,)
+    # --controller is recorded as what ran too (it had recorded the scenario's "none")
+    argv = ["simulate", "thesis-w1", "--set", "sim.t_final=2", "--controller", "pd"]
+    assert cli.main([*argv, "--out", str(tmp_path / "c")]) == 0
+    m = json.loads((tmp_path / "c" / "metrics.json").read_text())
+    assert m["meta"]["config"]["controller"] == {"type": "pd"} and m["max_abs_u"] > 0
+
+
 @pytest.mark.parametrize(
     "ctrl,other", [('type = "smc"\npredict = "fir"', "harmonic"), ('type = "fir"', "blend")]
 )
@@ -357,6 +415,31 @@ def test_gains_outside_their_domain_are_refused(table, needle):
         ),
         (["sensitivity", "thesis-w1", "--n-members", "0"], "--n-members: 0: must be finite"),
         (["sensitivity", "thesis-w1", "--params", "delay,delay"], "a name is empty or repeated"),
+        (["simulate", "thesis-w1", "--set", "sim.dt"], "--set 'sim.dt': use SECTION.KEY=VALUE"),
+        (["tune", "thesis-w1", "--set", "=1"], "--set '=1': use SECTION.KEY=VALUE"),
+        (["simulate", "thesis-w1", "--set", "sim.dtt=1"], "[sim] unknown key 'dtt'"),
+        (
+            ["simulate", "thesis-w1", "--set", "controller.lam=1"],
+            "[controller] unknown key 'lam' for type = 'none' (its keys: none)",
+        ),
+        (
+            [
+                "simulate",
+                "thesis-w1",
+                "--controller",
+                "pd",
+                "--set",
+                "controller.type=pd",
+                "--set",
+                "controller.kpp=1",
+            ],
+            "[controller] unknown key 'kpp' (did you mean 'kp'?) for type = 'pd'",
+        ),
+        (["sweep", "thesis-w1", "--set", "sim.dt=-1"], "[sim] dt = -1.0: must be > 0"),
+        (
+            ["sensitivity", "thesis-w1", "--set", "sim.dt.x=1"],
+            "--set 'sim.dt.x=1': [sim] dt = 0.001 is not a table",
+        ),
     ],
 )
 def test_bad_command_lines_one_line(tmp_path, capsys, argv, needle):

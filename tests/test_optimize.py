@@ -817,6 +817,10 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     np.savez(moved / "checkpoint.npz", **{**state, "thetas": state["thetas"] + 1.0})
     with pytest.raises(scn.ScenarioError, match="starts from another θ"):
         tn.tune(sc, moved, resume=True, progress=False)
+    # ... and so is another scenario's (the same file run with another --set)
+    raw = scn.with_settings(sc.raw, ["tune.seed=5"], tmp_path, tmp_path)
+    with pytest.raises(scn.ScenarioError, match=r"different CONFIG \(or --set\)"):
+        tn.tune(scn.Scenario(sc.name, raw, sc.base_dir), tmp_path / "killed", True, False)
     resumed = tn.tune(sc, tmp_path / "killed", resume=True, progress=False)
     assert resumed["params"] == full["params"]
     assert resumed["heldout_final_loss"] == full["heldout_final_loss"]
@@ -912,8 +916,10 @@ def test_validation_selects_the_step_it_hands_over_and_resumes_exactly(tmp_path)
 def test_margins_scale_each_parameter_alone_and_warn_of_an_edge():
     """report.margins: each tuned leaf scaled alone by MARGIN_FACTORS (e^±0.25, e^±0.5), the
     held-out loss of each against the tuned one, diverged members counted at fail_loss; a
-    warning names the leaf that a factor within e^±0.25 makes FRAGILE times worse. A factor
-    that leaves a leaf's bounds is left out, and a vector leaf (the FIR taps) is scaled whole."""
+    warning names the leaf that a factor within e^±0.25 makes FRAGILE times worse, another the
+    leaf that such a factor makes better than BETTER times (not at a minimum along it). A
+    factor that leaves a leaf's bounds is left out, and a vector leaf (the FIR taps) is scaled
+    whole."""
     obj = make_objective(_sc(PD_POOR, t_final=1.0, delay=0.0), ["kp", "kd"], None, 2)
     theta = jnp.log(jnp.asarray([2.0, 0.5]))  # kp 2, kd 0.5
     f1, f2 = rp.MARGIN_FACTORS[2], rp.MARGIN_FACTORS[3]  # e^0.25, e^0.5
@@ -969,7 +975,22 @@ def test_margins_scale_each_parameter_alone_and_warn_of_an_edge():
     )
     m, warnings = rp.margins(fir, norm, th_f, float(jnp.sum(taps**2)), 50.0)
     assert [r["ratio"] for r in m["taps"]] == pytest.approx(np.square(rp.MARGIN_FACTORS))
-    assert "value" not in m["taps"][0] and warnings == []
+    assert "value" not in m["taps"][0]
+    # ... whose loss |taps|² the taps x0.78 lower to 0.607x: not at a minimum, and said so
+    assert warnings == [
+        "the tuned taps are not at a minimum along taps: taps x0.779 alone lowers the held-out "
+        "loss to 0.607x (0.39 -> 0.23655) (result.json: margins)"
+    ]
+    # a scalar leaf past a minimum (kd's loss e^(4 (log kd - log 0.5)): x0.78 gives e^-1) is
+    # warned of, and BETTER is the threshold
+    past = lambda th, fail: jnp.stack([jnp.exp(4 * (th[1] - jnp.log(0.5)))] * 2)  # noqa: E731
+    assert rp.margins(obj, past, theta, 1.0, 50.0)[1] == [
+        "the tuned kd = 0.5 is not at a minimum along kd: kd = 0.3894 (x0.779) alone lowers "
+        "the held-out loss to 0.368x (1 -> 0.36788) (result.json: margins)"
+    ]
+    edge = float(np.exp(-1.0))
+    assert rp.margins(obj, past, theta, edge / (rp.BETTER + 1e-9), 50.0)[1] == []
+    assert len(rp.margins(obj, past, theta, edge / (rp.BETTER - 1e-9), 50.0)[1]) == 1
 
 
 def test_heldout_report_warns_of_diverged_members_and_a_worse_end():

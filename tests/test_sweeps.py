@@ -344,6 +344,10 @@ def test_sweep_counts_the_start_ups_slack_rope(tmp_path, capsys):
             "[sweep] plant_spread.winch_gain = 1.0: a relative half-width must be below 1",
         ),
         ({**SWEEP, "plant_spread": 0.1}, JS, "[sweep] plant_spread = 0.1: a table"),
+        # these swept no cells (and wrote an empty cells.csv) or read "smc" letter by letter
+        ({**SWEEP, "controllers": []}, JS, "[sweep] controllers = []: must be a non-empty list"),
+        ({**SWEEP, "controllers": "smc"}, JS, "[sweep] controllers = 'smc': must be a non-empty"),
+        ({**SWEEP, "plant_sets": []}, JS, "[sweep] plant_sets = []: must be a non-empty list"),
     ],
 )
 def test_bad_sweep_input_one_line(tmp_path, capsys, sweep, wave, needle):
@@ -570,8 +574,13 @@ def test_scatter_diagram_is_checked_and_weighs_the_cells(tmp_path):
     ):
         with pytest.raises(scn.ScenarioError, match=needle):
             load(text)
-    with pytest.raises(scn.ScenarioError, match="no such file"):
+    # the path as given, and as resolved (a relative one from the scenario file's folder)
+    with pytest.raises(scn.ScenarioError) as e:
         sct.load("missing.csv", tmp_path)
+    assert (
+        str(e.value)
+        == f"[sweep] scatter = 'missing.csv': no such file ({tmp_path.resolve()}/missing.csv)"
+    )
     with pytest.raises(scn.ScenarioError, match="scatter_match = 'near'"):
         sct.load("s.csv", tmp_path, "near")
     # a spreadsheet's export: byte-order mark, CRLF, capitals and spaces in the header
