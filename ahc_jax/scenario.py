@@ -252,7 +252,7 @@ def merge(base: dict, over: dict) -> dict:
 PATH_KEYS = (("wave", "path"), ("sweep", "scatter"))
 
 
-def _rebase(raw: dict, src_dir: Path, dst_dir: Path) -> dict:
+def rebase(raw: dict, src_dir: Path, dst_dir: Path) -> dict:
     """``raw`` with its relative file paths (:data:`PATH_KEYS`), read from src_dir, made
     relative to dst_dir."""
     for section, key in PATH_KEYS:
@@ -288,7 +288,7 @@ def _load_raw(src: str, base_dir: Path, chain: tuple[str, ...]) -> tuple[dict, P
             "(relative to that file) or a built-in name"
         )
     base, base_here, _ = _load_raw(parent, here, (*chain, ident))
-    return merge(_rebase(base, base_here, here), raw), here, name
+    return merge(rebase(base, base_here, here), raw), here, name
 
 
 #: the command line's ``--set``, as its help and its errors name it
@@ -318,7 +318,7 @@ def with_settings(raw: dict, settings, cwd: Path, base_dir: Path) -> dict:
     for text in settings:
         (section, key, *deeper), value = setting(text)
         if (section, key) in PATH_KEYS and not deeper and isinstance(value, str):
-            value = _rebase({section: {key: value}}, cwd, base_dir)[section][key]
+            value = rebase({section: {key: value}}, cwd, base_dir)[section][key]
         if deeper:
             table = raw.get(section, {})
             table = table.get(key, {}) if isinstance(table, dict) else {}
@@ -539,7 +539,9 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
             table = wv.record_table(t, x, w.get("node_dt"), ramp_s)
         except ValueError as e:
             raise ScenarioError(f"[wave] {str(e).removeprefix('wave.')}") from None
-        if wv.table_duration(table) < sc.t_final + sc.dt:
+        # the table's span from the record's times, not the table: make_wave also runs inside
+        # a trace (the tuner's objective), where the table's spacing is not a number yet
+        if wv.record_span(t, w.get("node_dt"))[1] < sc.t_final + sc.dt:
             raise ScenarioError(
                 f"[wave] path = '{path}': record lasts {t[-1] - t[0]:.4g} s, "
                 f"shorter than sim.t_final = {sc.t_final}"

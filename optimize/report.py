@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io as _io
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -354,12 +355,15 @@ def baseline_lower_warning(result: dict) -> list[str]:
     ]
 
 
-def tuned_scenario(sc: scn.Scenario, params: dict) -> dict:
+def tuned_scenario(sc: scn.Scenario, params: dict, out: Path) -> dict:
+    """``sc`` with ``params`` in its [controller], less [tune], as a file in the folder
+    ``out``: a relative file path (a wave record, a scatter diagram) made relative to ``out``,
+    so that ``ahc simulate out/tuned.toml`` finds it from there."""
     raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict) and k != "tune"}
     raw.setdefault("controller", {}).update(
         {k: (v if isinstance(v, list) else float(v)) for k, v in params.items()}
     )
-    return raw
+    return scn.rebase(raw, sc.base_dir, Path(out).resolve())
 
 
 def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_final):
@@ -399,7 +403,9 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
             f"validation ensemble (seed {c.validation_seed}, {c.validation_members} members)\n"
         )
     header += "".join(f"# warning: {w}\n" for w in result["warnings"])
-    io.write_text(out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"])))
+    io.write_text(
+        out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"], out))
+    )
     if "baseline" in result:
         bl = result["baseline"]
         io.write_text(
@@ -409,7 +415,7 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
             f"# held-out loss {result['heldout_initial_loss']:.6g} -> "
             f"{bl['heldout_final_loss']:.6g} (the gradient's, tuned.toml: "
             f"{result['heldout_final_loss']:.6g})\n"
-            + io.toml_dumps(tuned_scenario(sc, bl["params"])),
+            + io.toml_dumps(tuned_scenario(sc, bl["params"], out)),
         )
     buf = _io.StringIO()
     w = csv.writer(buf)

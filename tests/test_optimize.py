@@ -3,6 +3,7 @@ a tune that must lower the held-out loss, bad [tune] input."""
 
 import dataclasses
 import json
+import os
 import shutil
 import tomllib
 
@@ -1227,6 +1228,37 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
     budget = int(fixed["rollouts"] / TUNE["n_members"])
     assert budget <= fixed["baseline"]["evaluations"] < budget + n + 2
     assert fixed["params"] == timed["params"]  # the count does not touch the path
+
+
+def test_a_measured_record_tunes_and_its_tuned_toml_runs_from_the_output_folder(tmp_path):
+    """A scenario on a measured crane-tip record (`[wave] type = "record"`, a relative path)
+    tunes (its table is built inside the jitted objective, where its spacing is traced), and
+    tuned.toml, written in another folder, points at the same record: `ahc simulate` runs it
+    and gets the tuned run's held-out figure (the record is the same for every member)."""
+    from ahc_jax.outputs import toml_dumps
+
+    (tmp_path / "cfg").mkdir()
+    t = np.arange(0.0, 6.0, 0.05)
+    w = 0.6 * np.sin(0.9 * t) + 0.2 * np.sin(1.7 * t + 1.0)
+    rows = "".join(f"{a:.3f},{b:.6f}\n" for a, b in zip(t, w, strict=True))
+    (tmp_path / "cfg" / "rec.csv").write_text("t,w\n" + rows)
+    tune = {**TUNE, "steps": 2, "n_members": 1, "heldout_members": 1, "eval_every": 1}
+    raw = {
+        "wave": {"type": "record", "path": "rec.csv"},
+        "controller": PD_POOR,
+        "sim": {"t_final": 5.0, "t_eval_start": 1.0},
+        "tune": tune,
+    }
+    (tmp_path / "cfg" / "c.toml").write_text(toml_dumps(raw))
+    out = tmp_path / "runs" / "o"
+    assert cli.main(["tune", str(tmp_path / "cfg" / "c.toml"), "--out", str(out)]) == 0
+    res = json.loads((out / "result.json").read_text())
+    assert res["heldout_final_loss"] < res["heldout_initial_loss"]
+    tuned = scn.load(out / "tuned.toml")
+    assert tuned.section("wave")["path"] == os.path.join("..", "..", "cfg", "rec.csv")
+    assert cli.main(["simulate", str(out / "tuned.toml"), "--out", str(tmp_path / "s")]) == 0
+    m = json.loads((tmp_path / "s" / "metrics.json").read_text())
+    assert m["rms_payload_heave"] == pytest.approx(res["heldout_final_loss"], rel=1e-9)
 
 
 def test_a_tune_over_plants_reports_the_heldout_loss_on_each(tmp_path, capsys):
