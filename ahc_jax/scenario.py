@@ -508,7 +508,9 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
         sine = _sine_wave(w, dtype)
         wave: wv.Wave = sine
         if ramp_s > 0:
-            fastest = float(np.max(np.abs(np.asarray(sine.omegas))))
+            # from the section's numbers (checked by _sine_wave), not the wave's arrays, which
+            # are traced where make_wave runs inside the tuner's jitted objective
+            fastest = max(abs(float(om)) for om in w["omegas"])
             h = min(REGULAR_RAMP_NODE_DT, 0.25 / fastest) if fastest > 0 else REGULAR_RAMP_NODE_DT
             table = wv.sine_table(sine, sc.t_final, h, ramp_s)
             wave = jax.tree.map(lambda a: a.astype(dtype), table)

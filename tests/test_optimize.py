@@ -1230,11 +1230,13 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
     assert fixed["params"] == timed["params"]  # the count does not touch the path
 
 
-def test_a_measured_record_tunes_and_its_tuned_toml_runs_from_the_output_folder(tmp_path):
-    """A scenario on a measured crane-tip record (`[wave] type = "record"`, a relative path)
-    tunes (its table is built inside the jitted objective, where its spacing is traced), and
-    tuned.toml, written in another folder, points at the same record: `ahc simulate` runs it
-    and gets the tuned run's held-out figure (the record is the same for every member)."""
+@pytest.mark.parametrize("wave", ["record", "regular-ramp"])
+def test_table_waves_tune_and_their_tuned_toml_runs_from_the_output_folder(tmp_path, wave):
+    """Waves whose table is built inside the jitted objective, where its arrays are traced: a
+    measured crane-tip record (`[wave] type = "record"`, a relative path) and a regular wave
+    grown over a ramp. Each tunes, and tuned.toml, written in another folder, runs there
+    (the record's path made relative to it): `ahc simulate` gets the tuned run's held-out
+    figure (these waves are the same for every member)."""
     from ahc_jax.outputs import toml_dumps
 
     (tmp_path / "cfg").mkdir()
@@ -1244,7 +1246,15 @@ def test_a_measured_record_tunes_and_its_tuned_toml_runs_from_the_output_folder(
     (tmp_path / "cfg" / "rec.csv").write_text("t,w\n" + rows)
     tune = {**TUNE, "steps": 2, "n_members": 1, "heldout_members": 1, "eval_every": 1}
     raw = {
-        "wave": {"type": "record", "path": "rec.csv"},
+        "wave": {
+            "record": {"type": "record", "path": "rec.csv"},
+            "regular-ramp": {
+                "type": "regular",
+                "amplitudes": [0.5],
+                "omegas": [0.9],
+                "ramp_s": 2.0,
+            },
+        }[wave],
         "controller": PD_POOR,
         "sim": {"t_final": 5.0, "t_eval_start": 1.0},
         "tune": tune,
@@ -1254,8 +1264,9 @@ def test_a_measured_record_tunes_and_its_tuned_toml_runs_from_the_output_folder(
     assert cli.main(["tune", str(tmp_path / "cfg" / "c.toml"), "--out", str(out)]) == 0
     res = json.loads((out / "result.json").read_text())
     assert res["heldout_final_loss"] < res["heldout_initial_loss"]
-    tuned = scn.load(out / "tuned.toml")
-    assert tuned.section("wave")["path"] == os.path.join("..", "..", "cfg", "rec.csv")
+    if wave == "record":
+        path = scn.load(out / "tuned.toml").section("wave")["path"]
+        assert path == os.path.join("..", "..", "cfg", "rec.csv")
     assert cli.main(["simulate", str(out / "tuned.toml"), "--out", str(tmp_path / "s")]) == 0
     m = json.loads((tmp_path / "s" / "metrics.json").read_text())
     assert m["rms_payload_heave"] == pytest.approx(res["heldout_final_loss"], rel=1e-9)
