@@ -153,14 +153,21 @@ def expand_tuned(table: dict, where: str) -> dict:
 
 def digest(sc: Scenario) -> str:
     """A short hash of the configuration (and of the shipped gain sets it names, which
-    ``tuned.toml`` may change), by which a resumed run recognises its own checkpoints."""
+    ``tuned.toml`` may change, and of the files it names, :data:`PATH_KEYS`: a wave record
+    edited in place is another run), by which a resumed run recognises its own checkpoints."""
     import hashlib
     import json
 
     from .defaults import used_by
 
     sets = used_by(sc.raw)
-    what = [sc.raw, sets] if sets else sc.raw
+    files = {}
+    for section, key in PATH_KEYS:
+        table = sc.raw.get(section)
+        path = table.get(key) if isinstance(table, dict) else None
+        if isinstance(path, str) and (p := sc.base_dir / path).is_file():  # (absolute: itself)
+            files[f"{section}.{key}"] = hashlib.sha256(p.read_bytes()).hexdigest()
+    what = [sc.raw, sets, files] if files else [sc.raw, sets] if sets else sc.raw
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

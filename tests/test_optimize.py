@@ -1231,12 +1231,13 @@ def test_tune_with_the_nelder_mead_baseline(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("wave", ["record", "regular-ramp"])
-def test_table_waves_tune_and_their_tuned_toml_runs_from_the_output_folder(tmp_path, wave):
+def test_table_waves_tune_and_their_tuned_toml_runs_from_the_output_folder(tmp_path, capsys, wave):
     """Waves whose table is built inside the jitted objective, where its arrays are traced: a
     measured crane-tip record (`[wave] type = "record"`, a relative path) and a regular wave
     grown over a ramp. Each tunes, and tuned.toml, written in another folder, runs there
     (the record's path made relative to it): `ahc simulate` gets the tuned run's held-out
-    figure (these waves are the same for every member)."""
+    figure (these waves are the same for every member). The record's bytes belong to the
+    run's digest: edited in place, --resume refuses it."""
     from ahc_jax.outputs import toml_dumps
 
     (tmp_path / "cfg").mkdir()
@@ -1270,6 +1271,11 @@ def test_table_waves_tune_and_their_tuned_toml_runs_from_the_output_folder(tmp_p
     assert cli.main(["simulate", str(out / "tuned.toml"), "--out", str(tmp_path / "s")]) == 0
     m = json.loads((tmp_path / "s" / "metrics.json").read_text())
     assert m["rms_payload_heave"] == pytest.approx(res["heldout_final_loss"], rel=1e-9)
+    if wave == "record":  # the record edited in place: another run, which --resume refuses
+        (tmp_path / "cfg" / "rec.csv").write_text("t,w\n" + rows.replace(",0.", ",0.1"))
+        argv = ["tune", str(tmp_path / "cfg" / "c.toml"), "--out", str(out), "--resume"]
+        assert cli.main(argv) == 2
+        assert "was written for a different CONFIG" in capsys.readouterr().err
 
 
 def test_a_tune_over_plants_reports_the_heldout_loss_on_each(tmp_path, capsys):
