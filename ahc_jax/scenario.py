@@ -145,7 +145,7 @@ def expand_tuned(table: dict, where: str) -> dict:
     if rest.get("type", base["type"]) != base["type"]:
         raise ScenarioError(
             f"{where} type = {rest['type']!r}: the gain set tuned = {name!r} is for "
-            f"type {base['type']!r}"
+            f"type {base['type']!r} (set that type, or leave type out: the set gives it)"
         )
     overridden = {LEAF_ALIASES.get(k, k) for k in rest}  # `lambda = 2` overrides the set's lam
     return {k: v for k, v in base.items() if k not in overridden} | rest
