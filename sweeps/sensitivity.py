@@ -164,6 +164,7 @@ def sensitivity(
         "metric": metric,
         "metric_value": val,
         "failed_fraction": failed,
+        "warnings": failure_warnings(failed, n_members),
         "n_members": n_members,
         "chunk": chunk,
         "seed": seed,
@@ -172,6 +173,20 @@ def sensitivity(
         "adjoint": b.spec.adjoint,
         "sensitivity": out,
     }
+
+
+def failure_warnings(failed: float, n_members: int) -> list[str]:
+    """The warning for an ensemble whose runs failed (diverged, non-finite) in the fraction
+    ``failed`` of its members: their metric is of the run before it failed, so the figure and
+    its derivatives describe no working loop. [] when none failed."""
+    if not failed > 0:
+        return []
+    return [
+        f"{100 * failed:.3g} % of the {n_members} members failed (diverged or non-finite: the "
+        "closed loop is unstable with these settings, e.g. its gains under the delay); the "
+        "metric and its derivatives are of their runs before the failure, not of a working "
+        "loop (sensitivity.json: failed_fraction)"
+    ]
 
 
 def tornado(path, res) -> None:
@@ -193,7 +208,8 @@ def tornado(path, res) -> None:
     ax.axvline(0, color="k", lw=0.8)
     ax.set(
         xlabel=f"elasticity d ln({res['metric']}) / d ln(p)",
-        title=f"{res['metric']} = {res['metric_value']:.4g} ({res['n_members']} members)",
+        title=f"{res['metric']} = {res['metric_value']:.4g} ({res['n_members']} members"
+        + (f", {100 * res['failed_fraction']:.3g} % failed)" if res["failed_fraction"] else ")"),
     )
     fig.tight_layout()
     io.save_figure(fig, path)
@@ -216,8 +232,10 @@ def main(args) -> int:
         f"[sensitivity] {args.metric} = {res['metric_value']:.5g}; largest elasticities: "
         + ", ".join(f"{k} {v['elasticity']:+.3g}" for k, v in top)
     )
+    for w in res["warnings"]:
+        print(f"[sensitivity] warning: {w}")
     print(f"[sensitivity] wrote {out}/sensitivity.json, tornado.png")
     return 0
 
 
-__all__ = ["main", "make_function", "sensitivity", "tornado"]
+__all__ = ["failure_warnings", "main", "make_function", "sensitivity", "tornado"]

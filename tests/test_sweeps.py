@@ -481,11 +481,27 @@ def test_sensitivity_cli_and_bad_param(tmp_path, capsys):
     d = json.loads((out / "sensitivity.json").read_text())
     assert set(d["sensitivity"]) == {"equivalent_mass", "rope_damping"}
     assert set(d["sensitivity"]["rope_damping"]) == {"value", "derivative", "elasticity"}
+    assert d["failed_fraction"] == 0 and d["warnings"] == []
     assert (out / "tornado.png").exists()
     capsys.readouterr()
     assert cli.main(["sensitivity", "thesis-w1", "--params", "mass", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert "--params: 'mass' is not a plant parameter" in err and "\n" not in err
+
+
+def test_sensitivity_of_a_diverging_loop_is_warned_of(tmp_path, capsys):
+    """SMC on the payload under the 1 s delay diverges (about t = 1 s, as `ahc simulate`
+    reports): `ahc sensitivity` still writes its figures, of the runs before the failure, and
+    warns in one line that every member failed; sensitivity.json holds the warning."""
+    out = tmp_path / "s"
+    argv = ["sensitivity", "jonswap-hs3-tp9", "--params", "winch_gain", "--n-members", "2"]
+    argv += ["--set", "sim.t_final=3.0", "--set", "controller.type=smc"]
+    assert cli.main([*argv, "--set", "controller.output=payload", "--out", str(out)]) == 0
+    d = json.loads((out / "sensitivity.json").read_text())
+    assert d["failed_fraction"] == 1.0 and len(d["warnings"]) == 1
+    assert "100 % of the 2 members failed" in d["warnings"][0]
+    printed = [ln for ln in capsys.readouterr().out.splitlines() if "warning" in ln]
+    assert printed == [f"[sensitivity] warning: {d['warnings'][0]}"]
 
 
 def test_runner_is_shared_across_sea_states_unless_the_controller_is_designed_for_one():
