@@ -114,11 +114,16 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
             b.controller, spec, plant, b.ctrl_params, waves, sens, b.window, keys, ctrl_model
         )
         v, failed = res.metrics[key], (res.status != 0).astype(dtype)
+        slack = res.metrics["slack_fraction"]
         if weight is None:
-            return jnp.mean(v), {"failed": jnp.mean(failed), "per_member": v}
+            return jnp.mean(v), {
+                "failed": jnp.mean(failed),
+                "slack": jnp.mean(slack),
+                "per_member": v,
+            }
         # where, not a product: a padding member's NaN (a failed copy) must not reach the sum
         share = lambda x: jnp.sum(jnp.where(weight > 0, weight * x, 0.0))  # noqa: E731
-        return share(v), {"failed": share(failed), "per_member": v}
+        return share(v), {"failed": share(failed), "slack": share(slack), "per_member": v}
 
     return f, names, nominal, b, _member_source(sc, n_members, seed)
 
@@ -144,13 +149,14 @@ def sensitivity(
     vg = jax.jit(value_and_grad(f, mode, max_forward=len(names)))
     chunk = min(chunk, n_members)
     bar = Progress(n_members, "sensitivity") if progress and chunk < n_members else None
-    val, failed, ds = 0.0, 0.0, np.zeros(len(names))
+    val, failed, slack, ds = 0.0, 0.0, 0.0, np.zeros(len(names))
     for lo in range(0, n_members, chunk):
         idx = np.arange(lo, lo + chunk)
         weight = jnp.asarray(np.where(idx < n_members, 1.0 / n_members, 0.0), dtype)
         waves, keys = members(np.minimum(idx, n_members - 1))  # the last chunk padded
         (v, aux), d = vg(s0, waves, keys, weight)
         val, failed, ds = val + float(v), failed + float(aux["failed"]), ds + np.asarray(d)
+        slack += float(aux["slack"])
         if bar:
             bar.update(min(lo + chunk, n_members))
     out = {}
@@ -164,7 +170,8 @@ def sensitivity(
         "metric": metric,
         "metric_value": val,
         "failed_fraction": failed,
-        "warnings": failure_warnings(failed, n_members),
+        "slack_fraction": slack,
+        "warnings": failure_warnings(failed, n_members) + slack_warnings(sc, slack),
         "n_members": n_members,
         "chunk": chunk,
         "seed": seed,
@@ -186,6 +193,20 @@ def failure_warnings(failed: float, n_members: int) -> list[str]:
         "closed loop is unstable with these settings, e.g. its gains under the delay); the "
         "metric and its derivatives are of their runs before the failure, not of a working "
         "loop (sensitivity.json: failed_fraction)"
+    ]
+
+
+def slack_warnings(sc, slack: float) -> list[str]:
+    """The warning for an ensemble whose rope goes slack (tension <= 0) the fraction ``slack``
+    of the time on average: the derivatives are then partly the rope model's, whose linear
+    form pushes where a rope would go slack. [] when it never does."""
+    if not slack > 0:
+        return []
+    linear = scn.rope_model(sc) == "linear"
+    return [
+        f"the rope goes slack (tension <= 0) {100 * slack:.3g} % of the time, members "
+        "averaged (sensitivity.json: slack_fraction)"
+        + (": the linear rope model lets it push, and the derivatives follow it" if linear else "")
     ]
 
 
@@ -238,4 +259,4 @@ def main(args) -> int:
     return 0
 
 
-__all__ = ["failure_warnings", "main", "make_function", "sensitivity", "tornado"]
+__all__ = ["failure_warnings", "main", "make_function", "sensitivity", "slack_warnings", "tornado"]

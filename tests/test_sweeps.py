@@ -481,7 +481,10 @@ def test_sensitivity_cli_and_bad_param(tmp_path, capsys):
     d = json.loads((out / "sensitivity.json").read_text())
     assert set(d["sensitivity"]) == {"equivalent_mass", "rope_damping"}
     assert set(d["sensitivity"]["rope_damping"]) == {"value", "derivative", "elasticity"}
-    assert d["failed_fraction"] == 0 and d["warnings"] == []
+    # W1 uncontrolled: no run fails, the rope goes slack 38 % of the time (as `ahc simulate`
+    # reports), and the linear rope pushes then
+    assert d["failed_fraction"] == 0 and d["slack_fraction"] == pytest.approx(0.38, abs=0.01)
+    assert len(d["warnings"]) == 1 and "the linear rope model lets it push" in d["warnings"][0]
     assert (out / "tornado.png").exists()
     capsys.readouterr()
     assert cli.main(["sensitivity", "thesis-w1", "--params", "mass", "--out", str(out)]) == 2
@@ -498,10 +501,9 @@ def test_sensitivity_of_a_diverging_loop_is_warned_of(tmp_path, capsys):
     argv += ["--set", "sim.t_final=3.0", "--set", "controller.type=smc"]
     assert cli.main([*argv, "--set", "controller.output=payload", "--out", str(out)]) == 0
     d = json.loads((out / "sensitivity.json").read_text())
-    assert d["failed_fraction"] == 1.0 and len(d["warnings"]) == 1
-    assert "100 % of the 2 members failed" in d["warnings"][0]
+    assert d["failed_fraction"] == 1.0 and "100 % of the 2 members failed" in d["warnings"][0]
     printed = [ln for ln in capsys.readouterr().out.splitlines() if "warning" in ln]
-    assert printed == [f"[sensitivity] warning: {d['warnings'][0]}"]
+    assert printed == [f"[sensitivity] warning: {w}" for w in d["warnings"]]
 
 
 def test_runner_is_shared_across_sea_states_unless_the_controller_is_designed_for_one():
