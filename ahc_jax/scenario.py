@@ -544,15 +544,20 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
             raise ScenarioError(
                 f"[wave] path = '{path}': cannot read columns t, w ({why})"
             ) from None
+        node_dt = w.get("node_dt")  # None: the record's shortest sample interval
+        if node_dt is not None:
+            node_dt = _num("wave", "node_dt", node_dt, positive=True)
         try:
-            table = wv.record_table(t, x, w.get("node_dt"), ramp_s)
+            table = wv.record_table(t, x, node_dt, ramp_s)
         except ValueError as e:
             raise ScenarioError(f"[wave] {str(e).removeprefix('wave.')}") from None
         # the table's span from the record's times, not the table: make_wave also runs inside
         # a trace (the tuner's objective), where the table's spacing is not a number yet
-        if wv.record_span(t, w.get("node_dt"))[1] < sc.t_final + sc.dt:
+        h, span = wv.record_span(t, node_dt)
+        if span < sc.t_final + sc.dt:
+            nodes = f" (its table at node_dt = {h:g} s covers {span:.4g} s)" if node_dt else ""
             raise ScenarioError(
-                f"[wave] path = '{path}': record lasts {t[-1] - t[0]:.4g} s, "
+                f"[wave] path = '{path}': record lasts {t[-1] - t[0]:.4g} s{nodes}, "
                 f"shorter than sim.t_final = {sc.t_final}"
             )
         table = jax.tree.map(lambda a: a.astype(dtype), table)

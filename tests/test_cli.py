@@ -82,6 +82,8 @@ BAD = [
         "taps",
     ),
     ('[controller]\ntype = "fir"\nsample_s = 0.0105\n', "sample_s"),
+    ('[wave]\ntype = "record"\npath = "ok.csv"\nnode_dt = 0.0\n', "[wave] node_dt = 0.0"),
+    ('[wave]\ntype = "record"\npath = "ok.csv"\nnode_dt = 1e3\n', "node_dt = 1000 s covers 0 s"),
     ('[controller]\ntuned = "nope"\n', "tuned"),
     ('[controller]\ntype = "pd"\ntuned = "fir-js9-delay"\n', "type"),
     ("[sim]\nt_final = 1e9\n", "t_final"),  # a record that cannot fit in memory
