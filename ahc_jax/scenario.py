@@ -165,8 +165,8 @@ def digest(sc: Scenario) -> str:
     for section, key in PATH_KEYS:
         table = sc.raw.get(section)
         path = table.get(key) if isinstance(table, dict) else None
-        if isinstance(path, str) and (p := sc.base_dir / path).is_file():  # (absolute: itself)
-            files[f"{section}.{key}"] = hashlib.sha256(p.read_bytes()).hexdigest()
+        if isinstance(path, str) and sc.file(path).is_file():
+            files[f"{section}.{key}"] = hashlib.sha256(sc.file(path).read_bytes()).hexdigest()
     what = [sc.raw, sets, files] if files else [sc.raw, sets] if sets else sc.raw
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -178,6 +178,11 @@ class Scenario:
     name: str
     raw: dict[str, Any]
     base_dir: Path = field(default_factory=Path.cwd)
+
+    def file(self, path: str) -> Path:
+        """A file the scenario names: a relative path read from its folder, an absolute one
+        as it is."""
+        return self.base_dir / path
 
     def section(self, s: str) -> dict:
         """A copy of section s; [controller] with a ``tuned`` gain set expanded."""
@@ -530,7 +535,7 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
             raise ScenarioError(
                 "[wave] path: required for type = 'record' (a CSV with columns t, w)"
             )
-        p = Path(path) if Path(path).is_absolute() else sc.base_dir / path
+        p = sc.file(path)
         if not p.exists():
             # the path as resolved: a relative one is read from the scenario file's folder
             raise ScenarioError(f"[wave] path = '{path}': no such file ({p.resolve()})")
@@ -553,7 +558,8 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
             raise ScenarioError(f"[wave] {str(e).removeprefix('wave.')}") from None
         # the table's span from the record's times, not the table: make_wave also runs inside
         # a trace (the tuner's objective), where the table's spacing is not a number yet
-        h, span = wv.record_span(t, node_dt)
+        h, n_intervals = wv.record_span(t, node_dt)
+        span = n_intervals * h  # wv.table_duration(table), known outside a trace too
         if span < sc.t_final + sc.dt:
             nodes = f" (its table at node_dt = {h:g} s covers {span:.4g} s)" if node_dt else ""
             raise ScenarioError(

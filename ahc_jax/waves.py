@@ -430,20 +430,20 @@ def record_table(t, w, h: float | None = None, ramp_s: float = 0.0) -> TableWave
         raise ValueError("wave.path: record times t must be strictly increasing")
     t = t - t[0]
     m2 = _natural_spline_second_derivatives(t, w)
-    h, span = record_span(t, h)
-    nodes = np.arange(int(round(span / h)) + 1) * h
+    h, n_intervals = record_span(t, h)
+    nodes = np.arange(n_intervals + 1) * h
     vals = _spline_eval(t, w, m2, nodes)
     return hermite_table(ramped(jnp.asarray(vals), h, ramp_s), h)
 
 
-def record_span(t, h: float | None = None) -> tuple[float, float]:
-    """(node spacing, the span its table covers, :func:`table_duration`) of a record sampled
-    at times ``t`` (increasing), in NumPy: known before any JAX array is made, so also where
-    the table is built inside a trace (a tuner's jitted objective). ``h``: the spacing, else
-    the record's shortest sample interval."""
+def record_span(t, h: float | None = None) -> tuple[float, int]:
+    """(node spacing, number of intervals) of the table of a record sampled at times ``t``
+    (increasing): their product is its :func:`table_duration`, here in NumPy, known before
+    any JAX array is made, so also where the table is built inside a trace (a tuner's jitted
+    objective). ``h``: the spacing, else the record's shortest sample interval."""
     t = np.asarray(t, np.float64)
     h = float(np.min(np.diff(t))) if h is None else float(h)
-    return h, float(np.floor((t[-1] - t[0]) / h)) * h
+    return h, int(np.floor((t[-1] - t[0]) / h))
 
 
 def _natural_spline_second_derivatives(t, y):

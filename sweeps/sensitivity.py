@@ -116,13 +116,10 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
         v, failed = res.metrics[key], (res.status != 0).astype(dtype)
         slack = res.metrics["slack_fraction"]
         if weight is None:
-            return jnp.mean(v), {
-                "failed": jnp.mean(failed),
-                "slack": jnp.mean(slack),
-                "per_member": v,
-            }
-        # where, not a product: a padding member's NaN (a failed copy) must not reach the sum
-        share = lambda x: jnp.sum(jnp.where(weight > 0, weight * x, 0.0))  # noqa: E731
+            share = jnp.mean
+        else:
+            # where, not a product: a padding member's NaN (a failed copy) must not reach the sum
+            share = lambda x: jnp.sum(jnp.where(weight > 0, weight * x, 0.0))  # noqa: E731
         return share(v), {"failed": share(failed), "slack": share(slack), "per_member": v}
 
     return f, names, nominal, b, _member_source(sc, n_members, seed)
