@@ -507,6 +507,20 @@ def delays(sc: Scenario) -> dict[str, float]:
     return out
 
 
+def reading_delays(sc: Scenario, ctrl) -> dict[str, float]:
+    """The delays [s] at which the controller ``ctrl`` reads each group: the sensors'
+    (:func:`delays`), with a fresher reading held to the age its design assumes
+    (:meth:`Controller.reading_delays`). The rollout's delay line is built from these."""
+    return ctrl.reading_delays(delays(sc), sc.dt)
+
+
+def held_readings(sc: Scenario, ctrl) -> dict[str, tuple[float, float]]:
+    """group -> (the sensor's delay, the age the controller reads it at), for the groups
+    :func:`reading_delays` holds back."""
+    sensed, read = delays(sc), reading_delays(sc, ctrl)
+    return {g: (sensed[g], read[g]) for g in dl.GROUPS if read[g] != sensed[g]}
+
+
 def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int | None = None):
     """The crane-tip wave for one member (or ``n_members`` stacked, from one key)."""
     w = sc.section("wave") or W1
@@ -947,7 +961,7 @@ def build(
     plant = pl.make_params("thesis", dtype, **plant_values(sc))
     ctrl, cp = make_controller(sc, controller)
     sens = sc.section("sensors")
-    dly = delays(sc)
+    dly = reading_delays(sc, ctrl)
     every = control_every(sc)
     u_max = sc.section("plant").get("max_winch_speed", math.inf)
     rate = sens.get("rate_limit", math.inf)

@@ -221,9 +221,17 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             f"{m['rms_crane_heave']:.3g} m)"
             + (f"; {ROPE_OUTPUT_DRIFT}" if getattr(controller, "output", None) == "rope" else "")
         )
-    loop = osc.note(m, scn.delays(sc))
+    loop = osc.note(m, scn.reading_delays(sc, controller))
     if loop is not None:
         out.append(loop)
+    held = scn.held_readings(sc, controller)
+    if held:
+        out.append(
+            "the controller holds "
+            + ", ".join(f"the {g} readings ({d:g} s late) to {r:g} s" for g, (d, r) in held.items())
+            + ": the delay its predictor compensates (a fresher reading taken as that old "
+            "would be a mismatch the predictor carries forward)"
+        )
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
     if late and controller.name != "none":
         out.append(

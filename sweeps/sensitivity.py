@@ -6,7 +6,8 @@ Each parameter is written p = p₀·s and the derivatives are taken in s at s = 
 parameter, batched): dM/dp = (dM/ds)/p₀ and the elasticity is (dM/ds)/M. ``delay`` scales
 every delayed channel's delay τ_g; the fractional part of τ_g/dt carries the derivative
 (linear interpolation in the delay line), so at a whole number of steps it is the derivative
-from above. By default (``--model fixed``) the controller keeps its nominal model of the plant
+from above; a reading the controller holds back until it is as old as the delay it compensates
+(a sensor fresher than that, :meth:`Controller.reading_delays`) stays at that age. By default (``--model fixed``) the controller keeps its nominal model of the plant
 and its assumed delay: the derivative is that of a real plant deviating from the design
 (robustness); ``--model follows`` lets the controller's model move with the plant.
 """
@@ -85,6 +86,11 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
                 f"--params: '{n}' is not a plant parameter{why} (use {', '.join(available)})"
             )
     tau0 = np.asarray([dly[g] for g in dl.GROUPS])
+    # a reading the controller holds to the age its design assumes (a fresher sensor) stays at
+    # that age as the sensor's delay moves: it carries no derivative
+    read = scn.reading_delays(sc, b.controller)
+    held = np.asarray([read[g] != dly[g] for g in dl.GROUPS])
+    tau_read = np.asarray([read[g] for g in dl.GROUPS])
     steps = np.asarray(b.spec.layout.steps)
     nominal = [float(getattr(b.plant, n)) if n != DELAY else float(max(tau0)) for n in names]
     dtype = b.plant.equivalent_mass.dtype
@@ -105,7 +111,8 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
         sens = b.sensors
         if DELAY in names:
             sd = s[names.index(DELAY)]
-            frac = jnp.where(mask > 0, jnp.asarray(tau0 / sc.dt, dtype) * sd - steps, sens.frac)
+            tau = jnp.where(held, jnp.asarray(tau_read, dtype), jnp.asarray(tau0, dtype) * sd)
+            frac = jnp.where(mask > 0, tau / sc.dt - steps, sens.frac)
             sens = sens._replace(frac=frac)
         # "fixed": the controller's model as the scenario sets it ([model], else [plant]);
         # "follows": that model scaled as the plant is

@@ -236,6 +236,38 @@ def test_smith_transition_predictor_on_w1_with_delay():
     assert off_model < 5e-3, off_model
 
 
+def test_a_sensor_fresher_than_the_compensated_delay_is_held_not_worse():
+    """The Smith predictor compares readings with its model of τ ago: a rope or winch reading
+    fresher than τ is held until it is τ old, so a faster sensor gives the run of the design's
+    delay (before the hold, the undelayed winch encoder made W1's rms Δl 14.5x worse here), and
+    the hold is noted; laws that do not compensate read every channel as delivered."""
+    from ahc_jax import scenario as scn
+    from ahc_jax import simulate_cmd as simc
+
+    raw = {
+        "wave": {"type": "regular", "amplitudes": [0.5], "omegas": [5.0], "phases": [0.0]},
+        "sensors": {"delay": 1.0},
+        "controller": {"type": "smc", "output": "payload", "predict": "harmonic"},
+        "sim": {"t_final": 8.0, "t_eval_start": 4.0},
+    }
+    key = "rms_rope_extension"
+    runs = {}
+    for name, fresh in (("design", {}), ("encoder", {"delay_winch": 0.0})):
+        sc = scn.Scenario(name, {**raw, "sensors": {"delay": 1.0, **fresh}})
+        b, res = simc.run_scenario(sc)
+        assert int(res.status) == 0
+        runs[name] = (float(res.metrics[key]), simc.notes(sc, b.controller, simc.metrics_dict(res)))
+    assert runs["encoder"][0] == pytest.approx(runs["design"][0], rel=1e-12), runs
+    assert any("holds the winch readings (0 s late) to 1 s" in n for n in runs["encoder"][1])
+    assert not any("holds" in n for n in runs["design"][1])
+    smc = SMC(output="payload", predict="harmonic", delay_steps=1000, crane_delay_steps=500)
+    sensed = {"payload": 0.2, "rope": 0.0, "winch": 1.0, "crane": 0.25}
+    held = smc.reading_delays(sensed, 1e-3)
+    assert held == {"payload": 0.2, "rope": 1.0, "winch": 1.0, "crane": 0.5}
+    for plain in (SMC(output="payload", delay_steps=1000), SMC(predict="harmonic")):
+        assert plain.reading_delays(sensed, 1e-3) == sensed  # predict "none"; no delay steps
+
+
 def test_wiener_crane_prediction_beats_harmonic_on_an_irregular_sea():
     """JONSWAP Hs 3 / Tp 9 through the RAO, 1 s delay on every channel: predicting the crane tip
     with the spectrum's optimal linear predictor leaves less payload heave than the rotation at

@@ -430,6 +430,33 @@ def test_sensitivities_match_finite_differences():
         assert got == pytest.approx(want, rel=1e-12), n
 
 
+def test_sensitivity_to_the_delay_keeps_a_held_reading_held():
+    """A rope reading fresher than the delay the Smith predictor compensates is held to it
+    (Controller.reading_delays): the sensitivity's run is the simulated one, and its delay
+    derivative, the other channels' half a step off whole steps, matches finite differences."""
+    from ahc_jax import simulate_cmd as simc
+
+    raw = {
+        "wave": {"type": "regular", "amplitudes": [0.5], "omegas": [5.0], "phases": [0.0]},
+        "sensors": {"delay": 1.0005, "delay_rope": 0.5},
+        "controller": {"type": "smc", "output": "payload", "predict": "harmonic"},
+        "sim": {"t_final": 6.0, "t_eval_start": 3.0},
+    }
+    sc = scn.Scenario("held", raw)
+    scn.validate(sc)
+    key = "rms_rope_extension"
+    b, sim = simc.run_scenario(sc)
+    assert scn.held_readings(sc, b.controller) == {"rope": (0.5, 1.0)}
+    res = sn.sensitivity(sc, key, ["delay"], n_members=1)
+    assert res["metric_value"] == pytest.approx(float(sim.metrics[key]), rel=1e-9)
+    f, _, nominal, _, members = sn.make_function(sc, key, ["delay"], 1)
+    g = jax.jit(lambda s, waves, keys: f(s, waves, keys)[0])
+    h = 1e-5
+    fd = (float(g(jnp.ones(1) + h, *members())) - float(g(jnp.ones(1) - h, *members()))) / 2 / h
+    d = res["sensitivity"]["delay"]["derivative"]
+    assert d == pytest.approx(fd / nominal[0], rel=0.01) and d != 0
+
+
 def _captured_constants(lower, threshold: int) -> bool:
     """Whether lowering ``lower()`` warns of more than ``threshold`` bytes of captured
     constants (JAX's own check)."""

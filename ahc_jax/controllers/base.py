@@ -120,6 +120,14 @@ class Controller:
         reading alone (no other channel, no controller state)."""
         return (), fstate
 
+    def reading_delays(self, delays: Mapping[str, float], dt: float) -> dict[str, float]:
+        """The age [s] at which the law reads each group's channels (delay.GROUPS), from the
+        sensors' delays ``delays``: a law may hold a fresher reading until it is as old as its
+        design assumes, and the engine's delay line then delivers it that late (the scenario
+        builds the rollout from these; a Python caller passes them to ``make_spec``).
+        Default: every reading as the sensors deliver it."""
+        return {g: float(d) for g, d in delays.items()}
+
     def aux_delay(self) -> int:
         """Steps by which the engine delays :meth:`aux` into ``Measurement.aux`` (0: unused)."""
         return 0
