@@ -103,27 +103,29 @@ def save_figure(fig, path: Path) -> None:
     _atomic_bytes(Path(path), buf.getvalue())
 
 
+def toml_value(v) -> str:
+    """``v`` as TOML writes it (``true``, ``"text"``, ``[1.0, 2.0]``, ``{ a = 1 }``): for
+    scenario files and for the values error messages quote back to a user."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, float):
+        return repr(v) if np.isfinite(v) else ("nan" if np.isnan(v) else "inf" if v > 0 else "-inf")
+    return str(v)
+
+
 def toml_dumps(d: dict) -> str:
     """Minimal TOML writer for scenario dicts (tables of scalars, lists and inline tables)."""
-
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, dict):
-            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
-        if isinstance(v, list | tuple):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        if isinstance(v, float):
-            return repr(v) if np.isfinite(v) else ("inf" if v > 0 else "-inf")
-        return str(v)
-
     lines = []
     for sec, body in d.items():
         if not isinstance(body, dict):
             continue
         lines.append(f"[{sec}]")
-        lines += [f"{k} = {val(v)}" for k, v in body.items()]
+        lines += [f"{k} = {toml_value(v)}" for k, v in body.items()]
         lines.append("")
     return "\n".join(lines)

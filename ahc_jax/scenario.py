@@ -35,6 +35,7 @@ from .controllers.base import (
     leaf_names,
     transform_domain,
 )
+from .outputs import toml_value
 
 
 class ScenarioError(ValueError):
@@ -99,7 +100,7 @@ def _check_keys(section: str, given: dict, allowed: set) -> None:
 
 def _num(section: str, key: str, v, positive=False, nonneg=False) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ScenarioError(f"[{section}] {key} = {v!r}: must be a number")
+        raise ScenarioError(f"[{section}] {key} = {toml_value(v)}: must be a number")
     v = float(v)
     if not math.isfinite(v):
         raise ScenarioError(f"[{section}] {key} = {v}: must be finite")
@@ -110,9 +111,16 @@ def _num(section: str, key: str, v, positive=False, nonneg=False) -> float:
     return v
 
 
+def _holds_bool(v) -> bool:
+    """Whether ``v`` is a boolean or a list holding one (at any depth)."""
+    if isinstance(v, list | tuple):
+        return any(_holds_bool(x) for x in v)
+    return isinstance(v, bool)
+
+
 def _int(section: str, key: str, v, lo: int) -> int:
     if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ScenarioError(f"[{section}] {key} = {v!r}: must be an integer >= {lo}")
+        raise ScenarioError(f"[{section}] {key} = {toml_value(v)}: must be an integer >= {lo}")
     return v
 
 
@@ -368,7 +376,7 @@ def validate(sc: Scenario) -> None:
                 f"unknown section [{s}]" + (f" (did you mean [{hint[0]}]?)" if hint else "")
             )
         if not isinstance(sc.raw[s], dict):
-            raise ScenarioError(f"{s} = {sc.raw[s]!r}: must be a [{s}] section (a table)")
+            raise ScenarioError(f"{s} = {toml_value(sc.raw[s])}: must be a [{s}] section (a table)")
     _int("wave", "seed", sc.raw.get("wave", {}).get("seed", 0), 0)
     sim = sc.section("sim")
     _check_keys("sim", sim, SIM_KEYS)
@@ -499,7 +507,9 @@ def delays(sc: Scenario) -> dict[str, float]:
         out[g] = _num("sensors", f"delay_{g}", s.get(f"delay_{g}", base), nonneg=True)
     interpolate = s.get("interpolate", True)
     if not isinstance(interpolate, bool):
-        raise ScenarioError(f"[sensors] interpolate = {interpolate!r}: must be true or false")
+        raise ScenarioError(
+            f"[sensors] interpolate = {toml_value(interpolate)}: must be true or false"
+        )
     try:
         dl.plan(out, sc.dt, interpolate)
     except ValueError as e:
@@ -603,7 +613,9 @@ def _sine_wave(w: dict, dtype=jnp.float64) -> wv.SineWave:
         if v is None:
             raise ScenarioError(f"[wave] {k}: required for type = 'regular'")
         if not isinstance(v, list) or not v:
-            raise ScenarioError(f"[wave] {k} = {v!r}: must be a non-empty list of numbers")
+            raise ScenarioError(
+                f"[wave] {k} = {toml_value(v)}: must be a non-empty list of numbers"
+            )
         arrs.append([_num("wave", k, x) for x in v])
     if len({len(a) for a in arrs}) != 1:
         raise ScenarioError("[wave] amplitudes, omegas, phases: must have the same length")
@@ -659,11 +671,13 @@ def _mixture(where: str, tables, allowed, example: str, what: str, make):
     leading axis; a table that is not one, has a key outside ``allowed``, or that ``make``
     refuses is named in one line (``where[i]``)."""
     if not isinstance(tables, list) or not tables:
-        raise ScenarioError(f"{where} = {tables!r}: must be a non-empty list of tables")
+        raise ScenarioError(f"{where} = {toml_value(tables)}: must be a non-empty list of tables")
     made = []
     for i, table in enumerate(tables):
         if not isinstance(table, dict):
-            raise ScenarioError(f"{where}[{i}] = {table!r}: must be a table, e.g. {example}")
+            raise ScenarioError(
+                f"{where}[{i}] = {toml_value(table)}: must be a table, e.g. {example}"
+            )
         bad = sorted(set(table) - set(allowed))
         if bad:
             raise ScenarioError(
@@ -890,14 +904,17 @@ def make_controller(sc: Scenario, override: str | None = None):
     for k in param_names & set(c):
         v = _controller_call(ctrl.design_value, k, c[k], dsg)
         ref = np.asarray(getattr(params, k))
+        shown = toml_value(v) if not isinstance(v, np.ndarray) else v.tolist()
         try:
+            if _holds_bool(v):  # NumPy would read true as 1.0
+                raise ValueError
             arr = np.asarray(v, dtype=float)
         except (TypeError, ValueError):
-            raise ScenarioError(f"[controller] {k} = {v!r}: must be a number") from None
+            raise ScenarioError(f"[controller] {k} = {shown}: must be a number") from None
         if not np.all(np.isfinite(arr)):
-            raise ScenarioError(f"[controller] {k} = {v!r}: must be finite")
+            raise ScenarioError(f"[controller] {k} = {shown}: must be finite")
         if ref.ndim == 0 and arr.ndim != 0:
-            raise ScenarioError(f"[controller] {k} = {v!r}: must be a number")
+            raise ScenarioError(f"[controller] {k} = {shown}: must be a number")
         if ref.ndim > 0 and arr.shape != ref.shape:
             raise ScenarioError(
                 f"[controller] {k}: must be an array of shape {list(ref.shape)} for this "

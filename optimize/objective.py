@@ -34,6 +34,7 @@ from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax import sharding as sh
 from ahc_jax import waves as wv
+from ahc_jax.outputs import toml_value
 
 from .transforms import ParamMap
 
@@ -83,11 +84,13 @@ class LossSpec:
                     "startup_ for the run before [sim] t_eval_start)"
                 )
             if isinstance(w, bool) or not isinstance(w, int | float):
-                raise ValueError(f"[tune] weights.{name} = {w!r}: must be a number")
+                raise ValueError(f"[tune] weights.{name} = {toml_value(w)}: must be a number")
             if not (math.isfinite(w) and w >= 0):
                 # every metric allowed here is lower-is-better: a negative weight would reward it
                 # and leave the loss unbounded below
-                raise ValueError(f"[tune] weights.{name} = {w!r}: must be finite and >= 0")
+                raise ValueError(
+                    f"[tune] weights.{name} = {toml_value(w)}: must be finite and >= 0"
+                )
             key = (mt.STARTUP if name != base else "") + metric
             terms[key] = terms.get(key, 0.0) + float(w)
         return LossSpec(tuple(terms.items()))

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ahc_jax.controllers.base import domain_text, leaf_name, leaf_names, transform_domain
+from ahc_jax.outputs import toml_value
 
 
 def _forward(kind, theta):
@@ -109,7 +110,7 @@ def make_param_map(controller, params, names=None, bounds=None) -> ParamMap:
             and all(isinstance(v, int | float) and not isinstance(v, bool) for v in b)
             and float(b[0]) < float(b[1])
         ):
-            raise ValueError(f"[tune] bounds.{n} = {b!r}: must be [lo, hi] with lo < hi")
+            raise ValueError(f"[tune] bounds.{n} = {toml_value(b)}: must be [lo, hi] with lo < hi")
         lo, hi = float(b[0]), float(b[1])
         own_lo, own_hi = transform_domain(kinds.get(n, "log"))  # what a scenario accepts
         if lo < own_lo or hi > own_hi:

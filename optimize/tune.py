@@ -174,7 +174,7 @@ class TuneConfig:
             if k in t:
                 v = t[k]
                 if isinstance(v, bool) or not isinstance(v, int):
-                    raise scn.ScenarioError(f"[tune] {k} = {v!r}: must be an integer")
+                    raise scn.ScenarioError(f"[tune] {k} = {io.toml_value(v)}: must be an integer")
                 lo = 0 if k in ("seed", "heldout_seed", "validation_seed", "eval_every") else 1
                 if v < lo:
                     raise scn.ScenarioError(f"[tune] {k} = {v}: must be >= {lo}")
@@ -199,7 +199,9 @@ class TuneConfig:
             if not isinstance(t["params"], list) or not all(
                 isinstance(p, str) for p in t["params"]
             ):
-                raise scn.ScenarioError(f"[tune] params = {t['params']!r}: must be a list of names")
+                raise scn.ScenarioError(
+                    f"[tune] params = {io.toml_value(t['params'])}: must be a list of names"
+                )
             if not t["params"]:
                 raise scn.ScenarioError(
                     "[tune] params = []: names nothing to tune (omit it to tune every tunable leaf)"
@@ -207,12 +209,14 @@ class TuneConfig:
             c.params = list(t["params"])
         if "loss" in t:
             if not isinstance(t["loss"], str):
-                raise scn.ScenarioError(f"[tune] loss = {t['loss']!r}: must be a metric name")
+                raise scn.ScenarioError(
+                    f"[tune] loss = {io.toml_value(t['loss'])}: must be a metric name"
+                )
             c.loss = t["loss"]
         for k in ("weights", "bounds"):
             if k in t:
                 if not isinstance(t[k], dict):
-                    raise scn.ScenarioError(f"[tune] {k} = {t[k]!r}: must be a table")
+                    raise scn.ScenarioError(f"[tune] {k} = {io.toml_value(t[k])}: must be a table")
                 setattr(c, k, dict(t[k]))
         if "baseline" in t:
             if t["baseline"] not in ("cma", "nelder-mead", "none"):
@@ -244,7 +248,7 @@ class TuneConfig:
                 or not all(isinstance(n, str) for n in names)
             ):
                 raise scn.ScenarioError(
-                    f"[tune] plant_margins = {names!r}: must be a non-empty list of plant "
+                    f"[tune] plant_margins = {io.toml_value(names)}: must be a non-empty list of plant "
                     "parameter names, e.g. ['winch_gain', 'equivalent_mass']"
                 )
             for n in names:

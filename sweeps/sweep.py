@@ -128,7 +128,7 @@ HIGHER_IS_BETTER = {"compensation_efficiency", "min_tension"}
 def _list(sw, key, default, positive=True):
     v = sw.get(key, default)
     if not isinstance(v, list) or not v:
-        raise scn.ScenarioError(f"[sweep] {key} = {v!r}: must be a non-empty list")
+        raise scn.ScenarioError(f"[sweep] {key} = {io.toml_value(v)}: must be a non-empty list")
     if key == "gamma":
         return [scn._gamma("sweep", g) for g in v]
     return [scn._num("sweep", key, x, positive=positive, nonneg=not positive) for x in v]
@@ -153,7 +153,7 @@ def parse(sc: scn.Scenario) -> dict:
     }
     ref = sw.get("reference", True)
     if not isinstance(ref, bool):
-        raise scn.ScenarioError(f"[sweep] reference = {ref!r}: must be true or false")
+        raise scn.ScenarioError(f"[sweep] reference = {io.toml_value(ref)}: must be true or false")
     cfg["reference"] = ref
     for k in ("n_members", "seed", "chunk"):
         v = sw.get(k, {"n_members": 64, "seed": 0, "chunk": 256}[k])
@@ -164,7 +164,7 @@ def parse(sc: scn.Scenario) -> dict:
         if key in sw and not (isinstance(sw[key], list) and sw[key]):
             # an empty list would sweep no cells, and a string would be read letter by letter
             raise scn.ScenarioError(
-                f"[sweep] {key} = {sw[key]!r}: must be a non-empty list (omit it for the "
+                f"[sweep] {key} = {io.toml_value(sw[key])}: must be a non-empty list (omit it for the "
                 + ("scenario's [controller])" if key == "controllers" else "nominal plant)")
             )
     for c in sw.get("controllers", [ctrl_section.get("type", "none")]):
@@ -193,7 +193,9 @@ def parse(sc: scn.Scenario) -> dict:
     sets = []
     for i, ps in enumerate(sw.get("plant_sets", [{"name": "nominal"}])):
         if not isinstance(ps, dict):
-            raise scn.ScenarioError(f"[sweep] plant_sets[{i}] = {ps!r}: must be a table")
+            raise scn.ScenarioError(
+                f"[sweep] plant_sets[{i}] = {io.toml_value(ps)}: must be a table"
+            )
         ps = dict(ps)
         sets.append((str(ps.pop("name", f"set{i}")), ps))
     names = [n for n, _ in sets]

@@ -386,7 +386,11 @@ def test_a_law_that_amplifies_the_heave_is_reported(tmp_path, capsys):
             {"type": "smc", "predict": "fir", "fir_blend_s": -0.5},
             r"^\[controller\] fir_blend_s = -0.5: must be >= 0$",
         ),
-        ({"type": "smc", "fir_blend_s": "x"}, r"fir_blend_s = 'x': must be >= 0"),
+        ({"type": "smc", "fir_blend_s": "x"}, r'fir_blend_s = "x": must be >= 0'),
+        ({"type": "smc", "delay_steps": True}, r"delay_steps = true: must be an integer >= 0"),
+        # a boolean gain ran as 1.0 (NumPy reads true as 1); shown as TOML writes it
+        ({"type": "smc", "lam": True}, r"^\[controller\] lam = true: must be a number$"),
+        ({"type": "fl_pd", "poles": [1.0, False]}, r"poles = \[1.0, false\]: must be a number"),
     ],
 )
 def test_gains_outside_their_domain_are_refused(table, needle):
@@ -466,6 +470,7 @@ def test_bad_command_lines_one_line(tmp_path, capsys, argv, needle):
         ({"sim": [1]}, r"sim = \[1\]: must be a \[sim\] section"),
         ({"wave": {"type": "jonswap", "seed": 1.5}}, r"\[wave\] seed = 1.5: must be an integer"),
         ({"wave": {"type": "jonswap", "seed": -1}}, r"\[wave\] seed = -1: must be an integer"),
+        ({"sensors": {"delay_rope": True}}, r"^\[sensors\] delay_rope = true: must be a number$"),
     ],
 )
 def test_malformed_sections_and_seeds(raw, needle):
@@ -476,7 +481,7 @@ def test_malformed_sections_and_seeds(raw, needle):
 
 def test_interpolate_must_be_a_boolean():
     sc = scn.Scenario("s", {"sensors": {"delay": 0.5, "interpolate": "no"}})
-    with pytest.raises(scn.ScenarioError, match=r"interpolate = 'no': must be true or false"):
+    with pytest.raises(scn.ScenarioError, match=r'interpolate = "no": must be true or false'):
         scn.delays(sc)
 
 

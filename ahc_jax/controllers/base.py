@@ -45,6 +45,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..outputs import toml_value
+
 
 class Measurement(NamedTuple):
     """One step's readings, each as the controller sees it (delayed, noisy)."""
@@ -215,13 +217,14 @@ def check_positive(name: str, v, strict: bool = True) -> None:
     >= 0."""
     number = not isinstance(v, bool) and isinstance(v, (int, float))
     if not (number and (v > 0 if strict else v >= 0)):
-        raise ValueError(f"controller.{name} = {v!r}: must be {'>' if strict else '>='} 0")
+        shown = toml_value(v)
+        raise ValueError(f"controller.{name} = {shown}: must be {'>' if strict else '>='} 0")
 
 
 def check_integer(name: str, v, lo: int) -> None:
     """ValueError naming ``controller.<name>`` unless ``v`` is an integer >= ``lo``."""
     if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo:
-        raise ValueError(f"controller.{name} = {v!r}: must be an integer >= {lo}")
+        raise ValueError(f"controller.{name} = {toml_value(v)}: must be an integer >= {lo}")
 
 
 def check_control_every(v) -> None:
