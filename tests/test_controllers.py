@@ -324,7 +324,9 @@ def test_a_control_period_scans_period_by_period(monkeypatch):
     scan of periods, each the update then 10 plant steps under the held input) instead of every
     step with the result discarded: the same metrics, time history and reverse-mode gradient
     as step by step, with noise, a winch limit, a rate limit, a fractional delay below one
-    step on the winch encoder and the Smith predictor's own delay line (SMC+NGPC)."""
+    step on the crane-tip MRU (read as delivered: its predictor spans round(0.4) = 0 steps;
+    on the winch encoder the law would hold it to the 0.5 s it compensates) and the Smith
+    predictor's own delay line (SMC+NGPC)."""
     from ahc_jax import scenario as scn
 
     raw = {
@@ -332,7 +334,7 @@ def test_a_control_period_scans_period_by_period(monkeypatch):
         "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0, "rao": {}},
         "sensors": {
             "delay": 0.5,
-            "delay_winch": 0.0004,
+            "delay_crane": 0.0004,
             "rate_limit": 200.0,
             "noise_payload": 1e-3,
             "noise_crane": 1e-3,
@@ -347,6 +349,8 @@ def test_a_control_period_scans_period_by_period(monkeypatch):
         monkeypatch.setattr(ro, "_BY_PERIOD", by_period)
         b = scn.build(sc, record=True, n_members=3)
         assert b.spec.control_every == 10 and b.spec.noise and b.spec.rate_limited
+        crane = dl.GROUPS.index("crane")
+        assert b.spec.layout.steps[crane] == 0 and float(b.sensors.frac[crane]) > 0.39
 
         def run(cp, b=b):
             args = (b.plant, cp, b.wave, b.sensors, b.window, b.key)
