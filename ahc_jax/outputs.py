@@ -103,17 +103,19 @@ def save_figure(fig, path: Path) -> None:
     _atomic_bytes(Path(path), buf.getvalue())
 
 
-def toml_value(v) -> str:
-    """``v`` as TOML writes it (``true``, ``"text"``, ``[1.0, 2.0]``, ``{ a = 1 }``): for
-    scenario files and for the values error messages quote back to a user."""
+def toml_value(v, literal: bool = True) -> str:
+    """``v`` as TOML writes it (``true``, ``'text'``, ``[1.0, false]``, ``{ a = 1 }``): the
+    values error messages quote back to a user. ``literal``: a string as a literal string
+    ('text') where it holds no quote or newline, else (and for scenario files) a basic one."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
-        return json.dumps(v)
+        plain = literal and not any(c in v for c in "'\n\r")
+        return f"'{v}'" if plain else json.dumps(v)
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + " }"
+        return "{ " + ", ".join(f"{k} = {toml_value(x, literal)}" for k, x in v.items()) + " }"
     if isinstance(v, list | tuple):
-        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x, literal) for x in v) + "]"
     if isinstance(v, float):
         return repr(v) if np.isfinite(v) else ("nan" if np.isnan(v) else "inf" if v > 0 else "-inf")
     return str(v)
@@ -126,6 +128,6 @@ def toml_dumps(d: dict) -> str:
         if not isinstance(body, dict):
             continue
         lines.append(f"[{sec}]")
-        lines += [f"{k} = {toml_value(v)}" for k, v in body.items()]
+        lines += [f"{k} = {toml_value(v, literal=False)}" for k, v in body.items()]
         lines.append("")
     return "\n".join(lines)

@@ -386,7 +386,7 @@ def test_a_law_that_amplifies_the_heave_is_reported(tmp_path, capsys):
             {"type": "smc", "predict": "fir", "fir_blend_s": -0.5},
             r"^\[controller\] fir_blend_s = -0.5: must be >= 0$",
         ),
-        ({"type": "smc", "fir_blend_s": "x"}, r'fir_blend_s = "x": must be >= 0'),
+        ({"type": "smc", "fir_blend_s": "x"}, r"fir_blend_s = 'x': must be >= 0"),
         ({"type": "smc", "delay_steps": True}, r"delay_steps = true: must be an integer >= 0"),
         # a boolean gain ran as 1.0 (NumPy reads true as 1); shown as TOML writes it
         ({"type": "smc", "lam": True}, r"^\[controller\] lam = true: must be a number$"),
@@ -479,9 +479,22 @@ def test_malformed_sections_and_seeds(raw, needle):
         scn.validate(scn.Scenario("s", raw))
 
 
+def test_toml_values_round_trip_and_quote_as_toml():
+    """What tuned.toml and the error messages write is TOML: every value reads back as itself
+    (a NaN was written as -inf), booleans as true/false, strings literal where they can be."""
+    import math
+    import tomllib
+
+    body = {"a": "it's", "b": [1.0, False, "x"], "c": {"d": math.inf}, "e": -math.inf}
+    back = tomllib.loads(io.toml_dumps({"s": {**body, "n": math.nan}}))["s"]
+    assert math.isnan(back.pop("n")) and back == body
+    assert tomllib.loads("v = " + io.toml_value(body["b"]))["v"] == body["b"]
+    assert io.toml_value([True, "x", "it's"]) == "[true, 'x', \"it's\"]"
+
+
 def test_interpolate_must_be_a_boolean():
     sc = scn.Scenario("s", {"sensors": {"delay": 0.5, "interpolate": "no"}})
-    with pytest.raises(scn.ScenarioError, match=r'interpolate = "no": must be true or false'):
+    with pytest.raises(scn.ScenarioError, match=r"interpolate = 'no': must be true or false"):
         scn.delays(sc)
 
 

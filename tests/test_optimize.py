@@ -1400,7 +1400,7 @@ def test_a_baseline_ending_lower_is_warned_of():
         ({"patience": 2}, "[tune] patience: read only with select"),
         ({"select": "validation", "patience": 0}, "[tune] patience = 0: must be >= 1"),
         ({"gradient_cost": 0.5}, "[tune] gradient_cost = 0.5: must be >= 1"),
-        ({"gradient_cost": "fast"}, '[tune] gradient_cost = "fast": must be a number'),
+        ({"gradient_cost": "fast"}, "[tune] gradient_cost = 'fast': must be a number"),
         ({"sea_states": [{"tp": 6.0}]}, "[tune] sea_states: needs an irregular [wave]"),
         ({"weights": {"startup_rms_u": 1.0}}, "[tune] 'startup_rms_u': prices the start-up"),
         (

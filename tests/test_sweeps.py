@@ -325,7 +325,7 @@ def test_sweep_counts_the_start_ups_slack_rope(tmp_path, capsys):
             "[sweep] criterion.metric = 'foo'",
         ),
         ({**SWEEP, "hs": [-1.0]}, JS, "[sweep] hs = -1.0: must be > 0"),
-        ({**SWEEP, "reference": "yes"}, JS, '[sweep] reference = "yes": must be true or false'),
+        ({**SWEEP, "reference": "yes"}, JS, "[sweep] reference = 'yes': must be true or false"),
         ({**SWEEP, "controllers": ["smx"]}, JS, "[sweep] controllers: 'smx'"),
         ({**SWEEP, "gamma": [0.5]}, JS, "[sweep] gamma = 0.5: must be >= 1"),
         (
