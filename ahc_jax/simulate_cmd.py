@@ -86,7 +86,8 @@ def write_run(
     extra_metrics=None,
     title: str | None = None,
 ) -> dict:
-    """trajectory.npz, metrics.json and plot.png for one run; returns the metrics dict. With
+    """trajectory.npz, metrics.json and plot.png for one run; returns the metrics dict, with
+    the run's :func:`notes` under "notes" (and ``held_readings`` where the law held one). With
     ``reference`` (the uncontrolled run's :func:`trajectory_arrays` on the same wave) the plot
     shows it too, and a controlled run that did not fail gets :func:`oscillation.compare`'s
     metrics over the evaluation window."""
@@ -101,6 +102,10 @@ def write_run(
     m = metrics_dict(res, extra_metrics)
     if reference is not None and b.controller.name != "none" and m["status"] == "ok":
         m.update(loop_metrics(b, arrays, reference))
+    held = scn.held_readings(sc, b.controller)
+    if held:  # the delays the law read at, where they are not the sensors'
+        m["held_readings"] = {g: {"sensor_s": d, "read_s": r} for g, (d, r) in held.items()}
+    m["notes"] = notes(sc, b.controller, m)
     io.write_npz(
         out / "trajectory.npz", **arrays, meta=np.asarray(json.dumps(io.to_jsonable(meta)))
     )
@@ -181,7 +186,7 @@ def main(args) -> int:
     for k in ("efficiency_bound", "rope_extension_amplification"):
         if k in m:
             print(f"  {k:>28}: {m[k]:.6g}")
-    for note in notes(sc, b.controller, m):
+    for note in m["notes"]:
         print(f"  note: {note}")
     print(f"  wrote {out}/trajectory.npz, metrics.json, plot.png")
     return 0
@@ -225,7 +230,7 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
     if loop is not None:
         out.append(loop)
     held = scn.held_readings(sc, controller)
-    if held:
+    if held:  # metrics.json: held_readings
         out.append(
             "the controller holds "
             + ", ".join(f"the {g} readings ({d:g} s late) to {r:g} s" for g, (d, r) in held.items())

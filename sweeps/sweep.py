@@ -613,7 +613,7 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
         title=f"{label}, Hs {cell['hs']:g} Tp {cell['tp']:g} delay {cell['delay_s']:g} s, "
         f"member {mi}",
     )
-    return {**m, "notes": sim.notes(csc, b.controller, m), "dir": str(where)}
+    return {**m, "dir": str(where)}
 
 
 def main(args) -> int:

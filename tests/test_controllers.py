@@ -1,6 +1,7 @@
 """NGPC gains, stability by relative degree, Lie-derivative laws, SMC gradients, prediction."""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -236,7 +237,7 @@ def test_smith_transition_predictor_on_w1_with_delay():
     assert off_model < 5e-3, off_model
 
 
-def test_a_sensor_fresher_than_the_compensated_delay_is_held_not_worse():
+def test_a_sensor_fresher_than_the_compensated_delay_is_held_not_worse(tmp_path):
     """The Smith predictor compares readings with its model of τ ago: a rope or winch reading
     fresher than τ is held until it is τ old, so a faster sensor gives the run of the design's
     delay (before the hold, the undelayed winch encoder made W1's rms Δl 14.5x worse here), and
@@ -260,6 +261,11 @@ def test_a_sensor_fresher_than_the_compensated_delay_is_held_not_worse():
     assert runs["encoder"][0] == pytest.approx(runs["design"][0], rel=1e-12), runs
     assert any("holds the winch readings (0 s late) to 1 s" in n for n in runs["encoder"][1])
     assert not any("holds" in n for n in runs["design"][1])
+    # metrics.json records the hold and the notes ahc simulate prints
+    simc.write_run(tmp_path, sc, b, res)
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["held_readings"] == {"winch": {"sensor_s": 0.0, "read_s": 1.0}}
+    assert m["notes"] == runs["encoder"][1]
     smc = SMC(output="payload", predict="harmonic", delay_steps=1000, crane_delay_steps=500)
     sensed = {"payload": 0.2, "rope": 0.0, "winch": 1.0, "crane": 0.25}
     held = smc.reading_delays(sensed, 1e-3)
