@@ -524,11 +524,14 @@ def reading_delays(sc: Scenario, ctrl) -> dict[str, float]:
     return ctrl.reading_delays(delays(sc), sc.dt)
 
 
-def held_readings(sc: Scenario, ctrl) -> dict[str, tuple[float, float]]:
-    """group -> (the sensor's delay, the age the controller reads it at), for the groups
-    :func:`reading_delays` holds back."""
+def held_readings(sc: Scenario, ctrl) -> dict[str, dict[str, float]]:
+    """group -> {"sensor_s": the sensor's delay, "read_s": the age the controller reads it at},
+    for the groups :func:`reading_delays` holds back (metrics.json's and sensitivity.json's
+    ``held_readings``)."""
     sensed, read = delays(sc), reading_delays(sc, ctrl)
-    return {g: (sensed[g], read[g]) for g in dl.GROUPS if read[g] != sensed[g]}
+    return {
+        g: {"sensor_s": sensed[g], "read_s": read[g]} for g in dl.GROUPS if read[g] != sensed[g]
+    }
 
 
 def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int | None = None):

@@ -104,7 +104,7 @@ def write_run(
         m.update(loop_metrics(b, arrays, reference))
     held = scn.held_readings(sc, b.controller)
     if held:  # the delays the law read at, where they are not the sensors'
-        m["held_readings"] = {g: {"sensor_s": d, "read_s": r} for g, (d, r) in held.items()}
+        m["held_readings"] = held
     m["notes"] = notes(sc, b.controller, m)
     io.write_npz(
         out / "trajectory.npz", **arrays, meta=np.asarray(json.dumps(io.to_jsonable(meta)))
@@ -233,7 +233,10 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
     if held:  # metrics.json: held_readings
         out.append(
             "the controller holds "
-            + ", ".join(f"the {g} readings ({d:g} s late) to {r:g} s" for g, (d, r) in held.items())
+            + ", ".join(
+                f"the {g} readings ({h['sensor_s']:g} s late) to {h['read_s']:g} s"
+                for g, h in held.items()
+            )
             + ": the delay its predictor compensates (a fresher reading taken as that old "
             "would be a mismatch the predictor carries forward)"
         )

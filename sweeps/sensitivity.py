@@ -170,6 +170,7 @@ def sensitivity(
             "derivative": float(ds[i] / nominal[i]) if nominal[i] != 0 else None,
             "elasticity": float(ds[i] / val) if val != 0 else None,
         }
+    held = scn.held_readings(sc, b.controller)  # as in ahc simulate's metrics.json
     return {
         "metric": metric,
         "metric_value": val,
@@ -183,7 +184,7 @@ def sensitivity(
         "gradient_mode": mode,
         "adjoint": b.spec.adjoint,
         "sensitivity": out,
-    }
+    } | ({"held_readings": held} if held else {})
 
 
 def failure_warnings(failed: float, n_members: int) -> list[str]:

@@ -446,9 +446,9 @@ def test_sensitivity_to_the_delay_keeps_a_held_reading_held():
     scn.validate(sc)
     key = "rms_rope_extension"
     b, sim = simc.run_scenario(sc)
-    assert scn.held_readings(sc, b.controller) == {"rope": (0.5, 1.0)}
     res = sn.sensitivity(sc, key, ["delay"], n_members=1)
     assert res["metric_value"] == pytest.approx(float(sim.metrics[key]), rel=1e-9)
+    assert res["held_readings"] == {"rope": {"sensor_s": 0.5, "read_s": 1.0}}
     f, _, nominal, _, members = sn.make_function(sc, key, ["delay"], 1)
     g = jax.jit(lambda s, waves, keys: f(s, waves, keys)[0])
     h = 1e-5
