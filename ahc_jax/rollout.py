@@ -151,12 +151,17 @@ class SimSpec:
 
 
 def make_spec(
-    dt, t_final, delays_s=None, interpolate=True, max_block=1000, **kw
+    dt, t_final, delays_s=None, interpolate=True, max_block=1000, controller=None, **kw
 ) -> tuple[SimSpec, Any]:
-    """SimSpec and the fractional delays [4] from per-group delays in seconds."""
+    """SimSpec and the fractional delays [4] from per-group delays in seconds: the sensors',
+    read as ``controller`` reads them when it is given (:meth:`Controller.reading_delays`: a
+    Smith predictor holds a fresher rope or winch reading to the delay it compensates)."""
     n_steps = int(round(t_final / dt))
     max_block = min(max_block, n_steps)
-    layout, frac = dl.plan(delays_s or {}, dt, interpolate, max_block)
+    delays_s = dict(delays_s or {})
+    if controller is not None:
+        delays_s = controller.reading_delays(delays_s, dt)
+    layout, frac = dl.plan(delays_s, dt, interpolate, max_block)
     kw.setdefault(
         "needs_prev", any(n == 0 and f > 0 for n, f in zip(layout.steps, frac, strict=True))
     )

@@ -272,6 +272,10 @@ def test_a_sensor_fresher_than_the_compensated_delay_is_held_not_worse(tmp_path)
     assert held == {"payload": 0.2, "rope": 1.0, "winch": 1.0, "crane": 0.5}
     for plain in (SMC(output="payload", delay_steps=1000), SMC(predict="harmonic")):
         assert plain.reading_delays(sensed, 1e-3) == sensed  # predict "none"; no delay steps
+    # by hand: make_spec reads the delays as the controller does
+    spec, frac = ro.make_spec(1e-3, 2.0, sensed, controller=smc)
+    assert spec.layout.steps == (200, 1000, 1000, 500) and not np.any(frac)
+    assert ro.make_spec(1e-3, 2.0, sensed)[0].layout.steps == (200, 0, 1000, 250)
 
 
 def test_wiener_crane_prediction_beats_harmonic_on_an_irregular_sea():
