@@ -7,7 +7,7 @@ CONFIG is a scenario (SPEC §9) plus::
     hs = [1.0, 2.0, 3.0]          # m
     tp = [6.0, 9.0, 12.0]         # s
     gamma = ["dnv"]               # optional; default: [wave] gamma
-    delay = [0.1, 1.0]            # s, every feedback channel; default: [sensors] delay
+    delay = [0.1, 1.0]            # s, [sensors] delay: every channel no delay_<group> names
     controllers = ["feedforward", { type = "smc+ngpc", output = "payload", predict = "harmonic" }]
     plant_sets = [{ name = "nominal" }, { name = "heavy", equivalent_mass = 1.2e5 }]  # optional
     plant_spread = { winch_gain = 0.1 }  # optional: each member's true plant drawn about the set
@@ -59,6 +59,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ahc_jax import delay as dl
 from ahc_jax import oscillation as osc
 from ahc_jax import outputs as io
 from ahc_jax import rollout as ro
@@ -629,6 +630,9 @@ def main(args) -> int:
         print(f"  wrote {m['dir']}/trajectory.npz, metrics.json, plot.png")
         return 0
     cfg = parse(sc)
+    fixed = fixed_channels_note(sc)
+    if fixed:
+        print(fixed)
     rows = run(sc, Path(args.out), cfg=cfg)
     n_pass = sum(r["pass"] for r in rows)
     print(
@@ -654,6 +658,21 @@ def main(args) -> int:
         for line in scatter.summary(cfg["scatter"], scatter.operability(cfg["scatter"], rows)):
             print(line)
     return 0
+
+
+def fixed_channels_note(sc) -> str | None:
+    """The line ``ahc sweep`` prints when ``[sweep] delay`` is swept while [sensors] gives a
+    channel its own delay (``delay_<group>``): that key overrides the swept ``delay`` in every
+    cell, as it overrides [sensors] delay in one run. None otherwise."""
+    sens = sc.section("sensors")
+    own = {g: sens[f"delay_{g}"] for g in dl.GROUPS if f"delay_{g}" in sens}
+    if "delay" not in sc.section("sweep") or not own:
+        return None
+    return (
+        "  note: [sweep] delay sets [sensors] delay in each cell; "
+        + ", ".join(f"delay_{g} = {v:g} s" for g, v in own.items())
+        + " (in [sensors]) keeps that channel at its own delay in every cell"
+    )
 
 
 def _worst_cells(rows, column: str, more=lambda i, r: "") -> str | None:

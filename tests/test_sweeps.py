@@ -240,6 +240,23 @@ def test_a_plant_spread_gives_each_member_its_own_plant(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_a_channel_with_its_own_delay_is_named_when_the_delay_is_swept():
+    """[sweep] delay sets [sensors] delay; a delay_<group> key keeps its channel's delay in
+    every cell (as in one run), and the sweep says so before it starts."""
+    sens = {"delay": 1.0, "delay_winch": 0.0, "delay_crane": 0.5}
+    sc = scn.Scenario("s", {"wave": JS, "sensors": sens, "sweep": {**SWEEP, "delay": [0.1, 1.0]}})
+    line = sw.fixed_channels_note(sc)
+    assert line is not None and "delay_winch = 0 s, delay_crane = 0.5 s" in line
+    cell = {"hs": 2.0, "tp": 8.0, "gamma": "dnv", "delay_s": 0.1, "controller": 0, "plant_set": 0}
+    d = scn.delays(sw.cell_scenario(sc, sw.parse(sc), cell))
+    assert d == {"payload": 0.1, "rope": 0.1, "winch": 0.0, "crane": 0.5}
+    unswept = {k: v for k, v in SWEEP.items() if k != "delay"}
+    no_sweep = scn.Scenario("s", {"wave": JS, "sensors": sens, "sweep": unswept})
+    uniform = scn.Scenario("s", {"wave": JS, "sensors": {"delay": 1.0}, "sweep": sc.raw["sweep"]})
+    assert sw.fixed_channels_note(no_sweep) is None
+    assert sw.fixed_channels_note(uniform) is None
+
+
 def test_summarise_counts_failures_as_failing():
     m = {k: np.array([0.1, 0.3, 0.2, 0.0]) for k in sw.KEEP}
     m["compensation_efficiency"] = np.array([0.9, 0.8, 0.7, 0.0])
