@@ -419,7 +419,11 @@ def record_table(t, w, h: float | None = None, ramp_s: float = 0.0) -> TableWave
         raise ValueError("wave.path: a record needs columns t, w with at least 4 rows")
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(w))):
         bad = int(np.flatnonzero(~(np.isfinite(t) & np.isfinite(w)))[0])
-        raise ValueError(f"wave.path: non-finite value in the record at row {bad + 1}")
+        col = "t" if not np.isfinite(t[bad]) else "w"
+        raise ValueError(
+            f"wave.path: {col} at row {bad + 1} (line {bad + 2} of the file, after its header) "
+            "is non-finite or not a number (text, an empty field, nan, inf)"
+        )
     if np.max(np.abs(w)) > MAX_RECORD_HEAVE:
         bad = int(np.argmax(np.abs(w)))
         raise ValueError(

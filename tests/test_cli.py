@@ -61,7 +61,7 @@ BAD = [
     ("[sim]\ndt = 0.05\n", "dt"),
     ("[sensors]\ndelay = 0.0105\ninterpolate = false\n", "delay_payload"),
     ("[sensors]\ndelay = -1.0\n", "delay"),
-    ('[wave]\ntype = "record"\npath = "rec.csv"\n', "non-finite"),
+    ('[wave]\ntype = "record"\npath = "rec.csv"\n', "w at row 3 (line 4 of the file"),
     ('[wave]\ntype = "record"\npath = "empty.csv"\n', "path = 'empty.csv': cannot read"),
     ('[wave]\ntype = "record"\npath = "wide.csv"\n', "got 3 columns instead of 2"),
     ('[wave]\ntype = "record"\npath = "mm.csv"\n', "w = 1500 m at row 3"),
