@@ -534,6 +534,18 @@ def held_readings(sc: Scenario, ctrl) -> dict[str, dict[str, float]]:
     }
 
 
+def undercompensated(sc: Scenario, ctrl) -> dict[str, dict[str, float]]:
+    """group -> {"sensor_s", "compensated_s"} where the sensor's delay exceeds what the
+    controller's design spans (:meth:`Controller.compensated_delays`) by over half a step:
+    possible only where [controller] sets ``delay_steps`` or ``crane_delay_steps`` itself."""
+    sensed = delays(sc)
+    return {
+        g: {"sensor_s": sensed[g], "compensated_s": tau}
+        for g, tau in ctrl.compensated_delays(sc.dt).items()
+        if sensed[g] > tau + 0.5 * sc.dt * (1 + 1e-9)
+    }
+
+
 def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int | None = None):
     """The crane-tip wave for one member (or ``n_members`` stacked, from one key)."""
     w = sc.section("wave") or W1

@@ -240,6 +240,17 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             + ": the delay its predictor compensates (a fresher reading taken as that old "
             "would be a mismatch the predictor carries forward)"
         )
+    short = scn.undercompensated(sc, controller)
+    if short:
+        out.append(
+            "the controller's predictor spans less than the readings' delay: "
+            + ", ".join(
+                f"{g} {h['sensor_s']:g} s late, compensated {h['compensated_s']:g} s"
+                for g, h in short.items()
+            )
+            + " ([controller] sets delay_steps or crane_delay_steps; left out, each follows "
+            "[sensors])"
+        )
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
     if late and controller.name != "none":
         out.append(

@@ -272,6 +272,13 @@ def test_a_sensor_fresher_than_the_compensated_delay_is_held_not_worse(tmp_path)
     assert held == {"payload": 0.2, "rope": 1.0, "winch": 1.0, "crane": 0.5}
     for plain in (SMC(output="payload", delay_steps=1000), SMC(predict="harmonic")):
         assert plain.reading_delays(sensed, 1e-3) == sensed  # predict "none"; no delay steps
+    # the other way round, a predictor set to span less than the delay, is noted
+    short = {**raw, "controller": {**raw["controller"], "delay_steps": 500}}
+    ctrl, _ = scn.make_controller(scn.Scenario("short", short))
+    m = {"slack_fraction": 0.0, "compensation_efficiency": 0.5, "status": "ok"}
+    said = simc.notes(scn.Scenario("short", short), ctrl, m)
+    assert any("rope 1 s late, compensated 0.5 s, winch 1 s late" in n for n in said), said
+    assert not any("predictor spans less" in n for n in runs["encoder"][1] + runs["design"][1])
     # by hand: make_spec reads the delays as the controller does
     spec, frac = ro.make_spec(1e-3, 2.0, sensed, controller=smc)
     assert spec.layout.steps == (200, 1000, 1000, 500) and not np.any(frac)

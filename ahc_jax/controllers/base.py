@@ -122,13 +122,21 @@ class Controller:
         reading alone (no other channel, no controller state)."""
         return (), fstate
 
+    def compensated_delays(self, dt: float) -> dict[str, float]:
+        """group -> the delay [s] the law's design assumes its readings of that group have (a
+        Smith predictor's, a crane-tip predictor's horizon); {} (the default): none assumed."""
+        return {}
+
     def reading_delays(self, delays: Mapping[str, float], dt: float) -> dict[str, float]:
         """The age [s] at which the law reads each group's channels (delay.GROUPS), from the
-        sensors' delays ``delays``: a law may hold a fresher reading until it is as old as its
-        design assumes, and the engine's delay line then delivers it that late (the scenario
-        builds the rollout from these; a Python caller passes them to ``make_spec``).
-        Default: every reading as the sensors deliver it."""
-        return {g: float(d) for g, d in delays.items()}
+        sensors' delays ``delays``: a reading fresher than :meth:`compensated_delays` is held
+        until it is that old, and the engine's delay line then delivers it that late (the
+        scenario builds the rollout from these; by hand ``make_spec(..., controller=)``)."""
+        out = {g: float(d) for g, d in delays.items()}
+        for g, tau in self.compensated_delays(dt).items():
+            if out.get(g, 0.0) < tau - 1e-9 * dt:  # a tie keeps the sensor's own value
+                out[g] = tau
+        return out
 
     def aux_delay(self) -> int:
         """Steps by which the engine delays :meth:`aux` into ``Measurement.aux`` (0: unused)."""

@@ -249,23 +249,18 @@ class ModelBased(Controller):
             return 0
         return self.delay_steps if self.crane_delay_steps < 0 else self.crane_delay_steps
 
-    def reading_delays(self, delays, dt):
-        """The rope and winch readings held until they are τ = delay_steps·dt old, and the
-        crane tip's until crane_steps·dt, when a reading is fresher than that. The Smith
-        predictor compares the measured state with its model's of τ ago, and the crane-tip
-        predictors extrapolate over crane_steps: a reading used as if it were that old while
-        it is fresher is a mismatch the transition matrix then carries forward. Before this
-        hold, SMC on payload heave (harmonic prediction, 1 s delay, JONSWAP Hs 3 m / Tp 9 s,
-        seed 0, 15 s) gave rms Δl 0.34 m with the winch encoder undelayed and 0.30 m with the
-        load cell undelayed, against 0.027 m with both 1 s late; held, a faster sensor is
-        never worse than the design's delay (tested)."""
-        out = super().reading_delays(delays, dt)
-        holds = [("crane", self.crane_steps)]
+    def compensated_delays(self, dt):
+        """Rope and winch: τ = delay_steps·dt, which the Smith predictor spans (it compares the
+        measured state with its model's of τ ago); the crane tip: crane_steps·dt, its
+        predictor's horizon. A fresher reading is held to these (:meth:`reading_delays`):
+        used as if it were that old, it is a mismatch the transition matrix carries forward.
+        Before the hold, SMC on payload heave (harmonic prediction, 1 s delay, JONSWAP Hs 3 m /
+        Tp 9 s, seed 0, 15 s) gave rms Δl 0.34 m with the winch encoder undelayed and 0.30 m
+        with the load cell undelayed, against 0.027 m with both 1 s late; held, a faster
+        sensor is never worse than the design's delay (tested)."""
+        out = {"crane": self.crane_steps * dt} if self.crane_steps else {}
         if self.compensating:
-            holds += [("rope", self.delay_steps), ("winch", self.delay_steps)]
-        for g, n in holds:
-            if out.get(g, 0.0) / dt < n - 1e-9:  # in steps: a tie keeps the sensor's own value
-                out[g] = n * dt
+            out |= {"rope": self.delay_steps * dt, "winch": self.delay_steps * dt}
         return out
 
     def init(self, params, plant, dt):
