@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -289,12 +290,31 @@ def _member_chunks(n: int, itemsize: int, budget: int, floor: int) -> tuple[int,
     return n_chunks, -(-n // n_chunks)
 
 
+def _warn_unheld(controller, spec: SimSpec) -> None:
+    """A warning (at trace time) when the delay line delivers a group's readings whole steps
+    fresher than the controller's design assumes (:meth:`Controller.compensated_delays`): a
+    spec made without ``make_spec(..., controller=)``, so the reading is not held and the
+    law takes it as older than it is (a Smith predictor then carries the mismatch forward)."""
+    fresh = []
+    for g, tau in controller.compensated_delays(spec.dt).items():
+        n = spec.layout.steps[dl.GROUPS.index(g)]
+        if n < int(round(tau / spec.dt)) - 1:
+            fresh.append(f"{g} {n} steps late, designed for {tau:g} s")
+    if fresh:
+        warnings.warn(
+            f"{controller.name}: readings fresher than its design ({'; '.join(fresh)}); make "
+            "the spec with make_spec(..., controller=ctrl) to hold them to it",
+            stacklevel=3,
+        )
+
+
 def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model, batched, copies=1):
     """The rollout engine; ``batched``: members on the leading axis of ``waves``/``keys``
     (block arrays [time, member]); otherwise one member with no member axis at all (a batch of
     one costs about 30 % more per step for the single runs of ``ahc reproduce``, measured).
     ``copies``: how many such runs keep their reverse-mode residuals at once (the chunks of an
     ensemble), for the checkpoint budget."""
+    _warn_unheld(controller, spec)
     if spec.adjoint == "float32" and plant.equivalent_mass.dtype != jnp.float32:
         inner = dataclasses.replace(spec, adjoint="same")
         run = lambda *arrays: _run(controller, inner, *arrays, batched, copies)  # noqa: E731

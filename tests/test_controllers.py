@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -283,6 +284,21 @@ def test_a_sensor_fresher_than_the_compensated_delay_is_held_not_worse(tmp_path)
     spec, frac = ro.make_spec(1e-3, 2.0, sensed, controller=smc)
     assert spec.layout.steps == (200, 1000, 1000, 500) and not np.any(frac)
     assert ro.make_spec(1e-3, 2.0, sensed)[0].layout.steps == (200, 0, 1000, 250)
+    # a hand-made spec that leaves the fresher readings unheld is warned of when traced
+    plant = pl.make_params()
+    cp = smc.default_params(plant, 1e-3)
+
+    def trace(spec_frac):
+        spec_, frac_ = spec_frac
+        args = (plant, cp, wv.thesis_w1(), ro.sensor_params(frac_), ro.mt.window(), None)
+        jax.eval_shape(lambda: ro.simulate(smc, spec_, *args))
+
+    fresh = r"smc: readings fresher .*crane 250 steps late, designed for 0.5 s; rope 0 steps"
+    with pytest.warns(UserWarning, match=fresh):
+        trace(ro.make_spec(1e-3, 2.0, sensed, record=False))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        trace(ro.make_spec(1e-3, 2.0, sensed, record=False, controller=smc))
 
 
 def test_wiener_crane_prediction_beats_harmonic_on_an_irregular_sea():
