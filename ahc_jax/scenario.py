@@ -919,7 +919,7 @@ def make_controller(sc: Scenario, override: str | None = None):
     for k in param_names & set(c):
         v = _controller_call(ctrl.design_value, k, c[k], dsg)
         ref = np.asarray(getattr(params, k))
-        shown = toml_value(v) if not isinstance(v, np.ndarray) else v.tolist()
+        shown = toml_value(v.tolist() if isinstance(v, np.ndarray) else v)
         try:
             if _holds_bool(v):  # NumPy would read true as 1.0
                 raise ValueError

@@ -6,10 +6,11 @@ Each parameter is written p = p₀·s and the derivatives are taken in s at s = 
 parameter, batched): dM/dp = (dM/ds)/p₀ and the elasticity is (dM/ds)/M. ``delay`` scales
 every delayed channel's delay τ_g; the fractional part of τ_g/dt carries the derivative
 (linear interpolation in the delay line), so at a whole number of steps it is the derivative
-from above; a reading the controller holds back until it is as old as the delay it compensates
-(a sensor fresher than that, :meth:`Controller.reading_delays`) stays at that age. By default (``--model fixed``) the controller keeps its nominal model of the plant
-and its assumed delay: the derivative is that of a real plant deviating from the design
-(robustness); ``--model follows`` lets the controller's model move with the plant.
+from above; a reading the controller holds back until it is as old as the delay it
+compensates (a sensor fresher than that, :meth:`Controller.reading_delays`) stays at that age.
+By default (``--model fixed``) the controller keeps its nominal model of the plant and its
+assumed delay: the derivative is that of a real plant deviating from the design (robustness);
+``--model follows`` lets the controller's model move with the plant.
 """
 
 from __future__ import annotations
@@ -88,9 +89,9 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     tau0 = np.asarray([dly[g] for g in dl.GROUPS])
     # a reading the controller holds to the age its design assumes (a fresher sensor) stays at
     # that age as the sensor's delay moves: it carries no derivative
-    read = scn.reading_delays(sc, b.controller)
-    held = np.asarray([read[g] != dly[g] for g in dl.GROUPS])
-    tau_read = np.asarray([read[g] for g in dl.GROUPS])
+    hold = scn.held_readings(sc, b.controller)
+    held = np.asarray([g in hold for g in dl.GROUPS])
+    tau_read = np.asarray([hold[g]["read_s"] if g in hold else dly[g] for g in dl.GROUPS])
     steps = np.asarray(b.spec.layout.steps)
     nominal = [float(getattr(b.plant, n)) if n != DELAY else float(max(tau0)) for n in names]
     dtype = b.plant.equivalent_mass.dtype
