@@ -571,9 +571,8 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
     if typ == "record":
         path = w.get("path")
         if not isinstance(path, str):
-            raise ScenarioError(
-                "[wave] path: required for type = 'record' (a CSV with columns t, w)"
-            )
+            given = ": required" if path is None else f" = {toml_value(path)}: must be a file name"
+            raise ScenarioError(f"[wave] path{given} for type = 'record' (a CSV with columns t, w)")
         p = sc.file(path)
         if not p.exists():
             # the path as resolved: a relative one is read from the scenario file's folder

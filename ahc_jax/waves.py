@@ -416,7 +416,8 @@ def record_table(t, w, h: float | None = None, ramp_s: float = 0.0) -> TableWave
     t = np.asarray(t, np.float64)
     w = np.asarray(w, np.float64)
     if t.ndim != 1 or t.shape != w.shape or t.size < 4:
-        raise ValueError("wave.path: a record needs columns t, w with at least 4 rows")
+        rows = f" (it has {t.size})" if t.ndim <= 1 and t.shape == w.shape else ""
+        raise ValueError(f"wave.path: a record needs columns t, w with at least 4 rows{rows}")
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(w))):
         bad = int(np.flatnonzero(~(np.isfinite(t) & np.isfinite(w)))[0])
         col = "t" if not np.isfinite(t[bad]) else "w"
@@ -431,7 +432,12 @@ def record_table(t, w, h: float | None = None, ramp_s: float = 0.0) -> TableWave
             "a crane-tip heave (w in metres, positive down; a record in mm?)"
         )
     if np.any(np.diff(t) <= 0):
-        raise ValueError("wave.path: record times t must be strictly increasing")
+        bad = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
+        raise ValueError(
+            f"wave.path: record times t must be strictly increasing: t = {t[bad]:g} at row "
+            f"{bad + 1} (line {bad + 2} of the file, after its header) follows t = "
+            f"{t[bad - 1]:g}"
+        )
     t = t - t[0]
     m2 = _natural_spline_second_derivatives(t, w)
     h, n_intervals = record_span(t, h)

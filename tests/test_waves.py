@@ -150,6 +150,29 @@ def test_record_spline_is_consistent(tmp_path):
         wv.record_table(t, np.where(t > 5, np.nan, w))
 
 
+def test_a_bad_record_is_refused_naming_its_row(tmp_path):
+    """Times out of order name the first row (and file line) out of order and the time it
+    follows; too short a record says how many rows it has; a path that is not a string is
+    quoted (it had read "path: required")."""
+    from ahc_jax import scenario as scn
+
+    t = np.arange(10) * 0.1
+    repeated = np.r_[t[:4], t[3], t[5:]]  # row 5 repeats row 4's time
+    swapped = np.r_[t[:4], t[5], t[4], t[6:]]  # rows 5 and 6 swapped
+    for bad, row, now, before in ((repeated, 5, 0.3, 0.3), (swapped, 6, 0.4, 0.5)):
+        where = rf"t = {now:g} at row {row} \(line {row + 1} of the file, after its header\)"
+        with pytest.raises(ValueError, match=where + rf" follows t = {before:g}$"):
+            wv.record_table(bad, np.sin(bad))
+    with pytest.raises(ValueError, match=r"at least 4 rows \(it has 3\)"):
+        wv.record_table(t[:3], t[:3])
+    sc = scn.Scenario("rec", {"wave": {"type": "record", "path": 1}})
+    with pytest.raises(scn.ScenarioError, match=r"^\[wave\] path = 1: must be a file name"):
+        scn.make_wave(sc, check_only=True)
+    sc = scn.Scenario("rec", {"wave": {"type": "record"}}, base_dir=tmp_path)
+    with pytest.raises(scn.ScenarioError, match=r"^\[wave\] path: required for type"):
+        scn.make_wave(sc, check_only=True)
+
+
 def test_prediction_bound_behaviour():
     raw = wv.sea_state(3.0, 9.0)
     rao = wv.sea_state(3.0, 9.0, rao=(0.8, 0.2))
