@@ -173,7 +173,7 @@ def digest(sc: Scenario) -> str:
     for section, key in PATH_KEYS:
         table = sc.raw.get(section)
         path = table.get(key) if isinstance(table, dict) else None
-        if isinstance(path, str) and sc.file(path).is_file():
+        if isinstance(path, str) and _names_file(section, key, path) and sc.file(path).is_file():
             files[f"{section}.{key}"] = hashlib.sha256(sc.file(path).read_bytes()).hexdigest()
     what = [sc.raw, sets, files] if files else [sc.raw, sets] if sets else sc.raw
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -255,21 +255,39 @@ def _section_type(section: str, table: dict) -> str | None:
 def merge(base: dict, over: dict) -> dict:
     """``over``'s sections on top of ``base``'s, key by key (a key's value, an inline table
     too, replaces the base's whole). A [wave] or [controller] that names a ``type`` other than
-    the base's replaces that section whole: the base's keys belong to the other type."""
+    the base's replaces that section whole: the base's keys belong to the other type (a
+    [controller] ``module``, where types come from, is kept)."""
     out = {s: dict(v) if isinstance(v, dict) else v for s, v in base.items()}
     for s, v in over.items():
         b = out.get(s)
         if not (isinstance(v, dict) and isinstance(b, dict)):
             out[s] = v
         elif "type" in v and _section_type(s, b) not in (None, v["type"]):
-            out[s] = dict(v)
+            out[s] = _kept_module(b) | v
         else:
             out[s] = b | v
     return out
 
 
-#: the (section, key)s that name a file, relative to the scenario's folder
-PATH_KEYS = (("wave", "path"), ("sweep", "scatter"))
+#: [controller] ``module``: a Python file (relative to the scenario's folder) or an importable
+#: module that registers control laws of the user's own (:func:`import_module`)
+MODULE = "module"
+#: the (section, key)s that name a file, relative to the scenario's folder (a [controller]
+#: ``module`` only when it is a ``.py`` file, not a dotted module name)
+PATH_KEYS = (("wave", "path"), ("sweep", "scatter"), ("controller", MODULE))
+
+
+def _names_file(section: str, key: str, value) -> bool:
+    """Whether ``value`` at ``[section] key`` names a file (:data:`PATH_KEYS`)."""
+    if (section, key) not in PATH_KEYS or not isinstance(value, str):
+        return False
+    return key != MODULE or value.endswith(".py")
+
+
+def _kept_module(table: dict) -> dict:
+    """The [controller] ``module`` of ``table`` (as a table of it alone), kept when the type
+    changes: the module is where types come from, not a setting of one."""
+    return {MODULE: table[MODULE]} if MODULE in table else {}
 
 
 def rebase(raw: dict, src_dir: Path, dst_dir: Path) -> dict:
@@ -277,7 +295,7 @@ def rebase(raw: dict, src_dir: Path, dst_dir: Path) -> dict:
     relative to dst_dir."""
     for section, key in PATH_KEYS:
         table = raw.get(section)
-        if not (isinstance(table, dict) and isinstance(table.get(key), str)):
+        if not (isinstance(table, dict) and _names_file(section, key, table.get(key))):
             continue
         p = Path(table[key])
         if not p.is_absolute() and src_dir != dst_dir:
@@ -337,7 +355,7 @@ def with_settings(raw: dict, settings, cwd: Path, base_dir: Path) -> dict:
     (:data:`PATH_KEYS`) is read from ``cwd``, where the command was typed."""
     for text in settings:
         (section, key, *deeper), value = setting(text)
-        if (section, key) in PATH_KEYS and not deeper and isinstance(value, str):
+        if _names_file(section, key, value) and not deeper:
             value = rebase({section: {key: value}}, cwd, base_dir)[section][key]
         if deeper:
             table = raw.get(section, {})
@@ -867,16 +885,78 @@ def with_controller_type(sc: Scenario, typ: str | None) -> Scenario:
     so that what a run records is what it ran; None or the section's own type: ``sc``."""
     if typ is None or typ == sc.section("controller").get("type", "none"):
         return sc
-    return Scenario(sc.name, {**sc.raw, "controller": {"type": typ}}, sc.base_dir)
+    table = _kept_module(sc.raw.get("controller", {})) | {"type": typ}
+    return Scenario(sc.name, {**sc.raw, "controller": table}, sc.base_dir)
+
+
+#: modules imported by :func:`import_module`, by resolved file or module name
+_MODULES: dict[str, Any] = {}
+
+
+def import_module(sc: Scenario) -> None:
+    """Import the [controller] ``module`` (once per process), which registers control laws of
+    the user's own (``REGISTRY[cls.name] = cls``): a ``.py`` file, read from the scenario's
+    folder when relative, or a dotted module name on the Python path. Then ``type`` may name
+    those laws in a fresh ``ahc`` command, and a ``tuned.toml`` keeps the module (rebased
+    to its folder). A module that cannot be imported is one line naming it."""
+    import importlib
+    import importlib.util
+    import sys
+
+    name = sc.raw.get("controller", {}).get(MODULE)
+    if name is None:
+        return
+    where = f"[controller] {MODULE} = {toml_value(name)}"
+    if not isinstance(name, str) or not name.strip():
+        raise ScenarioError(f"{where}: must be a .py file or a module name")
+    path = sc.file(name).resolve() if name.endswith(".py") else None
+    ident = str(path) if path else name
+    if ident in _MODULES:
+        return
+    try:
+        if path is None:
+            module = importlib.import_module(name)
+        elif not path.is_file():
+            raise ScenarioError(f"{where}: no such file ({path})")
+        else:
+            # its own name (two files of one name in two folders are two modules), in
+            # sys.modules before it runs: dataclasses look their module up there
+            import hashlib
+
+            tag = hashlib.sha256(ident.encode()).hexdigest()[:8]
+            spec = importlib.util.spec_from_file_location(f"ahc_user_{path.stem}_{tag}", path)
+            assert spec is not None and spec.loader is not None
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[spec.name] = module
+            try:
+                spec.loader.exec_module(module)
+            except BaseException:
+                del sys.modules[spec.name]
+                raise
+    except ScenarioError:
+        raise
+    except Exception as e:  # the user's code: whatever it raises, one line naming the module
+        why = " ".join(f"{type(e).__name__}: {e}".split())
+        raise ScenarioError(f"{where}: importing it failed ({why})") from None
+    _MODULES[ident] = module
 
 
 def make_controller(sc: Scenario, override: str | None = None):
     """(controller, params) from [controller]: ``type``, static options, and params leaves."""
     # another type than the section's starts it afresh: the section's gains would not fit
+    import_module(sc)
     c = with_controller_type(sc, override).section("controller")
     typ = c.pop("type", "none")
+    module = c.pop(MODULE, None)
     if typ not in REGISTRY:
-        raise ScenarioError(f"[controller] type = {typ!r}: unknown (use one of {sorted(REGISTRY)})")
+        own = (
+            f"; {MODULE} = {toml_value(module)} registers none of that name"
+            if module
+            else f"; a law of your own: {MODULE} = 'its_file.py'"
+        )
+        raise ScenarioError(
+            f"[controller] type = {typ!r}: unknown (use one of {sorted(REGISTRY)}{own})"
+        )
     cls = REGISTRY[typ]
     static_names = {f.name for f in dataclasses.fields(cls)}
     param_names = set(cls.Params._fields)

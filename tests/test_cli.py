@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import tomllib
 
 import numpy as np
 import pytest
@@ -783,3 +784,107 @@ def test_progress_eta_is_the_rate_after_the_first_item(monkeypatch):
     one = progress.Progress(8, "cell", stream=out)  # done in one update: nothing left
     one.update(8)
     assert out.getvalue().splitlines()[-1].endswith("8/8  0s elapsed, ETA 0s")
+
+
+#: a law of the user's own in a file of its own, as README's "Your own controller" writes it
+LEAD_FF = """
+from dataclasses import dataclass
+from typing import ClassVar, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ahc_jax.controllers import REGISTRY, Controller
+from ahc_jax.controllers.basic import cancel_crane_tip
+
+
+class LeadParams(NamedTuple):
+    k_pos: jax.Array
+    lead: jax.Array
+
+
+@dataclass(frozen=True)
+class LeadFeedforward(Controller):
+    name: ClassVar[str] = "lead_ff"
+    Params: ClassVar = LeadParams
+
+    def default_params(self, plant, dt):
+        return LeadParams(*jnp.asarray([0.2, 0.0], plant.equivalent_mass.dtype))
+
+    def transforms(self):
+        return {"lead": "identity"}
+
+    def step(self, params, state, meas, plant, t, dt):
+        wd = meas.wd + params.lead * meas.wdd
+        return cancel_crane_tip(plant, meas, wd, meas.wdd, params.k_pos), state
+
+
+REGISTRY[LeadFeedforward.name] = LeadFeedforward
+"""
+
+
+def _ahc(*args, cwd):
+    return subprocess.run(
+        [sys.executable, "-m", "ahc_jax.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )
+
+
+def test_a_law_of_your_own_runs_from_its_module_in_a_fresh_command(tmp_path):
+    """[controller] module = a .py file that registers a law: a fresh `ahc simulate` and
+    `ahc tune` run it (their processes had registered nothing), the tuned.toml written in
+    another folder keeps the module, rebased to it, and runs from a third folder (before, a
+    user's law ran only in the process that registered it)."""
+    (tmp_path / "laws").mkdir()
+    (tmp_path / "laws" / "lead_ff.py").write_text(LEAD_FF)
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "lead.toml").write_text(
+        '[wave]\ntype = "jonswap"\nhs = 3.0\ntp = 9.0\nrao = {}\n[sensors]\ndelay = 0.2\n'
+        '[controller]\nmodule = "../laws/lead_ff.py"\ntype = "lead_ff"\n'
+        "[sim]\nt_final = 6.0\nt_eval_start = 2.0\n"
+        '[tune]\nparams = ["lead"]\nloss = "rms_payload_heave"\nn_members = 2\nsteps = 2\n'
+        "heldout_members = 2\n"
+    )
+    proc = _ahc("simulate", "sub/lead.toml", "--out", "run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["status"] == "ok" and m["meta"]["config"]["controller"]["type"] == "lead_ff"
+    proc = _ahc("tune", "sub/lead.toml", "--out", "out/t", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    tuned = tomllib.loads((tmp_path / "out" / "t" / "tuned.toml").read_text())
+    assert tuned["controller"]["module"] == os.path.join("..", "..", "laws", "lead_ff.py")
+    (tmp_path / "elsewhere").mkdir()
+    proc = _ahc("simulate", "../out/t/tuned.toml", "--out", "run2", cwd=tmp_path / "elsewhere")
+    assert proc.returncode == 0, proc.stderr
+    assert "with lead_ff: status ok" in proc.stdout
+
+
+def test_a_controller_module_that_fails_is_one_line_naming_it(tmp_path):
+    """A module that is missing, raises, or registers no law of the type named: one error
+    naming [controller] module; the module is kept when a type change starts the section
+    afresh (it is where types come from), and its file is in the digest (an edited law is
+    another run to a resume)."""
+    (tmp_path / "boom.py").write_text("raise RuntimeError('boom')\n")
+    (tmp_path / "empty.py").write_text("x = 1\n")
+    cases = [
+        ({"module": "none.py", "type": "mine"}, r"module = 'none.py': no such file \("),
+        ({"module": "boom.py", "type": "mine"}, r"importing it failed \(RuntimeError: boom\)"),
+        ({"module": "empty.py", "type": "mine"}, "module = 'empty.py' registers none of that"),
+        ({"module": "no_such_module_x", "type": "mine"}, "ModuleNotFoundError"),
+        ({"module": 3, "type": "mine"}, "module = 3: must be a .py file or a module name"),
+        ({"type": "mine"}, "a law of your own: module = 'its_file.py'"),
+    ]
+    for table, message in cases:
+        sc = scn.Scenario("own", {"controller": table}, tmp_path)
+        with pytest.raises(scn.ScenarioError, match=r"^\[controller\] .*" + message):
+            scn.make_controller(sc)
+    base = {"controller": {"module": "laws.py", "type": "a", "gain": 1.0}}
+    merged = scn.merge(base, {"controller": {"type": "b"}})
+    assert merged == {"controller": {"module": "laws.py", "type": "b"}}
+    sc = scn.Scenario("own", {"controller": {"module": "empty.py", "type": "mine"}}, tmp_path)
+    before = scn.digest(sc)
+    (tmp_path / "empty.py").write_text("x = 2\n")
+    assert scn.digest(sc) != before
