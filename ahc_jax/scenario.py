@@ -895,10 +895,11 @@ _MODULES: dict[str, Any] = {}
 
 def import_module(sc: Scenario) -> None:
     """Import the [controller] ``module`` (once per process), which registers control laws of
-    the user's own (``REGISTRY[cls.name] = cls``): a ``.py`` file, read from the scenario's
-    folder when relative, or a dotted module name on the Python path. Then ``type`` may name
-    those laws in a fresh ``ahc`` command, and a ``tuned.toml`` keeps the module (rebased
-    to its folder). A module that cannot be imported is one line naming it."""
+    the user's own (``REGISTRY[cls.name] = cls``): a ``.py`` file (a relative path read from
+    the scenario's folder; the file's own folder is on the import path while it runs, as a
+    script's is), or a dotted module name on the Python path. Then ``type`` may name those
+    laws in a fresh ``ahc`` command, and a ``tuned.toml`` keeps the module (rebased to its
+    folder). A module that cannot be imported is one line naming it."""
     import importlib
     import importlib.util
     import sys
@@ -928,11 +929,14 @@ def import_module(sc: Scenario) -> None:
             assert spec is not None and spec.loader is not None
             module = importlib.util.module_from_spec(spec)
             sys.modules[spec.name] = module
+            sys.path.insert(0, str(path.parent))  # its own folder, as for a script: siblings
             try:
                 spec.loader.exec_module(module)
             except BaseException:
                 del sys.modules[spec.name]
                 raise
+            finally:
+                sys.path.remove(str(path.parent))
     except ScenarioError:
         raise
     except Exception as e:  # the user's code: whatever it raises, one line naming the module

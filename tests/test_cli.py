@@ -864,12 +864,16 @@ def test_a_law_of_your_own_runs_from_its_module_in_a_fresh_command(tmp_path):
 
 def test_a_controller_module_that_fails_is_one_line_naming_it(tmp_path):
     """A module that is missing, raises, or registers no law of the type named: one error
-    naming [controller] module; the module is kept when a type change starts the section
+    naming [controller] module (a module's imports of its siblings are found); the module is kept when a type change starts the section
     afresh (it is where types come from), and its file is in the digest (an edited law is
     another run to a resume)."""
     (tmp_path / "boom.py").write_text("raise RuntimeError('boom')\n")
     (tmp_path / "empty.py").write_text("x = 1\n")
+    (tmp_path / "sibling_of_a_law.py").write_text("X = 1\n")
+    (tmp_path / "uses_sibling.py").write_text("from sibling_of_a_law import X\n")
     cases = [
+        # imported from its own folder, as a script is: the sibling is found
+        ({"module": "uses_sibling.py", "type": "mine"}, "module = 'uses_sibling.py' registers"),
         ({"module": "none.py", "type": "mine"}, r"module = 'none.py': no such file \("),
         ({"module": "boom.py", "type": "mine"}, r"importing it failed \(RuntimeError: boom\)"),
         ({"module": "empty.py", "type": "mine"}, "module = 'empty.py' registers none of that"),
