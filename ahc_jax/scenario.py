@@ -263,7 +263,7 @@ def merge(base: dict, over: dict) -> dict:
         if not (isinstance(v, dict) and isinstance(b, dict)):
             out[s] = v
         elif "type" in v and _section_type(s, b) not in (None, v["type"]):
-            out[s] = _kept_module(b) | v
+            out[s] = kept_module(b) | v
         else:
             out[s] = b | v
     return out
@@ -284,7 +284,7 @@ def _names_file(section: str, key: str, value) -> bool:
     return key != MODULE or value.endswith(".py")
 
 
-def _kept_module(table: dict) -> dict:
+def kept_module(table: dict) -> dict:
     """The [controller] ``module`` of ``table`` (as a table of it alone), kept when the type
     changes: the module is where types come from, not a setting of one."""
     return {MODULE: table[MODULE]} if MODULE in table else {}
@@ -885,7 +885,7 @@ def with_controller_type(sc: Scenario, typ: str | None) -> Scenario:
     so that what a run records is what it ran; None or the section's own type: ``sc``."""
     if typ is None or typ == sc.section("controller").get("type", "none"):
         return sc
-    table = _kept_module(sc.raw.get("controller", {})) | {"type": typ}
+    table = kept_module(sc.raw.get("controller", {})) | {"type": typ}
     return Scenario(sc.name, {**sc.raw, "controller": table}, sc.base_dir)
 
 

@@ -237,7 +237,15 @@ def parse(sc: scn.Scenario) -> dict:
         scatter.check_grid(cfg["scatter"], cfg["hs"], cfg["tp"], cfg["gamma"])
     # every cell must be a valid scenario: check them all before anything runs
     for cell in cells(cfg):
-        cell_scenario(sc, cfg, cell)
+        try:
+            cell_scenario(sc, cfg, cell)
+        except scn.ScenarioError as e:
+            name, values = cfg["plant_sets"][cell["plant_set"]]
+            if not (values and str(e).startswith("[plant] ")):
+                raise
+            # a plant set's key: named as the [sweep] key it came from, not as [plant]'s
+            where = f"[sweep] plant_sets[{cell['plant_set']}] (name = {name!r})"
+            raise scn.ScenarioError(f"{where}: {str(e).removeprefix('[plant] ')}") from None
     return cfg
 
 
@@ -262,7 +270,9 @@ def cell_scenario(sc, cfg, cell, controller: dict | None = None) -> scn.Scenario
     raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict) and k != "sweep"}
     raw["wave"].update(hs=cell["hs"], tp=cell["tp"], gamma=cell["gamma"])
     raw.setdefault("sensors", {})["delay"] = cell["delay_s"]
-    raw["controller"] = dict(controller or cfg["controllers"][cell["controller"]][1])
+    # the scenario's [controller] module stays: the laws of the user's own come from it
+    table = controller or cfg["controllers"][cell["controller"]][1]
+    raw["controller"] = scn.kept_module(sc.raw.get("controller", {})) | dict(table)
     raw.setdefault("plant", {}).update(cfg["plant_sets"][cell["plant_set"]][1])
     out = scn.Scenario(sc.name, raw, sc.base_dir)
     scn.validate(out)

@@ -713,3 +713,32 @@ def test_scatter_diagram_is_checked_and_weighs_the_cells(tmp_path):
     g = float(wv.dnv_gamma(2.0, zd.tp(0, "dnv")))
     assert g > 1 and zd.tp(0, "dnv") < 6.0
     assert zd.tp(0, "dnv") == pytest.approx(tz6 / wv.tz_over_tp(g), rel=1e-9)
+
+
+def test_a_bad_plant_set_is_named_as_its_sweep_key(tmp_path):
+    """A plant set's unknown key or bad value is named as [sweep] plant_sets[i] with its name
+    (it was named as [plant]'s, a section the file may not hold); and a cell keeps the
+    scenario's [controller] module whatever controller it runs (the module is where a law of
+    the user's own comes from)."""
+    from sweeps import sweep as swp
+
+    def parse(plant_sets, controller=None):
+        sweep = {**SWEEP, "plant_sets": plant_sets}
+        sc = scn.load(_write(tmp_path, sweep))
+        if controller is not None:
+            sc.raw["controller"] = controller
+        return sc, swp.parse(sc)
+
+    bad = [{"name": "nominal"}, {"name": "heavy", "equivalent_mas": 1.2e5}]
+    with pytest.raises(scn.ScenarioError, match=r"^\[sweep\] plant_sets\[1\] \(name = 'heavy'\): "):
+        parse(bad)
+    bad = [{"name": "light", "equivalent_mass": -1.0}]
+    with pytest.raises(
+        scn.ScenarioError,
+        match=r"^\[sweep\] plant_sets\[0\] \(name = 'light'\): equivalent_mass = -1.0: must be",
+    ):
+        parse(bad)
+    (tmp_path / "laws.py").write_text("x = 1\n")
+    sc, cfg = parse([{"name": "nominal"}], {"module": "laws.py", "type": "feedforward"})
+    for cell in swp.cells(cfg):
+        assert swp.cell_scenario(sc, cfg, cell).raw["controller"]["module"] == "laws.py"
