@@ -29,10 +29,17 @@ def versions() -> dict[str, str]:
     return out
 
 
+#: the control-law modules of the user's own this process imported ([controller] module,
+#: :func:`ahc_jax.scenario.import_module`): the name as given -> the file and its sha256 (a
+#: dotted module: its file, where it has one)
+USER_MODULES: dict[str, dict[str, str]] = {}
+
+
 def meta(config: dict[str, Any] | None = None, **extra) -> dict[str, Any]:
     """What every result file records: when, the command, the configuration, package
-    versions, the device, and the shipped gain sets the configuration names (their gains and
-    provenance as they were when it ran: ``tuned.toml`` can be regenerated later)."""
+    versions, the device, the shipped gain sets the configuration names (their gains and
+    provenance as they were when it ran: ``tuned.toml`` can be regenerated later), and the
+    user's control-law modules imported (``controller_modules``: each file's sha256)."""
     import jax
 
     from .defaults import used_by
@@ -45,6 +52,7 @@ def meta(config: dict[str, Any] | None = None, **extra) -> dict[str, Any]:
         "versions": versions(),
         "device": str(jax.devices()[0]),
         **({"gain_sets": sets} if sets else {}),
+        **({"controller_modules": dict(USER_MODULES)} if USER_MODULES else {}),
         **extra,
     }
 

@@ -35,7 +35,7 @@ from .controllers.base import (
     leaf_names,
     transform_domain,
 )
-from .outputs import toml_value
+from .outputs import USER_MODULES, toml_value
 
 
 class ScenarioError(ValueError):
@@ -900,6 +900,7 @@ def import_module(sc: Scenario) -> None:
     script's is), or a dotted module name on the Python path. Then ``type`` may name those
     laws in a fresh ``ahc`` command, and a ``tuned.toml`` keeps the module (rebased to its
     folder). A module that cannot be imported is one line naming it."""
+    import hashlib
     import importlib
     import importlib.util
     import sys
@@ -922,33 +923,37 @@ def import_module(sc: Scenario) -> None:
         else:
             # its own name (two files of one name in two folders are two modules), in
             # sys.modules before it runs: dataclasses look their module up there
-            import hashlib
-
             tag = hashlib.sha256(ident.encode()).hexdigest()[:8]
             spec = importlib.util.spec_from_file_location(f"ahc_user_{path.stem}_{tag}", path)
             assert spec is not None and spec.loader is not None
             module = importlib.util.module_from_spec(spec)
             sys.modules[spec.name] = module
-            sys.path.insert(0, str(path.parent))  # its own folder, as for a script: siblings
+            folder = str(path.parent)
+            sys.path.insert(0, folder)  # its own folder, as for a script's: its siblings
             try:
                 spec.loader.exec_module(module)
             except BaseException:
                 del sys.modules[spec.name]
                 raise
             finally:
-                sys.path.remove(str(path.parent))
+                if folder in sys.path:
+                    sys.path.remove(folder)
     except ScenarioError:
         raise
     except Exception as e:  # the user's code: whatever it raises, one line naming the module
         why = " ".join(f"{type(e).__name__}: {e}".split())
         raise ScenarioError(f"{where}: importing it failed ({why})") from None
     _MODULES[ident] = module
+    source = getattr(module, "__file__", None)  # what ran, for every output's meta
+    if source and Path(source).is_file():
+        sha = hashlib.sha256(Path(source).read_bytes()).hexdigest()
+        USER_MODULES[name] = {"file": str(Path(source).resolve()), "sha256": sha}
 
 
 def make_controller(sc: Scenario, override: str | None = None):
     """(controller, params) from [controller]: ``type``, static options, and params leaves."""
+    import_module(sc)  # a law of the user's own registers itself
     # another type than the section's starts it afresh: the section's gains would not fit
-    import_module(sc)
     c = with_controller_type(sc, override).section("controller")
     typ = c.pop("type", "none")
     module = c.pop(MODULE, None)

@@ -1,5 +1,6 @@
 """`ahc simulate` contract (SPEC §9), the thesis's uncontrolled figure, bad input."""
 
+import hashlib
 import json
 import os
 import subprocess
@@ -837,7 +838,8 @@ def test_a_law_of_your_own_runs_from_its_module_in_a_fresh_command(tmp_path):
     """[controller] module = a .py file that registers a law: a fresh `ahc simulate` and
     `ahc tune` run it (their processes had registered nothing), the tuned.toml written in
     another folder keeps the module, rebased to it, and runs from a third folder (before, a
-    user's law ran only in the process that registered it)."""
+    user's law ran only in the process that registered it); every output's meta records the
+    module's file and sha256."""
     (tmp_path / "laws").mkdir()
     (tmp_path / "laws" / "lead_ff.py").write_text(LEAD_FF)
     (tmp_path / "sub").mkdir()
@@ -852,6 +854,10 @@ def test_a_law_of_your_own_runs_from_its_module_in_a_fresh_command(tmp_path):
     assert proc.returncode == 0, proc.stderr
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["status"] == "ok" and m["meta"]["config"]["controller"]["type"] == "lead_ff"
+    # what ran: the law's file and its hash, in every output's meta
+    sha = hashlib.sha256(LEAD_FF.encode()).hexdigest()
+    ran = m["meta"]["controller_modules"]["../laws/lead_ff.py"]
+    assert ran == {"file": str((tmp_path / "laws" / "lead_ff.py").resolve()), "sha256": sha}
     proc = _ahc("tune", "sub/lead.toml", "--out", "out/t", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     tuned = tomllib.loads((tmp_path / "out" / "t" / "tuned.toml").read_text())
