@@ -1,5 +1,7 @@
 """Small builders shared by the tests."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 
@@ -54,3 +56,12 @@ def w1_metric(ctrl, spec, frac, key="rms_rope_extension"):
         return key(r.metrics) if callable(key) else r.metrics[key]
 
     return f
+
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def readme_python_block(heading: str) -> str:
+    """The first ```python block after ``heading`` in README."""
+    text = README.read_text().split(heading + "\n", 1)[1]
+    return text.split("```python\n", 1)[1].split("```", 1)[0]

@@ -9,6 +9,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from helpers import readme_python_block
 
 from ahc_jax import cli
 from ahc_jax import outputs as io
@@ -787,41 +788,9 @@ def test_progress_eta_is_the_rate_after_the_first_item(monkeypatch):
     assert out.getvalue().splitlines()[-1].endswith("8/8  0s elapsed, ETA 0s")
 
 
-#: a law of the user's own in a file of its own, as README's "Your own controller" writes it
-LEAD_FF = """
-from dataclasses import dataclass
-from typing import ClassVar, NamedTuple
-
-import jax
-import jax.numpy as jnp
-
-from ahc_jax.controllers import REGISTRY, Controller
-from ahc_jax.controllers.basic import cancel_crane_tip
-
-
-class LeadParams(NamedTuple):
-    k_pos: jax.Array
-    lead: jax.Array
-
-
-@dataclass(frozen=True)
-class LeadFeedforward(Controller):
-    name: ClassVar[str] = "lead_ff"
-    Params: ClassVar = LeadParams
-
-    def default_params(self, plant, dt):
-        return LeadParams(*jnp.asarray([0.2, 0.0], plant.equivalent_mass.dtype))
-
-    def transforms(self):
-        return {"lead": "identity"}
-
-    def step(self, params, state, meas, plant, t, dt):
-        wd = meas.wd + params.lead * meas.wdd
-        return cancel_crane_tip(plant, meas, wd, meas.wdd, params.k_pos), state
-
-
-REGISTRY[LeadFeedforward.name] = LeadFeedforward
-"""
+#: a law of the user's own in a file of its own: README's "Your own controller" block up to its
+#: scenario (the classes and the REGISTRY line, as README says to put in a file)
+LEAD_FF = readme_python_block("### Your own controller").split("sc = scn.Scenario(")[0]
 
 
 def _ahc(*args, cwd):
@@ -840,6 +809,7 @@ def test_a_law_of_your_own_runs_from_its_module_in_a_fresh_command(tmp_path):
     another folder keeps the module, rebased to it, and runs from a third folder (before, a
     user's law ran only in the process that registered it); every output's meta records the
     module's file and sha256."""
+    assert "REGISTRY[LeadFeedforward.name] = LeadFeedforward" in LEAD_FF
     (tmp_path / "laws").mkdir()
     (tmp_path / "laws" / "lead_ff.py").write_text(LEAD_FF)
     (tmp_path / "sub").mkdir()

@@ -1,17 +1,8 @@
 """README's Python API block runs as written, and its gradient is the finite difference's."""
 
-from pathlib import Path
-
 import jax.numpy as jnp
 import pytest
-
-README = Path(__file__).resolve().parents[1] / "README.md"
-
-
-def _python_block(heading: str) -> str:
-    """The first ```python block after ``heading`` in README."""
-    text = README.read_text().split(heading + "\n", 1)[1]
-    return text.split("```python\n", 1)[1].split("```", 1)[0]
+from helpers import readme_python_block as _python_block
 
 
 def _python_api_block() -> str:
