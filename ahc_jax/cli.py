@@ -88,6 +88,21 @@ def _settable(p: argparse.ArgumentParser) -> None:
         help="set a scenario key on top of the file, e.g. --set tune.seed=1 --set wave.hs=2.5 "
         "(VALUE as in TOML; a bare word is a string); repeatable",
     )
+    p.add_argument(
+        "--unset",
+        action="append",
+        dest="set",  # one list: the --sets and --unsets apply in the order given
+        type=_unset,
+        metavar="SECTION.KEY",
+        help="remove a key (or a section) the file sets, e.g. --unset tune.baseline "
+        "--unset controller.lam (its default then); repeatable, in turn with the --sets",
+    )
+
+
+def _unset(text: str):
+    from .scenario import Unset
+
+    return Unset(text)
 
 
 def _builtin() -> str:

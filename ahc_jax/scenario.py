@@ -347,13 +347,43 @@ def setting(text: str) -> tuple[tuple[str, ...], Any]:
         return path, value.strip()
 
 
+class Unset(str):
+    """``--unset SECTION[.KEY…]``: that key (or a whole section) removed from the scenario, in
+    its turn among the ``--set`` options (:func:`with_settings`)."""
+
+
+def _without(table: dict, path, where: str, named: str = "") -> dict:
+    """``table`` without the key path ``path``; a key that is not there is one line naming
+    it (``where``: the --unset; ``named``: the table so far: "" for the scenario, "[tune]",
+    "[tune] weights")."""
+    head, *rest = path
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}: {named} = {toml_value(table)} is not a table")
+    if head not in table:
+        missing = f"{named} has no key {head!r}" if named else f"no section [{head}]"
+        raise ScenarioError(f"{where}: {missing} (it has {', '.join(sorted(table)) or 'none'})")
+    if not rest:
+        return {k: v for k, v in table.items() if k != head}
+    inner = (
+        f"[{head}]" if not named else f"{named} {head}" if "]" == named[-1] else f"{named}.{head}"
+    )
+    return table | {head: _without(table[head], rest, where, inner)}
+
+
 def with_settings(raw: dict, settings, cwd: Path, base_dir: Path) -> dict:
     """``raw`` with each ``--set`` (:func:`setting`) on top, in order. A section's key is set
     as a file's ``extends`` would set it (:func:`merge`: a [wave] or [controller] ``type``
     other than the section's starts that section afresh); a deeper key, such as
     ``tune.weights.rms_u``, inside that table, the others kept. A relative file path
-    (:data:`PATH_KEYS`) is read from ``cwd``, where the command was typed."""
+    (:data:`PATH_KEYS`) is read from ``cwd``, where the command was typed. An :class:`Unset`
+    removes its key instead (what a file or its ``extends`` set, and no TOML value can undo)."""
     for text in settings:
+        if isinstance(text, Unset):
+            path = tuple(k.strip() for k in text.split("."))
+            if "" in path or "=" in text:
+                raise ScenarioError(f"--unset {str(text)!r}: use SECTION.KEY, e.g. tune.baseline")
+            raw = _without(raw, path, f"--unset {str(text)!r}", "")
+            continue
         (section, key, *deeper), value = setting(text)
         if _names_file(section, key, value) and not deeper:
             value = rebase({section: {key: value}}, cwd, base_dir)[section][key]

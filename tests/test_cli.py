@@ -254,6 +254,43 @@ def test_set_keys_on_the_command_line(tmp_path, monkeypatch):
     assert m["meta"]["config"]["controller"] == {"type": "pd"} and m["max_abs_u"] > 0
 
 
+def test_unset_removes_a_key_the_file_sets(tmp_path, monkeypatch):
+    """``--unset SECTION.KEY``: removes a key (a deeper one inside its table, or a section),
+    in its turn among the ``--set``s as the command line gives them; a key that is not there
+    is one line naming the table and what it has (before, a file's key could be replaced but
+    not removed: no TOML value means "the default")."""
+    base = _toml(
+        tmp_path,
+        '[controller]\ntype = "smc"\nlam = 2.0\nk = 0.3\n[sim]\nt_final = 20.0\n'
+        '[tune]\nbaseline = "cma"\nweights = { rms_u = 0.1, rms_saturation_excess = 1.0 }\n',
+    )
+    U = scn.Unset
+    sc = scn.load(base, [U("controller.lam"), U("tune.weights.rms_u"), U("tune.baseline")])
+    assert sc.section("controller") == {"type": "smc", "k": 0.3}
+    assert sc.section("tune") == {"weights": {"rms_saturation_excess": 1.0}}
+    assert "sim" not in scn.load(base, [U("sim")]).raw
+    # in turn: set after unset is set, unset after set is unset
+    assert scn.load(base, [U("controller.k"), "controller.k=1"]).section("controller")["k"] == 1
+    assert "k" not in scn.load(base, ["controller.k=1", U("controller.k")]).section("controller")
+    for text, message in (
+        ("controller.lamx", "[controller] has no key 'lamx' (it has k, lam, type)"),
+        ("swep", "no section [swep] (it has controller, sim, tune)"),
+        ("tune.weights.rms_x", "[tune] weights has no key 'rms_x' (it has rms_saturation_exc"),
+        ("tune.baseline.x", "[tune] baseline = 'cma' is not a table"),
+        ("tune.", "use SECTION.KEY"),
+        ("tune.baseline=1", "use SECTION.KEY"),
+    ):
+        with pytest.raises(scn.ScenarioError) as e:
+            scn.load(base, [U(text)])
+        assert str(e.value).startswith(f"--unset '{text}': ") and message in str(e.value)
+    # the command line: --set and --unset in the order given
+    args = cli._parser().parse_args(
+        ["simulate", base, "--set", "controller.k=1", "--unset", "controller.k", "--set", "a.b=2"]
+    )
+    assert args.set == ["controller.k=1", "controller.k", "a.b=2"]
+    assert [type(a) is scn.Unset for a in args.set] == [False, True, False]
+
+
 @pytest.mark.parametrize(
     "ctrl,other", [('type = "smc"\npredict = "fir"', "harmonic"), ('type = "fir"', "blend")]
 )
