@@ -213,9 +213,13 @@ def main(argv=None) -> int:
     from .scenario import ScenarioError
 
     out = getattr(args, "out", None)
-    if out is not None and Path(out).exists() and not Path(out).is_dir():
+    # the folder, or the nearest of its parents that exists, must be a directory
+    folder = Path(out) if out is not None else None
+    there = next((p for p in (folder, *folder.parents) if p.exists()), None) if folder else None
+    if there is not None and not there.is_dir():
+        why = "exists" if there == folder else f"{str(there)!r} exists"
         print(
-            f"ahc {args.cmd}: error: --out {out!r}: exists and is not a directory", file=sys.stderr
+            f"ahc {args.cmd}: error: --out {out!r}: {why} and is not a directory", file=sys.stderr
         )
         return 2
     try:

@@ -449,7 +449,10 @@ def test_gains_outside_their_domain_are_refused(table, needle):
             ["simulate", "thesis-w1", "--out", "{file}"],
             "--out '{file}': exists and is not a directory",
         ),
-        (["simulate", "thesis-w1", "--out", "{file}/sub"], "Not a directory"),
+        (
+            ["simulate", "thesis-w1", "--out", "{file}/sub/deeper"],
+            "--out '{file}/sub/deeper': '{file}' exists and is not a directory",
+        ),
         (["simulate", "{dir}", "--out", "{dir}/o"], "not a file"),
         (["bench", "--n-traj", "0"], "argument --n-traj: 0: must be finite and >= 1"),
         (["bench", "--t-final", "-1"], "argument --t-final: -1: must be finite and > 0"),
