@@ -333,12 +333,17 @@ def _load_raw(src: str, base_dir: Path, chain: tuple[str, ...]) -> tuple[dict, P
 SET_FORM = "SECTION.KEY=VALUE"
 
 
+def _key_path(key: str) -> tuple[str, ...]:
+    """``SECTION.KEY[.SUBKEY…]`` of a ``--set`` or ``--unset`` as its parts ("" where empty)."""
+    return tuple(k.strip() for k in key.split("."))
+
+
 def setting(text: str) -> tuple[tuple[str, ...], Any]:
     """``--set SECTION.KEY[.SUBKEY…]=VALUE`` as (the key's path, the value). VALUE is read as a
     TOML value (``3``, ``0.5``, ``true``, ``[1, 2]``, ``{ rms_u = 0.01 }``, ``"dnv"``); what
     TOML does not read is taken as a string, so ``controller.type=smc`` needs no quotes."""
     key, eq, value = text.partition("=")
-    path = tuple(k.strip() for k in key.split("."))
+    path = _key_path(key)
     if not eq or len(path) < 2 or "" in path or not value.strip():
         raise ScenarioError(f"--set {text!r}: use {SET_FORM}, e.g. tune.seed=1")
     try:
@@ -352,22 +357,27 @@ class Unset(str):
     its turn among the ``--set`` options (:func:`with_settings`)."""
 
 
-def _without(table: dict, path, where: str, named: str = "") -> dict:
-    """``table`` without the key path ``path``; a key that is not there is one line naming
-    it (``where``: the --unset; ``named``: the table so far: "" for the scenario, "[tune]",
-    "[tune] weights")."""
-    head, *rest = path
-    if not isinstance(table, dict):
-        raise ScenarioError(f"{where}: {named} = {toml_value(table)} is not a table")
-    if head not in table:
-        missing = f"{named} has no key {head!r}" if named else f"no section [{head}]"
-        raise ScenarioError(f"{where}: {missing} (it has {', '.join(sorted(table)) or 'none'})")
-    if not rest:
-        return {k: v for k, v in table.items() if k != head}
-    inner = (
-        f"[{head}]" if not named else f"{named} {head}" if "]" == named[-1] else f"{named}.{head}"
-    )
-    return table | {head: _without(table[head], rest, where, inner)}
+def _without(raw: dict, path: tuple[str, ...], where: str) -> dict:
+    """``raw`` without the key path ``path`` (a section, a key, a key inside its table); a key
+    that is not there is one line naming the table it was looked for in (``where``: the
+    --unset)."""
+
+    def named(i: int) -> str:  # the table that holds path[i]: [section], [section] key.sub
+        return f"[{path[0]}]" + (f" {'.'.join(path[1:i])}" if i > 1 else "")
+
+    def drop(table, i: int) -> dict:
+        head = path[i]
+        if not isinstance(table, dict):
+            raise ScenarioError(f"{where}: {named(i)} = {toml_value(table)} is not a table")
+        if head not in table:
+            missing = f"{named(i)} has no key {head!r}" if i else f"no section [{head}]"
+            have = ", ".join(sorted(table)) or "none"
+            raise ScenarioError(f"{where}: {missing} (it has {have})")
+        if i == len(path) - 1:
+            return {k: v for k, v in table.items() if k != head}
+        return table | {head: drop(table[head], i + 1)}
+
+    return drop(raw, 0)
 
 
 def with_settings(raw: dict, settings, cwd: Path, base_dir: Path) -> dict:
@@ -379,10 +389,10 @@ def with_settings(raw: dict, settings, cwd: Path, base_dir: Path) -> dict:
     removes its key instead (what a file or its ``extends`` set, and no TOML value can undo)."""
     for text in settings:
         if isinstance(text, Unset):
-            path = tuple(k.strip() for k in text.split("."))
+            path = _key_path(text)
             if "" in path or "=" in text:
                 raise ScenarioError(f"--unset {str(text)!r}: use SECTION.KEY, e.g. tune.baseline")
-            raw = _without(raw, path, f"--unset {str(text)!r}", "")
+            raw = _without(raw, path, f"--unset {str(text)!r}")
             continue
         (section, key, *deeper), value = setting(text)
         if _names_file(section, key, value) and not deeper:
@@ -919,8 +929,8 @@ def with_controller_type(sc: Scenario, typ: str | None) -> Scenario:
     return Scenario(sc.name, {**sc.raw, "controller": table}, sc.base_dir)
 
 
-#: modules imported by :func:`import_module`, by resolved file or module name
-_MODULES: dict[str, Any] = {}
+#: the modules :func:`import_module` imported, by resolved file or module name
+_IMPORTED: set[str] = set()
 
 
 def import_module(sc: Scenario) -> None:
@@ -943,7 +953,7 @@ def import_module(sc: Scenario) -> None:
         raise ScenarioError(f"{where}: must be a .py file or a module name")
     path = sc.file(name).resolve() if name.endswith(".py") else None
     ident = str(path) if path else name
-    if ident in _MODULES:
+    if ident in _IMPORTED:
         return
     try:
         if path is None:
@@ -973,7 +983,7 @@ def import_module(sc: Scenario) -> None:
     except Exception as e:  # the user's code: whatever it raises, one line naming the module
         why = " ".join(f"{type(e).__name__}: {e}".split())
         raise ScenarioError(f"{where}: importing it failed ({why})") from None
-    _MODULES[ident] = module
+    _IMPORTED.add(ident)
     source = getattr(module, "__file__", None)  # what ran, for every output's meta
     if source and Path(source).is_file():
         sha = hashlib.sha256(Path(source).read_bytes()).hexdigest()

@@ -198,7 +198,13 @@ def parse(sc: scn.Scenario) -> dict:
                 f"[sweep] plant_sets[{i}] = {io.toml_value(ps)}: must be a table"
             )
         ps = dict(ps)
-        sets.append((str(ps.pop("name", f"set{i}")), ps))
+        name = str(ps.pop("name", f"set{i}"))
+        try:  # its keys and values, named as the [sweep] entry they came from
+            scn.plant_values(sc.with_overrides(plant=ps))
+        except scn.ScenarioError as e:
+            where = f"[sweep] plant_sets[{i}] (name = {name!r})"
+            raise scn.ScenarioError(f"{where}: {str(e).removeprefix('[plant] ')}") from None
+        sets.append((name, ps))
     names = [n for n, _ in sets]
     if len(set(names)) != len(names):
         raise scn.ScenarioError(f"[sweep] plant_sets: names {names} repeat; give each its own")
@@ -237,15 +243,7 @@ def parse(sc: scn.Scenario) -> dict:
         scatter.check_grid(cfg["scatter"], cfg["hs"], cfg["tp"], cfg["gamma"])
     # every cell must be a valid scenario: check them all before anything runs
     for cell in cells(cfg):
-        try:
-            cell_scenario(sc, cfg, cell)
-        except scn.ScenarioError as e:
-            name, values = cfg["plant_sets"][cell["plant_set"]]
-            if not (values and str(e).startswith("[plant] ")):
-                raise
-            # a plant set's key: named as the [sweep] key it came from, not as [plant]'s
-            where = f"[sweep] plant_sets[{cell['plant_set']}] (name = {name!r})"
-            raise scn.ScenarioError(f"{where}: {str(e).removeprefix('[plant] ')}") from None
+        cell_scenario(sc, cfg, cell)
     return cfg
 
 
