@@ -156,6 +156,7 @@ def expand_tuned(table: dict, where: str) -> dict:
             f"type {base['type']!r} (set that type, or leave type out: the set gives it)"
         )
     overridden = {LEAF_ALIASES.get(k, k) for k in rest}  # `lambda = 2` overrides the set's lam
+    overridden |= {SAME_SETTING[k] for k in rest if k in SAME_SETTING}
     return {k: v for k, v in base.items() if k not in overridden} | rest
 
 
@@ -275,6 +276,24 @@ MODULE = "module"
 #: the (section, key)s that name a file, relative to the scenario's folder (a [controller]
 #: ``module`` only when it is a ``.py`` file, not a dotted module name)
 PATH_KEYS = (("wave", "path"), ("sweep", "scatter"), ("controller", MODULE))
+
+
+#: [controller] ``taps_delay_s``: the crane-tip delay [s] a law's FIR taps predict over (its
+#: ``crane_delay_steps``; left out: the crane channel's delay), written beside tuned taps
+TAPS_DELAY = "taps_delay_s"
+#: keys that set one setting two ways: a table's key overrides a gain set's other one
+SAME_SETTING = {TAPS_DELAY: "crane_delay_steps", "crane_delay_steps": TAPS_DELAY}
+
+
+def pinned_taps_delay(sc: Scenario, ctrl, tuned) -> dict:
+    """{``taps_delay_s``: τ} where the FIR taps of ``ctrl`` (built from ``sc``) are among the
+    ``tuned`` leaves and ``sc``'s [controller] does not pin their delay already: written beside
+    the tuned taps (tuned.toml, a shipped gain set), so that a scenario with another [sensors]
+    delay keeps them predicting over the delay they were tuned for."""
+    c = sc.section("controller")
+    if "taps" not in tuned or not getattr(ctrl, "n_taps", 0) or set(SAME_SETTING) & set(c):
+        return {}
+    return {TAPS_DELAY: round(ctrl.crane_steps * sc.dt, 12)}
 
 
 def _names_file(section: str, key: str, value) -> bool:
@@ -595,7 +614,8 @@ def held_readings(sc: Scenario, ctrl) -> dict[str, dict[str, float]]:
 def undercompensated(sc: Scenario, ctrl) -> dict[str, dict[str, float]]:
     """group -> {"sensor_s", "compensated_s"} where the sensor's delay exceeds what the
     controller's design spans (:meth:`Controller.compensated_delays`) by over half a step:
-    possible only where [controller] sets ``delay_steps`` or ``crane_delay_steps`` itself."""
+    possible only where [controller] sets ``delay_steps``, ``crane_delay_steps`` or
+    ``taps_delay_s`` itself."""
     sensed = delays(sc)
     return {
         g: {"sensor_s": sensed[g], "compensated_s": tau}
@@ -990,6 +1010,18 @@ def import_module(sc: Scenario) -> None:
         USER_MODULES[name] = {"file": str(Path(source).resolve()), "sha256": sha}
 
 
+def _check_taps_delay(value, typ: str, static_names: set, c: dict) -> None:
+    where = f"[controller] {TAPS_DELAY} = {toml_value(value)}"
+    if "crane_delay_steps" not in static_names:
+        raise ScenarioError(f"{where}: type = {typ!r} has no FIR taps")
+    if "crane_delay_steps" in c:
+        raise ScenarioError(f"{where}: crane_delay_steps sets the same delay (give one)")
+    if _holds_bool(value) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"{where}: must be a number (s)")
+    if not (math.isfinite(value) and value >= 0):
+        raise ScenarioError(f"{where}: must be >= 0 (s)")
+
+
 def make_controller(sc: Scenario, override: str | None = None):
     """(controller, params) from [controller]: ``type``, static options, and params leaves."""
     import_module(sc)  # a law of the user's own registers itself
@@ -997,6 +1029,7 @@ def make_controller(sc: Scenario, override: str | None = None):
     c = with_controller_type(sc, override).section("controller")
     typ = c.pop("type", "none")
     module = c.pop(MODULE, None)
+    taps_delay = c.pop(TAPS_DELAY, None)
     if typ not in REGISTRY:
         own = (
             f"; {MODULE} = {toml_value(module)} registers none of that name"
@@ -1032,14 +1065,22 @@ def make_controller(sc: Scenario, override: str | None = None):
     ):
         # the predictor spans the delay of the state channels (rope / winch)
         static["delay_steps"] = int(round(max(d["rope"], d["winch"]) / sc.dt))
+    if taps_delay is not None:
+        _check_taps_delay(taps_delay, typ, static_names, c)
     if "crane_delay_steps" in static_names and "crane_delay_steps" not in c:
-        static["crane_delay_steps"] = int(round(d["crane"] / sc.dt))
+        tau = d["crane"] if taps_delay is None else float(taps_delay)
+        static["crane_delay_steps"] = int(round(tau / sc.dt))
     if "control_every" in static_names:
         static["control_every"] = control_every(sc)
     u_max = sc.section("plant").get("max_winch_speed")
     if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
         static["u_limit"] = float(u_max)  # the controller knows its actuator's limit
     ctrl = _controller_call(lambda: cls(**static).designed(dsg))
+    if taps_delay is not None and not getattr(ctrl, "n_taps", 0):
+        raise ScenarioError(
+            f"[controller] {TAPS_DELAY} = {toml_value(taps_delay)}: this law has no FIR taps "
+            "(type = 'fir', or predict = 'fir')"
+        )
     # the defaults are designed on what the controller knows: its model of the plant
     plant = model_params(sc) or pl.make_params("thesis", sc.dtype, **plant_values(sc))
     params = ctrl.default_params(plant, sc.dt)

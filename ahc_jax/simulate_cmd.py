@@ -231,14 +231,13 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
         out.append(loop)
     held = scn.held_readings(sc, controller)
     if held:  # metrics.json: held_readings
-        out.append(
-            "the controller holds "
-            + ", ".join(
+        why: dict[str, list[str]] = {}  # the groups held for each reason
+        for g, h in held.items():
+            why.setdefault(controller.hold_reason(g), []).append(
                 f"the {g} readings ({h['sensor_s']:g} s late) to {h['read_s']:g} s"
-                for g, h in held.items()
             )
-            + ": the delay its predictor compensates (a fresher reading taken as that old "
-            "would be a mismatch the predictor carries forward)"
+        out.append(
+            "the controller holds " + "; ".join(f"{', '.join(v)}: {r}" for r, v in why.items())
         )
     short = scn.undercompensated(sc, controller)
     if short:
@@ -248,8 +247,8 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
                 f"{g} {h['sensor_s']:g} s late, compensated {h['compensated_s']:g} s"
                 for g, h in short.items()
             )
-            + " ([controller] sets delay_steps or crane_delay_steps; left out, each follows "
-            "[sensors])"
+            + " ([controller] sets delay_steps, crane_delay_steps or taps_delay_s; left out, "
+            "each follows [sensors])"
         )
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
     if late and controller.name != "none":

@@ -25,6 +25,8 @@ def entry(result_dir: Path) -> dict:
     sc = scn.Scenario("x", cfg)
     ctrl = {k: v for k, v in sc.section("controller").items()}
     ctrl.update(r["params"])
+    if "taps" in r["params"]:  # the delay the tuned taps predict over
+        ctrl.update(scn.pinned_taps_delay(sc, scn.make_controller(sc)[0], r["params"]))
     plant = {k: v for k, v in sc.section("plant").items() if k != "preset"}
     mix = {k: r[k] for k in ("sea_states", "plants", "plant_spread") if r.get(k)}
     return {

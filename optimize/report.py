@@ -355,14 +355,18 @@ def baseline_lower_warning(result: dict) -> list[str]:
     ]
 
 
-def tuned_scenario(sc: scn.Scenario, params: dict, out: Path) -> dict:
+def tuned_scenario(sc: scn.Scenario, params: dict, out: Path, controller=None) -> dict:
     """``sc`` with ``params`` in its [controller], less [tune], as a file in the folder
     ``out``: a relative file path (a wave record, a scatter diagram) made relative to ``out``,
-    so that ``ahc simulate out/tuned.toml`` finds it from there."""
+    so that ``ahc simulate out/tuned.toml`` finds it from there. Tuned FIR taps get the delay
+    they predict over beside them (``taps_delay_s``, :func:`scenario.pinned_taps_delay`; of
+    ``controller``, the law built from ``sc``, built here when None)."""
     raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict) and k != "tune"}
-    raw.setdefault("controller", {}).update(
-        {k: (v if isinstance(v, list) else float(v)) for k, v in params.items()}
-    )
+    table = raw.setdefault("controller", {})
+    table.update({k: (v if isinstance(v, list) else float(v)) for k, v in params.items()})
+    if "taps" in params:
+        ctrl = scn.make_controller(sc)[0] if controller is None else controller
+        table.update(scn.pinned_taps_delay(sc, ctrl, params))
     return scn.rebase(raw, sc.base_dir, Path(out).resolve())
 
 
@@ -404,7 +408,8 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
         )
     header += "".join(f"# warning: {w}\n" for w in result["warnings"])
     io.write_text(
-        out / "tuned.toml", header + io.toml_dumps(tuned_scenario(sc, result["params"], out))
+        out / "tuned.toml",
+        header + io.toml_dumps(tuned_scenario(sc, result["params"], out, b.controller)),
     )
     if "baseline" in result:
         bl = result["baseline"]
@@ -415,7 +420,7 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
             f"# held-out loss {result['heldout_initial_loss']:.6g} -> "
             f"{bl['heldout_final_loss']:.6g} (the gradient's, tuned.toml: "
             f"{result['heldout_final_loss']:.6g})\n"
-            + io.toml_dumps(tuned_scenario(sc, bl["params"], out)),
+            + io.toml_dumps(tuned_scenario(sc, bl["params"], out, b.controller)),
         )
     buf = _io.StringIO()
     w = csv.writer(buf)

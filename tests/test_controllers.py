@@ -630,6 +630,100 @@ def test_fir_wiener_taps_predict_a_regular_wave_and_beat_the_plain_feedforward()
     assert eff["plain"] + 0.3 < eff["wiener"] < simc.efficiency_bound_for(scn.Scenario("b", raw))
 
 
+def _js9_run(sensors, controller, t_final=30.0):
+    """(metrics dict, notes) of one JONSWAP Tp 9 s member (seed 0) under ``controller``."""
+    from ahc_jax import scenario as scn
+    from ahc_jax import simulate_cmd as simc
+
+    raw = {
+        "plant": {"max_winch_speed": 4.0},
+        "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0, "seed": 0, "rao": {}},
+        "sensors": sensors,
+        "controller": controller,
+        "sim": {"t_final": t_final, "t_eval_start": 10.0},
+    }
+    sc = scn.Scenario("js9", raw)
+    b, res = simc.run_scenario(sc)
+    m = simc.metrics_dict(res)
+    return m, simc.notes(sc, b.controller, m)
+
+
+def test_tuned_fir_taps_predict_over_the_delay_they_were_tuned_for():
+    """[controller] taps_delay_s pins the delay FIR taps predict over (the shipped gain sets,
+    and tuned.toml, have it beside their tuned taps): a fresher crane-tip reading is held to
+    it, and the winch reading as late as the crane tip, so the shipped 1 s taps read 0.5 s
+    late (or the winch undelayed) give the 1 s run. Unpinned, they predict 0.5 s past the
+    present (over 100 s: rms payload heave 0.51 m against 0.057 m)."""
+    key = "rms_payload_heave"
+    shipped = {"tuned": "fir-js9-delay"}
+    design, said = _js9_run({"delay": 1.0}, shipped)
+    assert not any("holds" in n for n in said), said
+    fresher, said = _js9_run({"delay": 0.5}, shipped)
+    assert fresher[key] == pytest.approx(design[key], rel=1e-12)
+    assert any(
+        "holds the winch readings (0.5 s late) to 1 s: as late as the crane tip" in n
+        and "the crane readings (0.5 s late) to 1 s: the delay its taps predict over" in n
+        for n in said
+    ), said
+    encoder, said = _js9_run({"delay": 1.0, "delay_winch": 0.0}, shipped)
+    assert encoder[key] == pytest.approx(design[key], rel=1e-12)
+    # the same taps predicting over the sensor's 0.5 s (the table's key overrides the set's)
+    unpinned, said = _js9_run({"delay": 0.5}, shipped | {"crane_delay_steps": 500})
+    assert not any("holds" in n for n in said), said
+    assert unpinned[key] > 3 * design[key], (unpinned[key], design[key])
+    # a staler sensor than the taps' delay is noted, naming the key that pins it
+    _, said = _js9_run({"delay": 1.0}, shipped | {"taps_delay_s": 0.5}, t_final=12.0)
+    assert any("crane 1 s late, compensated 0.5 s" in n and "taps_delay_s" in n for n in said)
+
+
+def test_tuned_scenario_writes_the_delay_of_tuned_taps(tmp_path):
+    """optimize.report.tuned_scenario: tuned FIR taps (type = "fir", or predict = "fir") get
+    taps_delay_s, the delay they predict over; gains alone, or a table that pins the delay
+    already, get none."""
+    from ahc_jax import scenario as scn
+    from optimize.report import tuned_scenario
+
+    def written(controller, params):
+        sc = scn.Scenario("t", {"sensors": {"delay": 0.75}, "controller": controller})
+        return tuned_scenario(sc, params, tmp_path)["controller"]
+
+    fir = {"type": "fir", "n_taps": 4, "sample_s": 0.25}
+    assert written(fir, {"taps": [1.0, 0.0, 0.0, 0.0]})["taps_delay_s"] == 0.75
+    assert "taps_delay_s" not in written(fir, {"k_pos": 0.3})
+    pinned = written(fir | {"taps_delay_s": 1.0}, {"taps": [1.0, 0.0, 0.0, 0.0]})
+    assert pinned["taps_delay_s"] == 1.0
+    steps = written(fir | {"crane_delay_steps": 400}, {"taps": [1.0, 0.0, 0.0, 0.0]})
+    assert "taps_delay_s" not in steps
+    smc = {"type": "smc", "output": "payload", "predict": "fir", "history_s": 1.0}
+    assert written(smc, {"lam": 2.0, "taps": [1.0] + [0.0] * 4})["taps_delay_s"] == 0.75
+    assert "taps_delay_s" not in written(smc | {"predict": "harmonic"}, {"lam": 2.0})
+
+
+@pytest.mark.parametrize(
+    "controller, message",
+    [
+        ({"type": "pd", "taps_delay_s": 1.0}, r"taps_delay_s = 1.0: type = 'pd' has no FIR taps"),
+        (
+            {"type": "smc", "predict": "harmonic", "taps_delay_s": 1.0},
+            r"taps_delay_s = 1.0: this law has no FIR taps \(type = 'fir', or predict = 'fir'\)",
+        ),
+        (
+            {"type": "fir", "taps_delay_s": 1.0, "crane_delay_steps": 10},
+            r"taps_delay_s = 1.0: crane_delay_steps sets the same delay \(give one\)",
+        ),
+        ({"type": "fir", "taps_delay_s": -1.0}, r"taps_delay_s = -1.0: must be >= 0 \(s\)"),
+        ({"type": "fir", "taps_delay_s": "1"}, r"taps_delay_s = '1': must be a number \(s\)"),
+        ({"type": "fir", "taps_delay_s": True}, r"taps_delay_s = true: must be a number \(s\)"),
+    ],
+)
+def test_taps_delay_errors_name_the_key(controller, message):
+    from ahc_jax import scenario as scn
+
+    sc = scn.Scenario("t", {"sensors": {"delay": 1.0}, "controller": controller})
+    with pytest.raises(scn.ScenarioError, match=r"^\[controller\] " + message):
+        scn.make_controller(sc)
+
+
 def test_designed_by_hand_equals_the_scenario_and_names_what_is_missing():
     """Controller.designed / design_value: the design-time tables (Wiener predictor, FIR taps
     and whitening basis) built from a hand-made Design equal those a scenario builds, and a

@@ -138,6 +138,14 @@ class Controller:
                 out[g] = tau
         return out
 
+    def hold_reason(self, group: str) -> str:
+        """Why :meth:`reading_delays` holds a fresher reading of ``group`` (the held-readings
+        note of ``ahc simulate``)."""
+        return (
+            "the delay its predictor compensates (a fresher reading taken as that old would be "
+            "a mismatch the predictor carries forward)"
+        )
+
     def aux_delay(self) -> int:
         """Steps by which the engine delays :meth:`aux` into ``Measurement.aux`` (0: unused)."""
         return 0

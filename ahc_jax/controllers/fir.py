@@ -37,6 +37,11 @@ done meanwhile:
   with this start engaged at once and in none engaged over 1.5 s (max Δl before 10 s 1.76,
   0.29, 0.16 m), for 8 % more rms payload heave after 10 s: the payload's offset from the
   first, uncompensated second decays only at k_pos (thirty-fifth session, docs/tuning.md).
+
+The delay the taps predict over (``crane_delay_steps``) is the crane channel's delay unless
+[controller] ``taps_delay_s`` pins it: tuned taps predict over the delay they were tuned for,
+so ``ahc tune`` writes it beside them, and a fresher reading is held to it
+(:meth:`FIRFeedforward.compensated_delays`).
 """
 
 from __future__ import annotations
@@ -202,6 +207,13 @@ class FIRState(NamedTuple):
     wdd: jax.Array
 
 
+#: why the FIR law holds a fresher winch reading (:meth:`FIRFeedforward.reading_delays`)
+ROPE_TOP_HOLD = (
+    "as late as the crane tip, so that the pull-back's rope top r_w ψ + w is of one instant "
+    "and the taps alone predict"
+)
+
+
 @dataclass(frozen=True)
 class FIRFeedforward(Controller):
     """u = −(v̂ + T_w â + k_pos (r_w ψ + w))/(r_w K_w), v̂ and â the FIR of the module doc."""
@@ -215,7 +227,8 @@ class FIRFeedforward(Controller):
     fir_start: str = "blend"  # the prediction while the history fills (module doc)
     engage_s: float = 1.5  # fir_start = "wiener": engaged over this long from the first
     # reading (a smooth step; 0: at once)
-    crane_delay_steps: int = 0  # the crane-tip channel's delay (set by the scenario)
+    crane_delay_steps: int = 0  # the delay the taps predict over (set by the scenario: from
+    # [controller] taps_delay_s, else the crane-tip channel's delay)
     start: StaticTable | None = None  # [n_taps + 1, n_taps] fir_start = "wiener": row k
     # from the newest k samples (designed for the sea state, see :meth:`designed`)
     name: ClassVar[str] = "fir"
@@ -231,6 +244,39 @@ class FIRFeedforward(Controller):
         check_positive("engage_s", self.engage_s, strict=False)
         check_integer("crane_delay_steps", self.crane_delay_steps, 0)
 
+    @property
+    def crane_steps(self) -> int:
+        """Steps of delay on the crane-tip channel that the taps predict over."""
+        return self.crane_delay_steps
+
+    def compensated_delays(self, dt):
+        """The crane tip: the delay the taps predict over. A fresher reading is held to it
+        (:meth:`reading_delays`): taps tuned for 1 s ahead, fed a reading 0.5 s old, predict
+        0.5 s past the present (the shipped taps, JONSWAP Hs 3 m / Tp 9 s, seed 0: rms
+        payload heave 0.057 m read 1 s late, 0.51 m read 0.5 s late before the hold)."""
+        return {"crane": self.crane_delay_steps * dt} if self.crane_delay_steps else {}
+
+    def reading_delays(self, delays, dt):
+        """As the base's, with the winch read no fresher than the crane tip: the pull-back's
+        rope top r_w ψ + w is then of one instant, and the taps alone predict. A fresher winch
+        angle adds k_pos times the crane tip's change over the gap to what they predict (the
+        shipped taps, winch encoder undelayed and crane tip 1 s late, JONSWAP Hs 3 m / Tp 9 s,
+        seed 0: rms payload heave 0.262 m, against 0.057 m held; the Wiener taps 0.172 against
+        0.170 m). The plain feedforward (``type = "feedforward"``) is not held: there the
+        fresher winch angle happens to offset some of the delay (0.93 m, against 1.11 m held)."""
+        out = dict(super().reading_delays(delays, dt))
+        out["winch"] = max(out["winch"], out["crane"])
+        return out
+
+    def hold_reason(self, group):
+        if group != "crane":
+            return ROPE_TOP_HOLD
+        return (
+            "the delay its taps predict over ([controller] taps_delay_s, which `ahc tune` "
+            "writes beside the taps it tuned; taps for a fresher reading are tuned with it, or "
+            "designed: taps = 'wiener')"
+        )
+
     def designed(self, design: Design) -> FIRFeedforward:
         """Checks the sampling against the control period; ``tune_basis = "whitened"``: the
         whitening basis of the design sea state's crane-tip rate; ``fir_start = "wiener"``:
@@ -244,10 +290,12 @@ class FIRFeedforward(Controller):
 
     def design_value(self, name, value, design: Design):
         """``taps = "wiener"``: the optimal linear predictor of the crane-tip rate over the
-        crane channel's delay for the design sea state (:func:`ahc_jax.prediction.fir_taps`)."""
+        delay the taps predict over (``crane_delay_steps``) for the design sea state
+        (:func:`ahc_jax.prediction.fir_taps`)."""
         if name != "taps" or not is_wiener(value):
             return value
-        return wiener_taps(design, design.delay("crane"), self.n_taps, self.sample_s)
+        tau = self.crane_delay_steps * design.dt  # as the start table's
+        return wiener_taps(design, tau, self.n_taps, self.sample_s)
 
     def default_params(self, plant, dt):
         dtype = plant.equivalent_mass.dtype
