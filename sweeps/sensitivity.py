@@ -245,7 +245,8 @@ def tornado(path, res) -> None:
 
 def main(args) -> int:
     sc = scn.load(args.scenario, args.set)
-    params = [p.strip() for p in args.params.split(",")] if args.params else None
+    # an empty --params names no parameter (it is not the default, all of them)
+    params = None if args.params is None else [p.strip() for p in args.params.split(",")]
     if params and (len(set(params)) != len(params) or "" in params):
         raise scn.ScenarioError(f"--params {args.params!r}: a name is empty or repeated")
     res = sensitivity(

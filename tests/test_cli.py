@@ -464,6 +464,7 @@ def test_gains_outside_their_domain_are_refused(table, needle):
         ),
         (["sensitivity", "thesis-w1", "--n-members", "0"], "--n-members: 0: must be finite"),
         (["sensitivity", "thesis-w1", "--params", "delay,delay"], "a name is empty or repeated"),
+        (["sensitivity", "thesis-w1", "--params", ""], "--params '': a name is empty or repeated"),
         (["simulate", "thesis-w1", "--set", "sim.dt"], "--set 'sim.dt': use SECTION.KEY=VALUE"),
         (["tune", "thesis-w1", "--set", "=1"], "--set '=1': use SECTION.KEY=VALUE"),
         (["simulate", "thesis-w1", "--set", "sim.dtt=1"], "[sim] unknown key 'dtt'"),
