@@ -162,7 +162,7 @@ def expand_tuned(table: dict, where: str) -> dict:
 
 def digest(sc: Scenario) -> str:
     """A short hash of the configuration (and of the shipped gain sets it names, which
-    ``tuned.toml`` may change, and of the files it names, :data:`PATH_KEYS`: a wave record
+    ``tuned.toml`` may change, and of the files it names, :func:`named_files`: a wave record
     edited in place is another run), by which a resumed run recognises its own checkpoints."""
     import hashlib
     import json
@@ -171,11 +171,9 @@ def digest(sc: Scenario) -> str:
 
     sets = used_by(sc.raw)
     files = {}
-    for section, key in PATH_KEYS:
-        table = sc.raw.get(section)
-        path = table.get(key) if isinstance(table, dict) else None
-        if isinstance(path, str) and _names_file(section, key, path) and sc.file(path).is_file():
-            files[f"{section}.{key}"] = hashlib.sha256(sc.file(path).read_bytes()).hexdigest()
+    for where, path in named_files(sc.raw):
+        if sc.file(path).is_file():
+            files[where] = hashlib.sha256(sc.file(path).read_bytes()).hexdigest()
     what = [sc.raw, sets, files] if files else [sc.raw, sets] if sets else sc.raw
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -309,16 +307,50 @@ def kept_module(table: dict) -> dict:
     return {MODULE: table[MODULE]} if MODULE in table else {}
 
 
-def rebase(raw: dict, src_dir: Path, dst_dir: Path) -> dict:
-    """``raw`` with its relative file paths (:data:`PATH_KEYS`), read from src_dir, made
-    relative to dst_dir."""
+def _sweep_laws(raw: dict) -> list:
+    """[sweep] ``controllers`` of ``raw`` as a list ([] when it is not one)."""
+    sweep = raw.get("sweep")
+    laws = sweep.get("controllers") if isinstance(sweep, dict) else None
+    return laws if isinstance(laws, list) else []
+
+
+def named_files(raw: dict) -> list[tuple[str, str]]:
+    """(where, path) of each file ``raw`` names (:data:`PATH_KEYS`, and a [sweep] controllers
+    table's own ``module``), ``where`` e.g. "wave.path" or "sweep.controllers[1].module"."""
+    out = []
     for section, key in PATH_KEYS:
         table = raw.get(section)
-        if not (isinstance(table, dict) and _names_file(section, key, table.get(key))):
-            continue
-        p = Path(table[key])
-        if not p.is_absolute() and src_dir != dst_dir:
-            raw = raw | {section: table | {key: os.path.relpath(src_dir / p, dst_dir)}}
+        if isinstance(table, dict) and _names_file(section, key, table.get(key)):
+            out.append((f"{section}.{key}", table[key]))
+    for i, law in enumerate(_sweep_laws(raw)):
+        if _law_file(law):
+            out.append((f"sweep.controllers[{i}].{MODULE}", law[MODULE]))
+    return out
+
+
+def _law_file(law) -> bool:
+    """Whether a [sweep] controllers entry is a table whose ``module`` names a file."""
+    return isinstance(law, dict) and _names_file("controller", MODULE, law.get(MODULE))
+
+
+def rebase(raw: dict, src_dir: Path, dst_dir: Path) -> dict:
+    """``raw`` with its relative file paths (:func:`named_files`), read from src_dir, made
+    relative to dst_dir."""
+
+    def moved(path: str) -> str:
+        p = Path(path)
+        return path if p.is_absolute() else os.path.relpath(src_dir / p, dst_dir)
+
+    if src_dir == dst_dir:
+        return raw
+    for section, key in PATH_KEYS:
+        table = raw.get(section)
+        if isinstance(table, dict) and _names_file(section, key, table.get(key)):
+            raw = raw | {section: table | {key: moved(table[key])}}
+    laws = _sweep_laws(raw)
+    if any(map(_law_file, laws)):
+        laws = [c | {MODULE: moved(c[MODULE])} if _law_file(c) else c for c in laws]
+        raw = raw | {"sweep": raw["sweep"] | {"controllers": laws}}
     return raw
 
 
@@ -953,22 +985,24 @@ def with_controller_type(sc: Scenario, typ: str | None) -> Scenario:
 _IMPORTED: set[str] = set()
 
 
-def import_module(sc: Scenario) -> None:
+def import_module(sc: Scenario, table: dict | None = None, where: str = "[controller]") -> None:
     """Import the [controller] ``module`` (once per process), which registers control laws of
     the user's own (``REGISTRY[cls.name] = cls``): a ``.py`` file (a relative path read from
     the scenario's folder; the file's own folder is on the import path while it runs, as a
     script's is), or a dotted module name on the Python path. Then ``type`` may name those
     laws in a fresh ``ahc`` command, and a ``tuned.toml`` keeps the module (rebased to its
-    folder). A module that cannot be imported is one line naming it."""
+    folder). ``table``: another controller table's module instead (a [sweep] controllers
+    entry's, named by ``where`` in errors). A module that cannot be imported is one line
+    naming it."""
     import hashlib
     import importlib
     import importlib.util
     import sys
 
-    name = sc.raw.get("controller", {}).get(MODULE)
+    name = (sc.raw.get("controller", {}) if table is None else table).get(MODULE)
     if name is None:
         return
-    where = f"[controller] {MODULE} = {toml_value(name)}"
+    where = f"{where} {MODULE} = {toml_value(name)}"
     if not isinstance(name, str) or not name.strip():
         raise ScenarioError(f"{where}: must be a .py file or a module name")
     path = sc.file(name).resolve() if name.endswith(".py") else None

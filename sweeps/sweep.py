@@ -168,12 +168,14 @@ def parse(sc: scn.Scenario) -> dict:
                 f"[sweep] {key} = {io.toml_value(sw[key])}: must be a non-empty list (omit it for the "
                 + ("scenario's [controller])" if key == "controllers" else "nominal plant)")
             )
-    for c in sw.get("controllers", [ctrl_section.get("type", "none")]):
+    for i, c in enumerate(sw.get("controllers", [ctrl_section.get("type", "none")])):
         given = c
         if isinstance(c, str):
             c = dict(ctrl_section) if ctrl_section.get("type") == c else {"type": c}
         elif isinstance(c, dict):
             c = scn.expand_tuned(c, "[sweep] controllers:")
+            # a table's own module (else the scenario's [controller] one) registers its type
+            scn.import_module(sc, c, f"[sweep] controllers[{i}]")
         if not isinstance(c, dict) or c.get("type") not in REGISTRY:
             raise scn.ScenarioError(
                 f"[sweep] controllers: {given!r}: use controller names ({', '.join(sorted(REGISTRY))}) "

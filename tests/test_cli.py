@@ -909,3 +909,46 @@ def test_a_controller_module_that_fails_is_one_line_naming_it(tmp_path):
     before = scn.digest(sc)
     (tmp_path / "empty.py").write_text("x = 2\n")
     assert scn.digest(sc) != before
+
+
+def test_a_sweep_controllers_table_imports_its_own_module_through_extends(tmp_path, capsys):
+    """A [sweep] controllers table with a module of its own: `ahc sweep` imports it before
+    naming the table's type (before, only [controller] module was imported, and the table's
+    type was unknown), read from the folder of the file that names it, also through `extends`
+    from another folder; the file is in meta and in the digest; a missing one is one line
+    naming the table."""
+    (tmp_path / "A").mkdir()
+    (tmp_path / "B").mkdir()
+    (tmp_path / "A" / "law.py").write_text(
+        "from dataclasses import dataclass\nfrom typing import ClassVar\n"
+        "from ahc_jax.controllers import REGISTRY\n"
+        "from ahc_jax.controllers.basic import Feedforward\n\n\n"
+        "@dataclass(frozen=True)\nclass SweepFF(Feedforward):\n"
+        '    name: ClassVar[str] = "sweep_ff"\n\n\nREGISTRY[SweepFF.name] = SweepFF\n'
+    )
+    (tmp_path / "A" / "parent.toml").write_text(
+        '[wave]\ntype = "jonswap"\nhs = 3.0\ntp = 9.0\n[sensors]\ndelay = 0.5\n'
+        "[sim]\nt_final = 6.0\nt_eval_start = 2.0\n"
+        "[sweep]\nhs = [3.0]\ntp = [9.0]\ndelay = [0.5]\nn_members = 2\n"
+        'controllers = [{ name = "mine", type = "sweep_ff", module = "law.py" }]\n'
+    )
+    child = tmp_path / "B" / "child.toml"
+    child.write_text('extends = "../A/parent.toml"\n')
+    sc = scn.load(str(child))
+    assert sc.raw["sweep"]["controllers"][0]["module"] == os.path.join("..", "A", "law.py")
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(child), "--out", str(out)]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    ran = meta["controller_modules"][os.path.join("..", "A", "law.py")]
+    assert ran["file"] == str((tmp_path / "A" / "law.py").resolve())
+    before = scn.digest(sc)
+    (tmp_path / "A" / "law.py").write_text((tmp_path / "A" / "law.py").read_text() + "\n# x\n")
+    assert scn.digest(sc) != before
+    (tmp_path / "A" / "parent.toml").write_text(
+        (tmp_path / "A" / "parent.toml").read_text().replace('"law.py"', '"gone.py"')
+    )
+    capsys.readouterr()
+    assert cli.main(["sweep", str(child), "--out", str(tmp_path / "out2")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ahc sweep: error: [sweep] controllers[0] module = '../A/gone.py'")
+    assert len(err.splitlines()) == 1
