@@ -792,8 +792,14 @@ def sea_mixture(sc: Scenario, states, where: str) -> wv.SeaState:
 
 def _mixture(where: str, tables, allowed, example: str, what: str, make):
     """``make(table)`` for each table of a mix (``[tune] sea_states``, ``plants``), stacked on a
-    leading axis; a table that is not one, has a key outside ``allowed``, or that ``make``
-    refuses is named in one line (``where[i]``)."""
+    leading axis (:func:`_mixture_list`)."""
+    made = _mixture_list(where, tables, allowed, example, what, make)
+    return jax.tree.map(lambda *a: jnp.stack(a), *made)
+
+
+def _mixture_list(where: str, tables, allowed, example: str, what: str, make) -> list:
+    """``make(table)`` for each table of a mix; a table that is not one, has a key outside
+    ``allowed``, or that ``make`` refuses is named in one line (``where[i]``)."""
     if not isinstance(tables, list) or not tables:
         raise ScenarioError(f"{where} = {toml_value(tables)}: must be a non-empty list of tables")
     made = []
@@ -811,7 +817,24 @@ def _mixture(where: str, tables, allowed, example: str, what: str, make):
             made.append(make(table))
         except ScenarioError as e:
             raise ScenarioError(f"{where}[{i}]: {e}") from None
-    return jax.tree.map(lambda *a: jnp.stack(a), *made)
+    return made
+
+
+#: the [sensors] keys a true delay of ``[tune] delays`` sets
+DELAY_KEYS = ("delay",) + tuple(f"delay_{g}" for g in dl.GROUPS)
+
+
+def delay_mixture(sc: Scenario, ctrl, variants, where: str, **spec_options) -> list:
+    """The true delays ``variants`` (a list of tables, each overriding [sensors]'
+    :data:`DELAY_KEYS`) as the delay lines the controller ``ctrl`` (built from ``sc``, its
+    design kept: a delay it does not know) reads them through: [(SimSpec, SensorParams)], one
+    per table, ``spec_options`` as :func:`build` takes them (record, smooth_max, startup)."""
+
+    def one(v):
+        true = sc.with_overrides(sensors=v)
+        return delay_line(true, ctrl, reading_delays(true, ctrl), **spec_options)
+
+    return _mixture_list(where, variants, DELAY_KEYS, "{delay = 1.2}", "true delay", one)
 
 
 def mixture_wave(sc: Scenario, seas: wv.SeaState, key, n_members: int):
@@ -1182,6 +1205,44 @@ class Built:
         )
 
 
+def delay_line(
+    sc: Scenario,
+    ctrl,
+    read: dict[str, float],
+    record: bool = True,
+    smooth_max: bool = False,
+    startup: bool = False,
+) -> tuple[ro.SimSpec, ro.SensorParams]:
+    """(SimSpec, SensorParams) of the scenario's run with the controller ``ctrl`` reading each
+    group at the delay ``read`` gives (:func:`reading_delays`)."""
+    sim = sc.section("sim")
+    sens = sc.section("sensors")
+    u_max = sc.section("plant").get("max_winch_speed", math.inf)
+    rate = sens.get("rate_limit", math.inf)
+    noise_std = np.zeros(dl.N_SIGNALS)
+    for gi, g in enumerate(dl.GROUPS):
+        for i in range(dl.N_SIGNALS):
+            if dl.SIGNAL_GROUP[i] == gi:
+                noise_std[i] = float(sens.get(f"noise_{g}", 0.0))
+    spec, frac = ro.make_spec(
+        sc.dt,
+        sc.t_final,
+        read,
+        bool(sens.get("interpolate", True)),
+        max_block=int(sim.get("block", 1000)),
+        adjoint=str(sim.get("adjoint", "same")),
+        rope_model=rope_model(sc),
+        noise=bool(np.any(noise_std > 0)),
+        record=record,
+        control_every=control_every(sc),
+        limits=bool(math.isfinite(u_max) or math.isfinite(rate)),
+        rate_limited=bool(math.isfinite(rate)),
+        smooth_max=smooth_max,
+        startup=startup,
+    )
+    return spec, ro.sensor_params(frac, noise_std, u_max, rate, sc.dtype)
+
+
 def build(
     sc: Scenario,
     controller: str | None = None,
@@ -1195,33 +1256,7 @@ def build(
     sim = sc.section("sim")
     plant = pl.make_params("thesis", dtype, **plant_values(sc))
     ctrl, cp = make_controller(sc, controller)
-    sens = sc.section("sensors")
-    dly = reading_delays(sc, ctrl)
-    every = control_every(sc)
-    u_max = sc.section("plant").get("max_winch_speed", math.inf)
-    rate = sens.get("rate_limit", math.inf)
-    noise_std = np.zeros(dl.N_SIGNALS)
-    for gi, g in enumerate(dl.GROUPS):
-        for i in range(dl.N_SIGNALS):
-            if dl.SIGNAL_GROUP[i] == gi:
-                noise_std[i] = float(sens.get(f"noise_{g}", 0.0))
-    spec, frac = ro.make_spec(
-        sc.dt,
-        sc.t_final,
-        dly,
-        bool(sens.get("interpolate", True)),
-        max_block=int(sim.get("block", 1000)),
-        adjoint=str(sim.get("adjoint", "same")),
-        rope_model=rope_model(sc),
-        noise=bool(np.any(noise_std > 0)),
-        record=record,
-        control_every=every,
-        limits=bool(math.isfinite(u_max) or math.isfinite(rate)),
-        rate_limited=bool(math.isfinite(rate)),
-        smooth_max=smooth_max,
-        startup=startup,
-    )
-    sensors = ro.sensor_params(frac, noise_std, u_max, rate, dtype)
+    spec, sensors = delay_line(sc, ctrl, reading_delays(sc, ctrl), record, smooth_max, startup)
     win = mt.window(
         sim.get("t_eval_start", 0.0),
         sim.get("t_eval_end", math.inf),

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 from jax.sharding import PartitionSpec as P
 
@@ -130,20 +131,38 @@ class Objective:
     # a plant spread (scn.plant_spread): each member's true plant drawn about its plant (of the
     # mix, else [plant]) by pl.drawn from its noise key, under the same model
     spread: tuple = ()
+    # a mix of true delays (scn.delay_mixture): the delay lines (SimSpec, SensorParams) the
+    # controller, its design the scenario's, reads through; member m on line (m div S·P) mod D
+    # (:meth:`delay_index`); (): the scenario's [sensors]
+    delays: tuple = ()
+
+    @property
+    def n_seas(self) -> int:
+        return 1 if self.seas is None else int(self.seas.hs.shape[0])
+
+    @property
+    def n_plants(self) -> int:
+        return 1 if self.plants is None else int(self.plants.winch_gain.shape[0])
 
     @property
     def mix(self) -> int:
-        """How many members hold each (sea state, plant) pair of the mixes once: every
+        """How many members hold each (sea state, plant, delay) of the mixes once: every
         ensemble's size (and each device's share of it) is a multiple of it."""
-        seas = 1 if self.seas is None else int(self.seas.hs.shape[0])
-        plants = 1 if self.plants is None else int(self.plants.winch_gain.shape[0])
-        return seas * plants
+        return self.n_seas * self.n_plants * max(1, len(self.delays))
+
+    def delay_index(self, n: int) -> np.ndarray:
+        """The true delay (of :attr:`delays`) of each of n members: (m div S·P) mod D."""
+        return (np.arange(n) // (self.n_seas * self.n_plants)) % max(1, len(self.delays))
 
     def batched(self, k: int) -> Objective:
         """This objective for use under a vmap of ``k`` θ (SimSpec.batch): the same values,
         the rollout's blocks sized for arrays k times wider."""
-        spec = dataclasses.replace(self.built.spec, batch=self.built.spec.batch * k)
-        return dataclasses.replace(self, built=dataclasses.replace(self.built, spec=spec))
+        wider = lambda spec: dataclasses.replace(spec, batch=spec.batch * k)  # noqa: E731
+        return dataclasses.replace(
+            self,
+            built=dataclasses.replace(self.built, spec=wider(self.built.spec)),
+            delays=tuple((wider(spec), sens) for spec, sens in self.delays),
+        )
 
     def members(self, key, n):
         """(waves, noise keys) for n members from one key (traceable)."""
@@ -174,7 +193,8 @@ class Objective:
         if not sh.splits(self.mesh, n):
             return False
         assert self.mesh is not None
-        return self.plants is None or (n // self.mesh.size) % self.mix == 0
+        local = self.plants is None and not self.delays  # nothing indexed within a share
+        return local or (n // self.mesh.size) % self.mix == 0
 
     def _shard(self, fn, out_specs):
         """fn(θ, fail_loss, waves, keys) run with the members split over the mesh."""
@@ -190,20 +210,48 @@ class Objective:
         not of a θ: also for values the transforms cannot express (a leaf on its bound).
         ``lanes``: 1 + the tangents of a forward-mode derivative taken of it (SimSpec)."""
         b = self.built
-        # under derivatives the crane filter runs per block (faster there, see SimSpec)
-        spec = b.spec
-        if differentiated:
-            spec = dataclasses.replace(spec, prefilter=True, lanes=lanes)
+
+        def run(line, plant, model, waves, keys):
+            spec, sensors = line
+            if differentiated:  # the crane filter then runs per block (faster, see SimSpec)
+                spec = dataclasses.replace(spec, prefilter=True, lanes=lanes)
+            return ro._ensemble(
+                b.controller, spec, plant, cp, waves, sensors, b.window, keys, model
+            )
+
         if self.plants is None and not self.spread:
-            res = ro._ensemble(
-                b.controller, spec, b.plant, cp, waves, b.sensors, b.window, keys, b.model
-            )
+            plant, model = b.plant, b.model
         else:
-            mine = self.member_plants(keys)
-            res = ro._ensemble(
-                b.controller, spec, mine, cp, waves, b.sensors, b.window, keys, b.controller_model
-            )
+            plant, model = self.member_plants(keys), b.controller_model
+        if not self.delays:
+            res = run((b.spec, b.sensors), plant, model, waves, keys)
+        else:
+            res = self._over_delays(run, plant, model, waves, keys)
         return self.loss.member(res.metrics, res.status, fail_loss), res
+
+    def _over_delays(self, run, plant, model, waves, keys):
+        """The rollout result of each member on its true delay (:meth:`delay_index`): the
+        members of each delay line run together, and their results go back in member order."""
+        n, d, inner = keys.shape[0], len(self.delays), self.n_seas * self.n_plants
+        assert n % (d * inner) == 0, (n, d, inner)
+
+        def part(a, j):  # members m with (m div inner) mod d == j, in order
+            if jnp.ndim(a) == 0:  # a plant leaf shared by every member
+                return a
+            return a.reshape((n // (d * inner), d, inner) + a.shape[1:])[:, j].reshape(
+                (n // d,) + a.shape[1:]
+            )
+
+        parts = [
+            run(line, *jax.tree.map(lambda a, j=j: part(a, j), (plant, model, waves, keys)))
+            for j, line in enumerate(self.delays)
+        ]
+
+        def merged(*a):  # [n / d] each, back to member order
+            a = [x.reshape((n // (d * inner), 1, inner) + x.shape[1:]) for x in a]
+            return jnp.concatenate(a, axis=1).reshape((n,) + a[0].shape[3:])
+
+        return jax.tree.map(merged, *parts)
 
     def member_plants(self, keys) -> pl.PlantParams:
         """The true plant of each member (leaves [n]; ``keys``: the members' noise keys): member
@@ -216,8 +264,7 @@ class Objective:
             mine = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)), b.plant)
         else:
             assert n % self.mix == 0, (n, self.mix)
-            n_plants = int(self.plants.winch_gain.shape[0])
-            _, which = scn.mixture_index(n, self.mix // n_plants, n_plants)
+            _, which = scn.mixture_index(n, self.n_seas, self.n_plants)
             mine = jax.tree.map(lambda a: a[which], self.plants)
         if self.spread:
             draw = lambda p, k: pl.drawn(p, jax.random.fold_in(k, 2), self.spread)  # noqa: E731
@@ -306,13 +353,16 @@ def make_objective(
     sea_states=None,
     plants=None,
     plant_spread: tuple = (),
+    delays=None,
 ) -> Objective:
     """The objective of scenario ``sc``; ``sea_states``: a list of [wave] overrides (hs, tp,
     gamma, rao) whose mix the members are drawn from, in turn (``[tune] sea_states``);
     ``plants``: a list of [plant] overrides, the true plants the members run on, in turn
     (``[tune] plants``; the controller's model stays the scenario's: [model], else [plant]);
     ``plant_spread``: each member's true plant drawn about that (``[tune] plant_spread``,
-    validated by scn.plant_spread)."""
+    validated by scn.plant_spread); ``delays``: a list of [sensors] delay overrides, the true
+    delays the members run on, in turn (``[tune] delays``; the controller's design, and so
+    its predictor's horizon, stays the scenario's [sensors])."""
     from .transforms import make_param_map
 
     loss = loss or LossSpec.make("rms_rope_extension")
@@ -323,14 +373,27 @@ def make_objective(
             f"[tune] '{first}': prices the start-up, the run before [sim] t_eval_start, and "
             f"t_eval_start = {float(b.window.t_start):g} leaves none"
         )
-    if truncate_s > 0:
-        blocks = max(1, int(round(truncate_s / (sc.dt * b.spec.layout.block))))
-        b.spec = dataclasses.replace(b.spec, truncate_blocks=blocks)
+    options = dict(record=False, smooth_max=loss.needs_smooth_max, startup=loss.needs_startup)
+    true_delays = (
+        []
+        if delays is None
+        else scn.delay_mixture(sc, b.controller, delays, "[tune] delays", **options)
+    )
+
+    def truncated(spec):
+        if truncate_s <= 0:
+            return spec
+        blocks = max(1, int(round(truncate_s / (sc.dt * spec.layout.block))))
+        return dataclasses.replace(spec, truncate_blocks=blocks)
+
+    b.spec = truncated(b.spec)
+    lines = tuple((truncated(spec), sens) for spec, sens in true_delays)
     pm = make_param_map(b.controller, b.ctrl_params, param_names, bounds)
     mesh = sh.member_mesh(devices) if devices is not None and len(devices) > 1 else None
     seas = scn.sea_mixture(sc, sea_states, "[tune] sea_states") if sea_states is not None else None
     plant_mix = scn.plant_mixture(sc, plants, "[tune] plants") if plants is not None else None
-    return Objective(sc, b, pm, loss, int(n_members), mesh, seas, plant_mix, tuple(plant_spread))
+    spread = tuple(plant_spread)
+    return Objective(sc, b, pm, loss, int(n_members), mesh, seas, plant_mix, spread, lines)
 
 
 #: ``gradient = "auto"``: forward mode for at most this many parameters, reverse beyond. A rule

@@ -226,7 +226,8 @@ def plant_margins(obj, names, seed: int, n: int, fail_loss: float):
     v = len(variants)
     # (exactly these plants: a [tune] plant_spread does not apply)
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *variants)
-    probe = dataclasses.replace(obj, plants=stacked, spread=())
+    # (on the scenario's delay line: a [tune] delays mix does not apply either)
+    probe = dataclasses.replace(obj, plants=stacked, spread=(), delays=())
     seas = probe.mix // v
     waves, keys = obj.members(jax.random.key(seed), n)
 
@@ -282,7 +283,9 @@ def plant_margins_summary(margins: dict, who: str = "") -> list[str]:
 
 
 #: the mixes an ensemble can be drawn from: [tune] key -> result.json's key of a row's table
-MIXES = {"sea_states": "sea_state", "plants": "plant"}
+MIXES = {"sea_states": "sea_state", "plants": "plant", "delays": "true_delay"}
+#: the section a row's table overrides (an empty table: that section as it is)
+MIX_SECTIONS = {"sea_state": "wave", "plant": "plant", "true_delay": "sensors"}
 
 
 def by_mix(mix: str, tables: list, which, losses: dict, fail_loss: float) -> list[dict]:
@@ -305,7 +308,7 @@ def by_mix(mix: str, tables: list, which, losses: dict, fail_loss: float) -> lis
 def mix_summary(row: dict, who: str = "") -> str:
     """One line for a row of :func:`by_mix` (``who``: whose parameters, e.g. CMA-ES)."""
     label = next(k for k in MIXES.values() if k in row)
-    table = ", ".join(f"{k} {v}" for k, v in row[label].items()) or "as [plant]"
+    table = ", ".join(f"{k} {v}" for k, v in row[label].items()) or f"as [{MIX_SECTIONS[label]}]"
     start = f"{row['heldout_initial_loss']:.5g} -> " if "heldout_initial_loss" in row else ""
     return (
         f"{who + ', ' if who else ''}{label.replace('_', ' ')} {table}: held-out loss {start}"

@@ -110,6 +110,7 @@ TUNE_KEYS = {
     "plants",
     "plant_spread",
     "plant_margins",
+    "delays",
 }
 
 
@@ -163,6 +164,10 @@ class TuneConfig:
     # plant parameters (SPEC §2 names) whose margins result.json reports: the held-out
     # members on the plant with each scaled alone (report.PLANT_FACTORS), the model nominal
     plant_margins: list | None = None
+    # a mix of true delays, each a table of [sensors] delay overrides (delay, delay_<group>): a
+    # robust tune over the delay's uncertainty, member m on delay (m div S·P) mod D, under a
+    # controller whose design (its predictor's horizon) stays the scenario's [sensors]
+    delays: list | None = None
 
     @staticmethod
     def from_scenario(sc: scn.Scenario) -> TuneConfig:
@@ -257,9 +262,12 @@ class TuneConfig:
         # their tables are checked by scn.sea_mixture and scn.plant_mixture
         c.sea_states = t.get("sea_states")
         c.plants = t.get("plants")
+        c.delays = t.get("delays")  # checked by scn.delay_mixture
         c.plant_spread = scn.plant_spread(t.get("plant_spread", {}), "[tune] plant_spread")
         mixes = [
-            (len(v), k) for k in ("sea_states", "plants") if isinstance(v := t.get(k), list) and v
+            (len(v), k)
+            for k in ("sea_states", "plants", "delays")
+            if isinstance(v := t.get(k), list) and v
         ]
         cycle = math.prod(n for n, _ in mixes)
         for k in ("n_members", "heldout_members", "validation_members"):
@@ -682,7 +690,7 @@ def tune(
             """The baseline's final θ: its held-out figures by sea state and by plant, its
             margins and its plant margins."""
             extra: dict = {}
-            if c.sea_states or c.plants:
+            if c.sea_states or c.plants or c.delays:
                 extra.update(_by_mixes(f, final=f.heldout_losses(th, jnp.nan)))
             extra["margins"], warned = report.margins(obj, f.heldout_losses, th, final, f.fail_loss)
             if f.plant_margins:
@@ -845,10 +853,12 @@ def _by_mixes(f: _Fixed, **member_losses) -> dict:
     set): the held-out losses per member (by name, e.g. initial=, final=) averaged over each
     of ``[tune] sea_states`` and of ``[tune] plants``."""
     c = f.c
-    seas, plants = c.sea_states or [], c.plants or []
+    seas, plants, delays = c.sea_states or [], c.plants or [], c.delays or []
     which = scn.mixture_index(c.heldout_members, len(seas) or 1, len(plants) or 1)
+    which += (f.obj.delay_index(c.heldout_members),)
     out = {}
-    for (mix, label), tables, w in zip(report.MIXES.items(), (seas, plants), which, strict=True):
+    tables_of = (seas, plants, delays)
+    for (mix, label), tables, w in zip(report.MIXES.items(), tables_of, which, strict=True):
         if tables:
             out[f"heldout_by_{label}"] = report.by_mix(mix, tables, w, member_losses, f.fail_loss)
     return out
@@ -862,6 +872,7 @@ def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
     key = repr(
         (scn.digest(rest), str(sc.base_dir), c.params, c.loss, c.weights, c.n_members)
         + (c.bounds, c.truncate_s, jax.devices(), c.sea_states, c.plants, c.plant_spread)
+        + (c.delays,)
     )
     if key not in _RECENT:
         loss = LossSpec.make(c.loss, c.weights)
@@ -876,6 +887,7 @@ def _objective(sc: scn.Scenario, c: TuneConfig) -> tuple[Objective, dict]:
             c.sea_states,
             c.plants,
             c.plant_spread,
+            c.delays,
         )
         _RECENT[key] = (obj, {})
         while len(_RECENT) > RECENT_KEPT:

@@ -1278,6 +1278,88 @@ def test_table_waves_tune_and_their_tuned_toml_runs_from_the_output_folder(tmp_p
         assert "was written for a different CONFIG" in capsys.readouterr().err
 
 
+def _split_by(res: dict, label: str) -> list:
+    """result.json's held-out split by one mix (``heldout_by_<label>``), checked: with equal
+    shares the held-out figures are the rows' means, and the first two rows differ."""
+    rows = res[f"heldout_by_{label}"]
+    for when in ("initial", "final"):
+        mean = np.mean([r[f"heldout_{when}_loss"] for r in rows])
+        assert mean == pytest.approx(res[f"heldout_{when}_loss"], rel=1e-12)
+    assert rows[0]["heldout_final_loss"] != pytest.approx(rows[1]["heldout_final_loss"])
+    return rows
+
+
+def test_a_mix_of_true_delays_runs_each_member_on_its_delay_under_the_nominal_design():
+    """[tune] delays: member m of an ensemble over sea states and true delays runs on delay
+    (m div S) mod D, in sea state m mod S, through the delay line of that delay with the
+    controller designed for the scenario's (its Smith predictor and crane-tip horizon at
+    0.3 s): each member's loss is that of its own rollout run alone so, and not that of a
+    controller designed for its delay; a fresher crane tip is held to the design's delay as
+    [sensors] would hold it; bad tables are refused by name."""
+    sc = _sc(SMC, t_final=2.0, delay=0.3)
+    seas = [{"tp": 6.0}, {"tp": 9.0}]
+    delays = [{"delay": 0.3}, {"delay": 0.5}, {"delay_crane": 0.1}]
+    obj = make_objective(sc, None, None, 6, sea_states=seas, delays=delays)
+    assert obj.mix == 6
+    np.testing.assert_array_equal(obj.delay_index(6), [0, 0, 1, 1, 2, 2])
+    theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+    key = jax.random.key(5)
+    mixed = np.asarray(jax.jit(lambda th: obj.per_member(th, key, 10.0)[0])(theta))
+    waves, keys = obj.members(key, 6)
+    design = {"delay_steps": 300, "crane_delay_steps": 300}  # the scenario's, pinned
+    for d, over in enumerate(delays):
+        mine = np.flatnonzero(obj.delay_index(6) == d)
+        w = jax.tree.map(lambda a, i=mine: a[i], waves)
+        for pinned in (True, False):
+            true = sc.with_overrides(sensors=over, controller=design if pinned else {})
+            b = scn.build(true, record=False)
+            if pinned:
+                assert b.controller == obj.built.controller
+            res = jax.jit(ro._ensemble, static_argnums=(0, 1))(
+                b.controller, b.spec, b.plant, b.ctrl_params, w, b.sensors, b.window, keys[mine]
+            )
+            alone = np.asarray(obj.loss.member(res.metrics, res.status, 10.0))
+            if pinned:
+                np.testing.assert_allclose(mixed[mine], alone, rtol=1e-10)
+            elif over == {"delay": 0.5}:  # designed for 0.5 s, the law runs otherwise
+                assert not np.allclose(mixed[mine], alone, rtol=1e-3)
+    bad = [
+        (
+            [{"dealy": 1.0}],
+            r"\[tune\] delays\[0\]: unknown key 'dealy' \(a true delay sets delay, ",
+        ),
+        ([{}, {"delay": -1.0}], r"\[tune\] delays\[1\]: \[sensors\] delay = -1"),
+        ([1.0], r"\[tune\] delays\[0\] = 1.0: must be a table, e.g. \{delay = 1.2\}"),
+        ({"delay": 1.0}, r"\[tune\] delays = .*: must be a non-empty list of tables"),
+    ]
+    for tables, message in bad:
+        with pytest.raises(scn.ScenarioError, match=message):
+            make_objective(sc, None, None, 2, delays=tables)
+
+
+def test_a_tune_over_true_delays_reports_the_heldout_loss_on_each(tmp_path, capsys):
+    """`ahc tune` with [tune] delays: result.json records them and splits the held-out figure
+    by true delay (the rows' mean is that figure), the split is printed, and member counts
+    that are not a multiple of the mix are refused."""
+    tune = {**TUNE, "delays": [{}, {"delay": 0.6}], "steps": 2, "eval_every": 1}
+    raw = {"controller": PD_POOR, "sensors": {"delay": 0.3}, "sim": {"t_final": 2.0}}
+    from ahc_jax.outputs import toml_dumps
+
+    path = tmp_path / "c.toml"
+    path.write_text(toml_dumps(raw | {"tune": tune}))
+    assert cli.main(["tune", str(path), "--out", str(tmp_path / "o")]) == 0
+    res = json.loads((tmp_path / "o" / "result.json").read_text())
+    rows = _split_by(res, "true_delay")
+    assert res["delays"] == tune["delays"] and [r["true_delay"] for r in rows] == tune["delays"]
+    out = capsys.readouterr().out
+    assert "[tune] true delay as [sensors]: held-out loss " in out
+    assert "[tune] true delay delay 0.6: held-out loss " in out
+    path.write_text(toml_dumps(raw | {"tune": tune | {"n_members": 3}}))
+    assert cli.main(["tune", str(path), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err
+    assert "[tune] n_members = 3: must be a multiple of 2 (the 2 delays)" in err
+
+
 def test_a_tune_over_plants_reports_the_heldout_loss_on_each(tmp_path, capsys):
     """`ahc tune` with [tune] plants (and a plant spread about them): result.json records the
     plants and the spread and splits the held-out figure by plant (the rows' mean is that
@@ -1292,14 +1374,10 @@ def test_a_tune_over_plants_reports_the_heldout_loss_on_each(tmp_path, capsys):
     path.write_text(toml_dumps(raw))
     assert cli.main(["tune", str(path), "--out", str(tmp_path / "o")]) == 0
     res = json.loads((tmp_path / "o" / "result.json").read_text())
-    rows = res["heldout_by_plant"]
+    rows = _split_by(res, "plant")
     assert res["plants"] == tune["plants"] and "heldout_by_sea_state" not in res
     assert res["plant_spread"] == tune["plant_spread"]
     assert [r["plant"] for r in rows] == tune["plants"] and rows[1]["members"] == 1
-    for when in ("initial", "final"):
-        mean = np.mean([r[f"heldout_{when}_loss"] for r in rows])
-        assert mean == pytest.approx(res[f"heldout_{when}_loss"], rel=1e-12)
-    assert rows[0]["heldout_final_loss"] != pytest.approx(rows[1]["heldout_final_loss"])
     out = capsys.readouterr().out
     assert "[tune] plant as [plant]: held-out loss " in out
     assert "[tune] plant winch_gain 0.7: held-out loss " in out
