@@ -822,6 +822,9 @@ def _mixture_list(where: str, tables, allowed, example: str, what: str, make) ->
 
 #: the [sensors] keys a true delay of ``[tune] delays`` sets
 DELAY_KEYS = ("delay",) + tuple(f"delay_{g}" for g in dl.GROUPS)
+#: the name under which ``ahc sensitivity --params`` and ``[tune] plant_margins`` take the
+#: readings' delay beside the plant parameters
+DELAY = "delay"
 
 
 def delay_mixture(sc: Scenario, ctrl, variants, where: str, **spec_options) -> list:

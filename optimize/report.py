@@ -213,14 +213,18 @@ def plant_margins(obj, names, seed: int, n: int, fail_loss: float):
     """θ -> (plant margins, warnings) for ``[tune] plant_margins``: the held-out members (the
     ``n`` of ``seed``; a failed one counts ``fail_loss``) run on the scenario's [plant] with
     each parameter of ``names`` scaled alone by :data:`PLANT_FACTORS`, the controller's model
-    kept as the scenario's ([model], else [plant]: a real plant is not what the model says): {"nominal_plant_heldout_loss": the same members
-    on the nominal plant, name: [{factor, value, heldout_loss, ratio, failed_fraction}]}, with
-    a warning for each parameter that ±10 % makes :data:`FRAGILE` times worse. Every member
-    runs on every plant in one jitted call (:attr:`Objective.plants`, the members tiled)."""
+    kept as the scenario's ([model], else [plant]: a real plant is not what the model says),
+    and for ``"delay"`` (:data:`scenario.DELAY`) with every channel's delay so scaled, the
+    controller's design (its predictor's horizon) kept as [sensors]' (a fresher reading held
+    to it): {"nominal_plant_heldout_loss": the same members on the nominal plant, name:
+    [{factor, value, heldout_loss, ratio, failed_fraction}]}, with a warning for each that
+    ±10 % makes :data:`FRAGILE` times worse. Every member runs on every plant in one jitted
+    call (:attr:`Objective.plants`, the members tiled), and on each delay line beside it."""
     b = obj.built
+    params = [name for name in names if name != scn.DELAY]
     variants = [b.plant] + [
         b.plant._replace(**{name: getattr(b.plant, name) * f})
-        for name in names
+        for name in params
         for f in PLANT_FACTORS
     ]
     v = len(variants)
@@ -228,30 +232,52 @@ def plant_margins(obj, names, seed: int, n: int, fail_loss: float):
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *variants)
     # (on the scenario's delay line: a [tune] delays mix does not apply either)
     probe = dataclasses.replace(obj, plants=stacked, spread=(), delays=())
-    seas = probe.mix // v
-    waves, keys = obj.members(jax.random.key(seed), n)
+    sensed = scn.delays(obj.sc)
+    options = dict(record=False, smooth_max=obj.loss.needs_smooth_max)
+    options["startup"] = obj.loss.needs_startup
+    scaled = [{f"delay_{g}": d * f for g, d in sensed.items()} for f in PLANT_FACTORS]
+    lines = (
+        scn.delay_mixture(obj.sc, b.controller, scaled, "delay margins", **options)
+        if scn.DELAY in names
+        else []
+    )
+    late = [dataclasses.replace(obj, plants=None, spread=(), delays=(line,)) for line in lines]
+    seas = obj.n_seas
+    members = obj.members(jax.random.key(seed), n)
 
     def tiled(a):  # member i·S + s -> member (i·V + p)·S + s on plant p, for every p
         a = a.reshape((n // seas, 1, seas) + a.shape[1:])
         a = jnp.broadcast_to(a, (n // seas, v, seas) + a.shape[3:])
         return a.reshape((n * v,) + a.shape[3:])
 
-    waves, keys = jax.tree.map(tiled, waves), tiled(keys)
+    waves, keys = jax.tree.map(tiled, members)
     # the members are arguments: closed over, they would be constants compiled into the
     # program (measured: 20 s to compile 5 plants × 64 members so, against 7 s for the 64)
-    run = obj.jit(lambda th, w, k: probe.losses_on(th, jnp.nan, w, k)[0])
+    run = obj.jit(
+        lambda th, w, k, members: (
+            [probe.losses_on(th, jnp.nan, w, k)[0]]
+            + [p.losses_on(th, jnp.nan, *members)[0] for p in late]
+        )
+    )
 
     def of(theta) -> tuple[dict, list]:
-        losses = np.asarray(run(jnp.asarray(theta, obj.sc.dtype), waves, keys))
-        losses = losses.reshape(n // seas, v, seas)
+        on_plants, *on_lines = run(jnp.asarray(theta, obj.sc.dtype), waves, keys, members)
+        losses = np.asarray(on_plants).reshape(n // seas, v, seas)
         per_plant = [losses[:, i].ravel() for i in range(v)]
         ref = heldout_mean(per_plant[0], fail_loss)
         out: dict = {"nominal_plant_heldout_loss": ref}
         warnings = []
-        for j, name in enumerate(names):
-            value = float(getattr(b.plant, name))
+        for name in names:
+            if name == scn.DELAY:
+                value, moved = max(sensed.values()), [np.asarray(x) for x in on_lines]
+                what = "every reading's delay"
+            else:
+                j = params.index(name)
+                value = float(getattr(b.plant, name))
+                moved = per_plant[1 + j * len(PLANT_FACTORS) : 1 + (j + 1) * len(PLANT_FACTORS)]
+                what = f"the plant's {name}"
             rows = [
-                _margin_row(f, value * f, per_plant[1 + j * len(PLANT_FACTORS) + k], ref, fail_loss)
+                _margin_row(f, value * f, moved[k], ref, fail_loss)
                 for k, f in enumerate(PLANT_FACTORS)
             ]
             out[name] = rows
@@ -259,7 +285,7 @@ def plant_margins(obj, names, seed: int, n: int, fail_loss: float):
             worst = max(near, key=lambda r: r["ratio"])
             if worst["ratio"] > FRAGILE:
                 warnings.append(
-                    f"the plant's {name} x{worst['factor']:g} (the model unchanged) raises the "
+                    f"{what} x{worst['factor']:g} (the model and design unchanged) raises the "
                     f"held-out loss {worst['ratio']:.3g}x ({ref:.5g} -> {worst['heldout_loss']:.5g})"
                     " (result.json: plant_margins)"
                 )
@@ -273,6 +299,8 @@ def plant_margins_summary(margins: dict, who: str = "") -> list[str]:
     if not margins:
         return []
     head = (f"{who}'s " if who else "") + "plant margins: each plant parameter scaled alone, "
+    if scn.DELAY in margins:  # the readings' delay too, the controller's design kept
+        head = head.replace("parameter scaled", "parameter (and the delay) scaled")
     head += "the model nominal, and the held-out loss / the nominal plant's "
     head += f"({margins['nominal_plant_heldout_loss']:.5g})"
     return [head] + [

@@ -257,6 +257,12 @@ class TuneConfig:
                     "parameter names, e.g. ['winch_gain', 'equivalent_mass']"
                 )
             for n in names:
+                if n == scn.DELAY:  # every reading's delay scaled, the design kept
+                    if not any(scn.delays(sc).values()):
+                        raise scn.ScenarioError(
+                            f"[tune] plant_margins: '{scn.DELAY}': no channel is delayed"
+                        )
+                    continue
                 scn.check_plant_name("[tune] plant_margins", n)
             c.plant_margins = list(dict.fromkeys(names))
         # their tables are checked by scn.sea_mixture and scn.plant_mixture

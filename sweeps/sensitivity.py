@@ -33,7 +33,7 @@ from optimize.objective import SMOOTH, value_and_grad
 
 from .engine import ensemble_inputs, member_keys, member_noise
 
-DELAY = "delay"
+DELAY = scn.DELAY
 
 
 def _member_source(sc, n: int, seed: int):

@@ -1340,8 +1340,10 @@ def test_a_mix_of_true_delays_runs_each_member_on_its_delay_under_the_nominal_de
 def test_a_tune_over_true_delays_reports_the_heldout_loss_on_each(tmp_path, capsys):
     """`ahc tune` with [tune] delays: result.json records them and splits the held-out figure
     by true delay (the rows' mean is that figure), the split is printed, and member counts
-    that are not a multiple of the mix are refused."""
+    that are not a multiple of the mix are refused. plant_margins = ["delay"]: the held-out
+    members with every delay scaled, each row that of an objective on that delay alone."""
     tune = {**TUNE, "delays": [{}, {"delay": 0.6}], "steps": 2, "eval_every": 1}
+    tune["plant_margins"] = ["delay"]
     raw = {"controller": PD_POOR, "sensors": {"delay": 0.3}, "sim": {"t_final": 2.0}}
     from ahc_jax.outputs import toml_dumps
 
@@ -1354,6 +1356,17 @@ def test_a_tune_over_true_delays_reports_the_heldout_loss_on_each(tmp_path, caps
     out = capsys.readouterr().out
     assert "[tune] true delay as [sensors]: held-out loss " in out
     assert "[tune] true delay delay 0.6: held-out loss " in out
+    assert "[tune]   delay: x0.75 " in out and "(and the delay) scaled alone" in out
+    sc = scn.load(str(path))
+    loss = LossSpec.make(tune["loss"])
+    obj = make_objective(sc, None, loss, 2, delays=[{"delay": 0.3 * 1.1}])
+    cp = obj.built.ctrl_params._replace(**{k: jnp.asarray(v) for k, v in res["params"].items()})
+    theta = jnp.asarray(obj.param_map.to_theta(cp))
+    key, n = jax.random.key(res["seeds"]["heldout"]), tune["heldout_members"]
+    alone = float(jnp.mean(obj.per_member(theta, key, jnp.nan, n)[0]))
+    row = res["plant_margins"]["delay"][2]
+    assert row["factor"] == 1.1 and row["value"] == pytest.approx(0.33)
+    assert row["heldout_loss"] == pytest.approx(alone, rel=1e-10)
     path.write_text(toml_dumps(raw | {"tune": tune | {"n_members": 3}}))
     assert cli.main(["tune", str(path), "--out", str(tmp_path / "o2")]) == 2
     err = capsys.readouterr().err
