@@ -28,7 +28,7 @@ def entry(result_dir: Path) -> dict:
     if "taps" in r["params"]:  # the delay the tuned taps predict over
         ctrl.update(scn.pinned_taps_delay(sc, scn.make_controller(sc)[0], r["params"]))
     plant = {k: v for k, v in sc.section("plant").items() if k != "preset"}
-    mix = {k: r[k] for k in ("sea_states", "plants", "plant_spread") if r.get(k)}
+    mix = {k: r[k] for k in ("sea_states", "plants", "plant_spread", "delays") if r.get(k)}
     return {
         "config": r["meta"]["command"].split("tune", 1)[-1].split("--out")[0].strip(),
         # the seas and true plants its ensembles were drawn from (else the config's [wave]
