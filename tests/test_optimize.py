@@ -410,13 +410,19 @@ for d in (1, 2):
     per = jax.jit(lambda t: obj.per_member(t, key, 10.0, 6)[0])(th)  # 6: not split over 4
     res[d] = [float(v), float(vr), float(aux["rms_u"]), *map(float, g), *map(float, gr),
               *map(float, per)]
+    # a mix of true delays: each device's share holds whole cycles of it
+    late = make_objective(_sc(FIR4, t_final=2.0), None, loss, 4, devices=jax.devices()[:d],
+                          delays=[{"delay": 0.3}, {"delay": 0.5}])
+    (vl, _), gl = jax.jit(late.value_and_grad("reverse"))(th, key, 10.0)
+    res[d] += [float(vl), *map(float, gl)]
 out["one"], out["two"] = res[1], res[2]
 print(json.dumps(out))
 """
 
 
 def test_tuner_objective_sharded_over_two_devices_matches_one(tmp_path):
-    """Members split over two host devices: the same loss, aux and gradients (both modes)."""
+    """Members split over two host devices: the same loss, aux and gradients (both modes),
+    also over a mix of true delays."""
     import os
     import subprocess
     import sys
