@@ -279,6 +279,10 @@ PATH_KEYS = (("wave", "path"), ("sweep", "scatter"), ("controller", MODULE))
 #: [controller] ``taps_delay_s``: the crane-tip delay [s] a law's FIR taps predict over (its
 #: ``crane_delay_steps``; left out: the crane channel's delay), written beside tuned taps
 TAPS_DELAY = "taps_delay_s"
+#: [controller] ``design_delay_s``: the delay [s] a law is designed for, on every channel (its
+#: Smith predictor's and crane-tip predictor's horizons; left out: [sensors]'). A fresher
+#: reading is held to it, so a design for the longest of a range of delays serves them all
+DESIGN_DELAY = "design_delay_s"
 #: keys that set one setting two ways: a table's key overrides a gain set's other one
 SAME_SETTING = {TAPS_DELAY: "crane_delay_steps", "crane_delay_steps": TAPS_DELAY}
 
@@ -1076,6 +1080,12 @@ def _check_taps_delay(value, typ: str, static_names: set, c: dict) -> None:
         raise ScenarioError(f"{where}: type = {typ!r} has no FIR taps")
     if "crane_delay_steps" in c:
         raise ScenarioError(f"{where}: crane_delay_steps sets the same delay (give one)")
+    _check_seconds(where, value)
+
+
+def _check_seconds(where: str, value) -> None:
+    """Refuses, in one line naming ``where`` (e.g. "[controller] taps_delay_s = 1.0"), a value
+    that is not a finite number of seconds >= 0."""
     if _holds_bool(value) or not isinstance(value, (int, float)):
         raise ScenarioError(f"{where}: must be a number (s)")
     if not (math.isfinite(value) and value >= 0):
@@ -1090,6 +1100,7 @@ def make_controller(sc: Scenario, override: str | None = None):
     typ = c.pop("type", "none")
     module = c.pop(MODULE, None)
     taps_delay = c.pop(TAPS_DELAY, None)
+    design_delay = c.pop(DESIGN_DELAY, None)
     if typ not in REGISTRY:
         own = (
             f"; {MODULE} = {toml_value(module)} registers none of that name"
@@ -1117,6 +1128,14 @@ def make_controller(sc: Scenario, override: str | None = None):
         raise ScenarioError(f"{e} for type = {typ!r}{keys}") from None
     static = {k: v for k, v in c.items() if k in static_names}
     dsg = design(sc)
+    if design_delay is not None:  # the design's delay on every channel, not [sensors]'
+        _check_seconds(f"[controller] {DESIGN_DELAY} = {toml_value(design_delay)}", design_delay)
+        if not {"delay_steps", "crane_delay_steps"} & static_names:
+            raise ScenarioError(
+                f"[controller] {DESIGN_DELAY} = {toml_value(design_delay)}: type = {typ!r} "
+                "compensates no delay"
+            )
+        dsg = dataclasses.replace(dsg, delays={g: float(design_delay) for g in dl.GROUPS})
     d = dsg.delays
     if (
         "delay_steps" in static_names

@@ -630,6 +630,48 @@ def test_fir_wiener_taps_predict_a_regular_wave_and_beat_the_plain_feedforward()
     assert eff["plain"] + 0.3 < eff["wiener"] < simc.efficiency_bound_for(scn.Scenario("b", raw))
 
 
+def test_a_design_for_the_longest_delay_serves_every_shorter_one():
+    """[controller] design_delay_s: the law designed for that delay on every channel, not
+    [sensors]' (the Smith predictor's and the crane-tip predictor's horizons); a fresher
+    reading is held to it, so readings 1 s late run exactly as readings 1.2 s late do, and as
+    the steps pinned by hand; a law that compensates nothing, or a bad value, is one line."""
+    from ahc_jax import scenario as scn
+    from ahc_jax import simulate_cmd as simc
+
+    raw = {
+        "wave": {"type": "regular", "amplitudes": [0.5], "omegas": [5.0], "phases": [0.0]},
+        "controller": {"type": "smc", "output": "payload", "predict": "harmonic"},
+        "sim": {"t_final": 6.0, "t_eval_start": 3.0},
+    }
+    design = {"design_delay_s": 1.2}
+    by_hand = {"delay_steps": 1200, "crane_delay_steps": 1200}
+    runs = {}
+    for name, delay, extra in (("1.0", 1.0, design), ("1.2", 1.2, design), ("hand", 1.2, by_hand)):
+        ctrl = {**raw["controller"], **extra}
+        sc = scn.Scenario(name, {**raw, "sensors": {"delay": delay}, "controller": ctrl})
+        b, res = simc.run_scenario(sc)
+        runs[name] = (simc.metrics_dict(res), simc.notes(sc, b.controller, simc.metrics_dict(res)))
+        assert b.controller.delay_steps == 1200 and b.controller.crane_steps == 1200
+    for k in ("rms_rope_extension", "rms_payload_heave", "rms_u"):
+        assert runs["1.0"][0][k] == pytest.approx(runs["1.2"][0][k], rel=1e-12)
+        assert runs["hand"][0][k] == pytest.approx(runs["1.2"][0][k], rel=1e-12)
+    assert any("holds the rope readings (1 s late) to 1.2 s" in n for n in runs["1.0"][1])
+    for table, message in (
+        ({"type": "pd"}, "design_delay_s = 1.2: type = 'pd' compensates no delay"),
+        ({"type": "smc"}, None),
+    ):
+        sc = scn.Scenario("t", {"controller": {**table, **design}})
+        if message is None:
+            scn.make_controller(sc)
+        else:
+            with pytest.raises(scn.ScenarioError, match=r"^\[controller\] " + message):
+                scn.make_controller(sc)
+    for bad, why in ((-1.0, "must be >= 0"), ("1.2", "must be a number")):
+        sc = scn.Scenario("t", {"controller": {"type": "smc", "design_delay_s": bad}})
+        with pytest.raises(scn.ScenarioError, match=r"^\[controller\] design_delay_s = .*" + why):
+            scn.make_controller(sc)
+
+
 def _js9_run(sensors, controller, t_final=30.0):
     """(metrics dict, notes) of one JONSWAP Tp 9 s member (seed 0) under ``controller``."""
     from ahc_jax import scenario as scn
