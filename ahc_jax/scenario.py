@@ -650,8 +650,8 @@ def held_readings(sc: Scenario, ctrl) -> dict[str, dict[str, float]]:
 def undercompensated(sc: Scenario, ctrl) -> dict[str, dict[str, float]]:
     """group -> {"sensor_s", "compensated_s"} where the sensor's delay exceeds what the
     controller's design spans (:meth:`Controller.compensated_delays`) by over half a step:
-    possible only where [controller] sets ``delay_steps``, ``crane_delay_steps`` or
-    ``taps_delay_s`` itself."""
+    possible only where [controller] sets ``design_delay_s``, ``delay_steps``,
+    ``crane_delay_steps`` or ``taps_delay_s`` itself."""
     sensed = delays(sc)
     return {
         g: {"sensor_s": sensed[g], "compensated_s": tau}

@@ -247,8 +247,8 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
                 f"{g} {h['sensor_s']:g} s late, compensated {h['compensated_s']:g} s"
                 for g, h in short.items()
             )
-            + " ([controller] sets delay_steps, crane_delay_steps or taps_delay_s; left out, "
-            "each follows [sensors])"
+            + " ([controller] sets design_delay_s, delay_steps, crane_delay_steps or "
+            "taps_delay_s; left out, each follows [sensors])"
         )
     late = {g: d for g, d in scn.delays(sc).items() if d >= sc.t_final}
     if late and controller.name != "none":
