@@ -1130,11 +1130,6 @@ def make_controller(sc: Scenario, override: str | None = None):
     dsg = design(sc)
     if design_delay is not None:  # the design's delay on every channel, not [sensors]'
         _check_seconds(f"[controller] {DESIGN_DELAY} = {toml_value(design_delay)}", design_delay)
-        if not {"delay_steps", "crane_delay_steps"} & static_names:
-            raise ScenarioError(
-                f"[controller] {DESIGN_DELAY} = {toml_value(design_delay)}: type = {typ!r} "
-                "compensates no delay"
-            )
         dsg = dataclasses.replace(dsg, delays={g: float(design_delay) for g in dl.GROUPS})
     d = dsg.delays
     if (
@@ -1155,6 +1150,11 @@ def make_controller(sc: Scenario, override: str | None = None):
     if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
         static["u_limit"] = float(u_max)  # the controller knows its actuator's limit
     ctrl = _controller_call(lambda: cls(**static).designed(dsg))
+    if design_delay is not None and design_delay > 0 and not ctrl.compensated_delays(sc.dt):
+        what = f"predict = {ctrl.predict!r}" if hasattr(ctrl, "predict") else f"type = {typ!r}"
+        raise ScenarioError(
+            f"[controller] {DESIGN_DELAY} = {toml_value(design_delay)}: {what} compensates no delay"
+        )
     if taps_delay is not None and not getattr(ctrl, "n_taps", 0):
         raise ScenarioError(
             f"[controller] {TAPS_DELAY} = {toml_value(taps_delay)}: this law has no FIR taps "

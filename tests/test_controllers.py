@@ -658,7 +658,9 @@ def test_a_design_for_the_longest_delay_serves_every_shorter_one():
     assert any("holds the rope readings (1 s late) to 1.2 s" in n for n in runs["1.0"][1])
     for table, message in (
         ({"type": "pd"}, "design_delay_s = 1.2: type = 'pd' compensates no delay"),
-        ({"type": "smc"}, None),
+        ({"type": "smc"}, "design_delay_s = 1.2: predict = 'none' compensates no delay"),
+        ({"type": "smc", "predict": "harmonic"}, None),
+        ({"type": "fir"}, None),
     ):
         sc = scn.Scenario("t", {"controller": {**table, **design}})
         if message is None:
@@ -667,7 +669,8 @@ def test_a_design_for_the_longest_delay_serves_every_shorter_one():
             with pytest.raises(scn.ScenarioError, match=r"^\[controller\] " + message):
                 scn.make_controller(sc)
     for bad, why in ((-1.0, "must be >= 0"), ("1.2", "must be a number")):
-        sc = scn.Scenario("t", {"controller": {"type": "smc", "design_delay_s": bad}})
+        table = {"type": "smc", "predict": "harmonic", "design_delay_s": bad}
+        sc = scn.Scenario("t", {"controller": table})
         with pytest.raises(scn.ScenarioError, match=r"^\[controller\] design_delay_s = .*" + why):
             scn.make_controller(sc)
 
