@@ -716,6 +716,11 @@ def test_tuned_fir_taps_predict_over_the_delay_they_were_tuned_for():
     unpinned, said = _js9_run({"delay": 0.5}, shipped | {"crane_delay_steps": 500})
     assert not any("holds" in n for n in said), said
     assert unpinned[key] > 3 * design[key], (unpinned[key], design[key])
+    # the model-based laws' fir predictor gives the taps' reason for its crane-tip hold
+    taps_reason = SMC(predict="fir", delay_steps=500).hold_reason("crane")
+    assert taps_reason.startswith("the delay its taps predict over ([controller] taps_delay_s")
+    assert SMC(predict="harmonic").hold_reason("crane").startswith("the delay its predictor")
+    assert SMC(predict="fir").hold_reason("rope") == SMC().hold_reason("rope")
     # a staler sensor than the taps' delay is noted, naming the key that pins it
     _, said = _js9_run({"delay": 1.0}, shipped | {"taps_delay_s": 0.5}, t_final=12.0)
     assert any("crane 1 s late, compensated 0.5 s" in n and "taps_delay_s" in n for n in said)

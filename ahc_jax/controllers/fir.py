@@ -207,6 +207,12 @@ class FIRState(NamedTuple):
     wdd: jax.Array
 
 
+#: why FIR taps hold a fresher crane-tip reading (``type = "fir"``, ``predict = "fir"``)
+TAPS_HOLD = (
+    "the delay its taps predict over ([controller] taps_delay_s, which `ahc tune` writes "
+    "beside the taps it tuned; taps for a fresher reading are tuned with it, or designed: "
+    "taps = 'wiener')"
+)
 #: why the FIR law holds a fresher winch reading (:meth:`FIRFeedforward.reading_delays`)
 ROPE_TOP_HOLD = (
     "as late as the crane tip, so that the pull-back's rope top r_w ψ + w is of one instant "
@@ -269,13 +275,7 @@ class FIRFeedforward(Controller):
         return out
 
     def hold_reason(self, group):
-        if group != "crane":
-            return ROPE_TOP_HOLD
-        return (
-            "the delay its taps predict over ([controller] taps_delay_s, which `ahc tune` "
-            "writes beside the taps it tuned; taps for a fresher reading are tuned with it, or "
-            "designed: taps = 'wiener')"
-        )
+        return TAPS_HOLD if group == "crane" else ROPE_TOP_HOLD
 
     def designed(self, design: Design) -> FIRFeedforward:
         """Checks the sampling against the control period; ``tune_basis = "whitened"``: the

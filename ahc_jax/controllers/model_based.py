@@ -47,6 +47,7 @@ from .base import (
     tap_line,
 )
 from .fir import (
+    TAPS_HOLD,
     check_fir_start,
     check_tune_basis,
     designed_taps,
@@ -262,6 +263,11 @@ class ModelBased(Controller):
         if self.compensating:
             out |= {"rope": self.delay_steps * dt, "winch": self.delay_steps * dt}
         return out
+
+    def hold_reason(self, group):
+        if group == "crane" and self.predict == "fir":
+            return TAPS_HOLD
+        return super().hold_reason(group)
 
     def init(self, params, plant, dt):
         return ModelState(pl.rest_state(plant.equivalent_mass.dtype), self._transition(plant, dt))
