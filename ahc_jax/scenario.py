@@ -326,35 +326,32 @@ def named_files(raw: dict) -> list[tuple[str, str]]:
         table = raw.get(section)
         if isinstance(table, dict) and _names_file(section, key, table.get(key)):
             out.append((f"{section}.{key}", table[key]))
-    for i, law in enumerate(_sweep_laws(raw)):
-        if _law_file(law):
-            out.append((f"sweep.controllers[{i}].{MODULE}", law[MODULE]))
+    for i, law in enumerate(_sweep_laws(raw)):  # each table as a [controller] of its own
+        if isinstance(law, dict):
+            out += [
+                (f"sweep.controllers[{i}].{MODULE}", p) for _, p in named_files({"controller": law})
+            ]
     return out
-
-
-def _law_file(law) -> bool:
-    """Whether a [sweep] controllers entry is a table whose ``module`` names a file."""
-    return isinstance(law, dict) and _names_file("controller", MODULE, law.get(MODULE))
 
 
 def rebase(raw: dict, src_dir: Path, dst_dir: Path) -> dict:
     """``raw`` with its relative file paths (:func:`named_files`), read from src_dir, made
     relative to dst_dir."""
-
-    def moved(path: str) -> str:
-        p = Path(path)
-        return path if p.is_absolute() else os.path.relpath(src_dir / p, dst_dir)
-
     if src_dir == dst_dir:
         return raw
     for section, key in PATH_KEYS:
         table = raw.get(section)
-        if isinstance(table, dict) and _names_file(section, key, table.get(key)):
-            raw = raw | {section: table | {key: moved(table[key])}}
-    laws = _sweep_laws(raw)
-    if any(map(_law_file, laws)):
-        laws = [c | {MODULE: moved(c[MODULE])} if _law_file(c) else c for c in laws]
-        raw = raw | {"sweep": raw["sweep"] | {"controllers": laws}}
+        if not (isinstance(table, dict) and _names_file(section, key, table.get(key))):
+            continue
+        if not Path(table[key]).is_absolute():
+            raw = raw | {section: table | {key: os.path.relpath(src_dir / table[key], dst_dir)}}
+    laws = _sweep_laws(raw)  # each table as a [controller] of its own
+    moved_laws = [
+        rebase({"controller": c}, src_dir, dst_dir)["controller"] if isinstance(c, dict) else c
+        for c in laws
+    ]
+    if moved_laws != laws:
+        raw = raw | {"sweep": raw["sweep"] | {"controllers": moved_laws}}
     return raw
 
 

@@ -133,7 +133,7 @@ class Objective:
     spread: tuple = ()
     # a mix of true delays (scn.delay_mixture): the delay lines (SimSpec, SensorParams) the
     # controller, its design the scenario's, reads through; member m on line (m div S·P) mod D
-    # (:meth:`delay_index`); (): the scenario's [sensors]
+    # (:meth:`mix_index`); (): the scenario's [sensors]
     delays: tuple = ()
 
     @property
@@ -150,9 +150,12 @@ class Objective:
         ensemble's size (and each device's share of it) is a multiple of it."""
         return self.n_seas * self.n_plants * max(1, len(self.delays))
 
-    def delay_index(self, n: int) -> np.ndarray:
-        """The true delay (of :attr:`delays`) of each of n members: (m div S·P) mod D."""
-        return (np.arange(n) // (self.n_seas * self.n_plants)) % max(1, len(self.delays))
+    def mix_index(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(sea state, plant, true delay) of each of n members: m mod S, (m div S) mod P
+        (:func:`scenario.mixture_index`) and (m div S·P) mod D."""
+        seas, plants = scn.mixture_index(n, self.n_seas, self.n_plants)
+        inner = self.n_seas * self.n_plants
+        return seas, plants, (np.arange(n) // inner) % max(1, len(self.delays))
 
     def batched(self, k: int) -> Objective:
         """This objective for use under a vmap of ``k`` θ (SimSpec.batch): the same values,
@@ -230,7 +233,7 @@ class Objective:
         return self.loss.member(res.metrics, res.status, fail_loss), res
 
     def _over_delays(self, run, plant, model, waves, keys):
-        """The rollout result of each member on its true delay (:meth:`delay_index`): the
+        """The rollout result of each member on its true delay (:meth:`mix_index`): the
         members of each delay line run together, and their results go back in member order."""
         n, d, inner = keys.shape[0], len(self.delays), self.n_seas * self.n_plants
         assert n % (d * inner) == 0, (n, d, inner)
@@ -264,7 +267,7 @@ class Objective:
             mine = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)), b.plant)
         else:
             assert n % self.mix == 0, (n, self.mix)
-            _, which = scn.mixture_index(n, self.n_seas, self.n_plants)
+            _, which, _ = self.mix_index(n)
             mine = jax.tree.map(lambda a: a[which], self.plants)
         if self.spread:
             draw = lambda p, k: pl.drawn(p, jax.random.fold_in(k, 2), self.spread)  # noqa: E731
@@ -373,27 +376,31 @@ def make_objective(
             f"[tune] '{first}': prices the start-up, the run before [sim] t_eval_start, and "
             f"t_eval_start = {float(b.window.t_start):g} leaves none"
         )
-    options = dict(record=False, smooth_max=loss.needs_smooth_max, startup=loss.needs_startup)
-    true_delays = (
-        []
-        if delays is None
-        else scn.delay_mixture(sc, b.controller, delays, "[tune] delays", **options)
-    )
-
-    def truncated(spec):
-        if truncate_s <= 0:
-            return spec
-        blocks = max(1, int(round(truncate_s / (sc.dt * spec.layout.block))))
-        return dataclasses.replace(spec, truncate_blocks=blocks)
-
-    b.spec = truncated(b.spec)
-    lines = tuple((truncated(spec), sens) for spec, sens in true_delays)
+    b.spec = _truncated(b.spec, sc.dt, truncate_s)
+    lines = () if delays is None else delay_lines(sc, b.controller, loss, delays, "[tune] delays")
+    lines = tuple((_truncated(spec, sc.dt, truncate_s), sens) for spec, sens in lines)
     pm = make_param_map(b.controller, b.ctrl_params, param_names, bounds)
     mesh = sh.member_mesh(devices) if devices is not None and len(devices) > 1 else None
     seas = scn.sea_mixture(sc, sea_states, "[tune] sea_states") if sea_states is not None else None
     plant_mix = scn.plant_mixture(sc, plants, "[tune] plants") if plants is not None else None
     spread = tuple(plant_spread)
     return Objective(sc, b, pm, loss, int(n_members), mesh, seas, plant_mix, spread, lines)
+
+
+def delay_lines(sc: scn.Scenario, ctrl, loss: LossSpec, variants, where: str) -> tuple:
+    """The true delays ``variants`` (:func:`scenario.delay_mixture`) as the delay lines an
+    objective of ``loss`` runs through (unrecorded, with the smooth max and the start-up its
+    terms ask for), the controller ``ctrl``'s design kept."""
+    options = dict(record=False, smooth_max=loss.needs_smooth_max, startup=loss.needs_startup)
+    return tuple(scn.delay_mixture(sc, ctrl, variants, where, **options))
+
+
+def _truncated(spec: ro.SimSpec, dt: float, truncate_s: float) -> ro.SimSpec:
+    """``spec`` with its gradient cut every ``truncate_s`` (whole blocks; 0: not cut)."""
+    if truncate_s <= 0:
+        return spec
+    blocks = max(1, int(round(truncate_s / (dt * spec.layout.block))))
+    return dataclasses.replace(spec, truncate_blocks=blocks)
 
 
 #: ``gradient = "auto"``: forward mode for at most this many parameters, reverse beyond. A rule

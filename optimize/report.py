@@ -20,6 +20,7 @@ from ahc_jax import simulate_cmd as simc
 from ahc_jax.metrics import STARTUP_SLACK
 
 from .baselines import METHOD_LABELS
+from .objective import delay_lines
 
 #: result.json's metrics of the tuned parameters on the first held-out member
 TUNED_RUN_KEYS = (
@@ -233,13 +234,11 @@ def plant_margins(obj, names, seed: int, n: int, fail_loss: float):
     # (on the scenario's delay line: a [tune] delays mix does not apply either)
     probe = dataclasses.replace(obj, plants=stacked, spread=(), delays=())
     sensed = scn.delays(obj.sc)
-    options = dict(record=False, smooth_max=obj.loss.needs_smooth_max)
-    options["startup"] = obj.loss.needs_startup
     scaled = [{f"delay_{g}": d * f for g, d in sensed.items()} for f in PLANT_FACTORS]
     lines = (
-        scn.delay_mixture(obj.sc, b.controller, scaled, "delay margins", **options)
+        delay_lines(obj.sc, b.controller, obj.loss, scaled, "delay margins")
         if scn.DELAY in names
-        else []
+        else ()
     )
     late = [dataclasses.replace(obj, plants=None, spread=(), delays=(line,)) for line in lines]
     seas = obj.n_seas

@@ -855,15 +855,14 @@ RECENT_KEPT = 4
 
 
 def _by_mixes(f: _Fixed, **member_losses) -> dict:
-    """result.json's ``heldout_by_sea_state`` and ``heldout_by_plant`` (those of the mixes
-    set): the held-out losses per member (by name, e.g. initial=, final=) averaged over each
-    of ``[tune] sea_states`` and of ``[tune] plants``."""
+    """result.json's ``heldout_by_sea_state``, ``heldout_by_plant`` and
+    ``heldout_by_true_delay`` (those of the mixes set): the held-out losses per member (by
+    name, e.g. initial=, final=) averaged over each table of ``[tune] sea_states``,
+    ``plants`` and ``delays``."""
     c = f.c
-    seas, plants, delays = c.sea_states or [], c.plants or [], c.delays or []
-    which = scn.mixture_index(c.heldout_members, len(seas) or 1, len(plants) or 1)
-    which += (f.obj.delay_index(c.heldout_members),)
+    tables_of = (c.sea_states or [], c.plants or [], c.delays or [])
+    which = f.obj.mix_index(c.heldout_members)
     out = {}
-    tables_of = (seas, plants, delays)
     for (mix, label), tables, w in zip(report.MIXES.items(), tables_of, which, strict=True):
         if tables:
             out[f"heldout_by_{label}"] = report.by_mix(mix, tables, w, member_losses, f.fail_loss)

@@ -1307,14 +1307,14 @@ def test_a_mix_of_true_delays_runs_each_member_on_its_delay_under_the_nominal_de
     delays = [{"delay": 0.3}, {"delay": 0.5}, {"delay_crane": 0.1}]
     obj = make_objective(sc, None, None, 6, sea_states=seas, delays=delays)
     assert obj.mix == 6
-    np.testing.assert_array_equal(obj.delay_index(6), [0, 0, 1, 1, 2, 2])
+    np.testing.assert_array_equal(obj.mix_index(6)[2], [0, 0, 1, 1, 2, 2])
     theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
     key = jax.random.key(5)
     mixed = np.asarray(jax.jit(lambda th: obj.per_member(th, key, 10.0)[0])(theta))
     waves, keys = obj.members(key, 6)
     design = {"delay_steps": 300, "crane_delay_steps": 300}  # the scenario's, pinned
     for d, over in enumerate(delays):
-        mine = np.flatnonzero(obj.delay_index(6) == d)
+        mine = np.flatnonzero(obj.mix_index(6)[2] == d)
         w = jax.tree.map(lambda a, i=mine: a[i], waves)
         for pinned in (True, False):
             true = sc.with_overrides(sensors=over, controller=design if pinned else {})
