@@ -117,7 +117,12 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="simulate one scenario (TOML file or built-in name)")
     s.add_argument("scenario", help=f"a scenario TOML file or a built-in name {_builtin()}")
-    s.add_argument("--controller", default=None, help="override [controller] type")
+    s.add_argument(
+        "--controller",
+        default=None,
+        help="override [controller] type (a fresh [controller] of that type; --set "
+        "controller.KEY=VALUE then sets its keys)",
+    )
     s.add_argument("--out", default="out/simulate", help=OUT)
     _settable(s)
 

@@ -467,12 +467,16 @@ def _put(table, path, value, where: str) -> dict:
     return table | {head: inner}
 
 
-def load(source: str | Path, settings=()) -> Scenario:
+def load(source: str | Path, settings=(), controller: str | None = None) -> Scenario:
     """A built-in scenario by name, or a TOML file path; a file's top-level ``extends = PATH``
     starts it from another scenario (:func:`merge`), whose own ``extends`` is followed too.
-    ``settings``: the command line's ``--set`` strings, on top (:func:`with_settings`).
-    ``raw`` is the merged scenario, so every output records what ran, not the chain."""
+    ``controller``: ``ahc simulate --controller``'s type, which starts [controller] afresh
+    (:func:`with_controller_type`) before the settings apply, so that ``--set controller.KEY``
+    sets a key of that type. ``settings``: the command line's ``--set`` strings, on top
+    (:func:`with_settings`). ``raw`` is the merged scenario, so every output records what
+    ran, not the chain."""
     raw, base, name = _load_raw(str(source), Path.cwd(), ())
+    raw = with_controller_type(Scenario(name, raw, base), controller).raw
     sc = Scenario(name, with_settings(raw, settings, Path.cwd(), base), base)
     validate(sc)
     return sc

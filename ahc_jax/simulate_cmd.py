@@ -158,8 +158,9 @@ def plot_run(path, arrays, reference=None, title=""):
 
 
 def main(args) -> int:
-    # --controller as the recorded [controller] too: metrics.json's meta says what ran
-    sc = scn.with_controller_type(scn.load(args.scenario, args.set), args.controller)
+    # --controller as the recorded [controller] too: metrics.json's meta says what ran; it
+    # starts [controller] afresh before the --set options, which then set that type's keys
+    sc = scn.load(args.scenario, args.set, controller=args.controller)
     b, res = run_scenario(sc)
     # the uncontrolled plant on the same wave: the plot's reference, and what tells a loop's
     # own oscillation from the wave's (oscillation.py)

@@ -252,6 +252,13 @@ def test_set_keys_on_the_command_line(tmp_path, monkeypatch):
     assert cli.main([*argv, "--out", str(tmp_path / "c")]) == 0
     m = json.loads((tmp_path / "c" / "metrics.json").read_text())
     assert m["meta"]["config"]["controller"] == {"type": "pd"} and m["max_abs_u"] > 0
+    # and the --sets set that type's keys (before, they were checked against the scenario's
+    # type = "none" and refused, or lost when --controller started the table afresh)
+    argv = ["simulate", "thesis-w1", "--set", "sim.t_final=2", "--controller", "smc"]
+    argv += ["--set", "controller.lam=3", "--set", "controller.predict=harmonic"]
+    assert cli.main([*argv, "--out", str(tmp_path / "s")]) == 0
+    m = json.loads((tmp_path / "s" / "metrics.json").read_text())
+    assert m["meta"]["config"]["controller"] == {"type": "smc", "lam": 3, "predict": "harmonic"}
 
 
 def test_unset_removes_a_key_the_file_sets(tmp_path, monkeypatch):
