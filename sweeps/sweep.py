@@ -627,6 +627,20 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
     return {**m, "dir": str(where)}
 
 
+def rope_output_laws(sc: scn.Scenario, cfg: dict, labels) -> list[str]:
+    """Those of the laws ``labels`` whose built controller regulates the rope extension
+    (``output = 'rope'``, the model-based laws' default), built on each law's first cell."""
+    first = {}
+    for cell in cells(cfg):
+        first.setdefault(cfg["controllers"][cell["controller"]][0], cell)
+    return [
+        label
+        for label in labels
+        if getattr(scn.make_controller(cell_scenario(sc, cfg, first[label]))[0], "output", None)
+        == "rope"
+    ]
+
+
 def main(args) -> int:
     sc = scn.load(args.config, args.set)
     if args.member is not None:
@@ -652,10 +666,11 @@ def main(args) -> int:
         {r["controller"] for r in rows if r["controller"] != "none" and r["eff_mean"] < 0}
     )
     if worse:
+        rope = rope_output_laws(sc, cfg, worse)
         print(
             f"  note: mean compensation efficiency < 0 (the payload heaves more than the crane "
-            f"tip) in some cells of {', '.join(worse)}; on a law's output = 'rope' (the "
-            f"model-based laws' default): {ROPE_OUTPUT_DRIFT}"
+            f"tip) in some cells of {', '.join(worse)}"
+            + (f"; {', '.join(rope)}: {ROPE_OUTPUT_DRIFT}" if rope else "")
         )
     for note in (
         amplified_note(rows),

@@ -742,3 +742,14 @@ def test_a_bad_plant_set_is_named_as_its_sweep_key(tmp_path):
     sc, cfg = parse([{"name": "nominal"}], {"module": "laws.py", "type": "feedforward"})
     for cell in swp.cells(cfg):
         assert swp.cell_scenario(sc, cfg, cell).raw["controller"]["module"] == "laws.py"
+
+
+def test_rope_output_note_names_only_the_laws_that_hold_the_rope(tmp_path):
+    """The sweep's note on a negative compensation efficiency explains the rope output's drift
+    only for the laws whose output is the rope extension (before, it was given for every law,
+    the feedforward, which has no output, included)."""
+    laws = ["feedforward", {"type": "smc", "name": "smc"}, {**SWEEP["controllers"][1]}]
+    sc = scn.load(_write(tmp_path, {**SWEEP, "controllers": laws}))
+    labels = ["feedforward", "smc", "pd-payload"]
+    assert sw.rope_output_laws(sc, sw.parse(sc), labels) == ["smc"]
+    assert sw.rope_output_laws(sc, sw.parse(sc), ["feedforward"]) == []
