@@ -630,7 +630,7 @@ def show_member(sc: scn.Scenario, out: Path, which: str) -> dict:
 def rope_output_laws(sc: scn.Scenario, cfg: dict, labels) -> list[str]:
     """Those of the laws ``labels`` whose built controller regulates the rope extension
     (``output = 'rope'``, the model-based laws' default), built on each law's first cell."""
-    first = {}
+    first: dict[str, dict] = {}
     for cell in cells(cfg):
         first.setdefault(cfg["controllers"][cell["controller"]][0], cell)
     return [
