@@ -98,6 +98,12 @@ def make_param_map(controller, params, names=None, bounds=None) -> ParamMap:
                 f"[tune] params: '{n}' is not a parameter of controller '{controller.name}' "
                 f"(its parameters: {', '.join(params._fields) or 'none'})"
             )
+        if np.size(getattr(params, n)) == 0:
+            # e.g. the taps of a model-based law whose predict is not "fir": nothing would move
+            raise ValueError(
+                f"[tune] params: '{n}' of controller '{controller.name}' is empty as it is "
+                f"configured, nothing to tune (its tunable parameters: {', '.join(tunable)})"
+            )
     if not names:
         raise ValueError(f"[tune] params: controller '{controller.name}' has nothing to tune")
     kinds = dict(controller.transforms())

@@ -588,6 +588,10 @@ def test_transforms_roundtrip_and_bounds():
     assert float(far.horizon) <= 2.0 and float(far.k) > 0
     with pytest.raises(ValueError, match=r"\[tune\] params: 'gain'"):
         make_param_map(b.controller, b.ctrl_params, ["gain"])
+    # the taps of a law that predicts without them: empty, one line (before, "tuned" to no
+    # effect, result.json holding taps = [])
+    with pytest.raises(ValueError, match=r"params: 'taps' of controller 'smc\+ngpc' is empty"):
+        make_param_map(b.controller, b.ctrl_params, ["k", "taps"])
     # smc+ngpc's blend: in [0, 1] by a logistic transform, so it is tuned when named and
     # started inside; its default 0 (the thesis's law) is refused by name
     assert "blend" not in make_param_map(b.controller, b.ctrl_params).names
