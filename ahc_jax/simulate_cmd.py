@@ -174,23 +174,33 @@ def main(args) -> int:
     out = Path(args.out)
     m = write_run(out, sc, b, res, reference=reference, extra_metrics=extra)
     print(f"[simulate] {sc.name} with {b.controller.name}: status {m['status']}")
-    for k in (
-        "max_abs_rope_extension",
-        "rms_rope_extension",
-        "max_abs_payload_heave",
-        "compensation_efficiency",
-        "min_tension",
-        "slack_fraction",
-        "max_abs_u",
-    ):
-        print(f"  {k:>28}: {m[k]:.6g}")
-    for k in ("efficiency_bound", "rope_extension_amplification"):
+    print_run(m, RUN_KEYS, out)
+    return 0
+
+
+#: the metrics ``ahc simulate`` prints (metrics.json holds them all)
+RUN_KEYS = (
+    "max_abs_rope_extension",
+    "rms_rope_extension",
+    "max_abs_payload_heave",
+    "compensation_efficiency",
+    "min_tension",
+    "slack_fraction",
+    "max_abs_u",
+    "efficiency_bound",
+    "rope_extension_amplification",
+)
+
+
+def print_run(m: dict, keys, out) -> None:
+    """The metrics ``keys`` of a written run that it has, its notes, and the files written in
+    ``out`` (:func:`write_run`): what ``ahc simulate`` and ``ahc sweep --member`` print."""
+    for k in keys:
         if k in m:
             print(f"  {k:>28}: {m[k]:.6g}")
     for note in m["notes"]:
         print(f"  note: {note}")
     print(f"  wrote {out}/trajectory.npz, metrics.json, plot.png")
-    return 0
 
 
 def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:

@@ -646,12 +646,8 @@ def main(args) -> int:
     if args.member is not None:
         m = show_member(sc, Path(args.out), args.member)
         print(f"[sweep] member {args.member}: status {m['status']}")
-        for k in ("rms_rope_extension", "rope_extension_amplification", "compensation_efficiency"):
-            if k in m:
-                print(f"  {k:>28}: {m[k]:.6g}")
-        for note in m["notes"]:
-            print(f"  note: {note}")
-        print(f"  wrote {m['dir']}/trajectory.npz, metrics.json, plot.png")
+        keys = ("rms_rope_extension", "rope_extension_amplification", "compensation_efficiency")
+        sim.print_run(m, keys, m["dir"])
         return 0
     cfg = parse(sc)
     fixed = fixed_channels_note(sc)
