@@ -33,12 +33,16 @@ def versions() -> dict[str, str]:
 #: :func:`ahc_jax.scenario.import_module`): the name as given -> the file and its sha256 (a
 #: dotted module: its file, where it has one)
 USER_MODULES: dict[str, dict[str, str]] = {}
+#: the gain sets read from files this process expanded ([controller] ``tuned = FILE.toml``,
+#: :func:`ahc_jax.scenario.expand_tuned`): the resolved file -> its sha256 and the table read
+GAIN_FILES: dict[str, dict[str, Any]] = {}
 
 
 def meta(config: dict[str, Any] | None = None, **extra) -> dict[str, Any]:
     """What every result file records: when, the command, the configuration, package
     versions, the device, the shipped gain sets the configuration names (their gains and
-    provenance as they were when it ran: ``tuned.toml`` can be regenerated later), and the
+    provenance as they were when it ran: ``tuned.toml`` can be regenerated later), the gain
+    sets read from files (``gain_files``: each file's sha256 and [controller] table), and the
     user's control-law modules imported (``controller_modules``: each file's sha256)."""
     import jax
 
@@ -52,6 +56,7 @@ def meta(config: dict[str, Any] | None = None, **extra) -> dict[str, Any]:
         "versions": versions(),
         "device": str(jax.devices()[0]),
         **({"gain_sets": sets} if sets else {}),
+        **({"gain_files": dict(GAIN_FILES)} if GAIN_FILES else {}),
         **({"controller_modules": dict(USER_MODULES)} if USER_MODULES else {}),
         **extra,
     }

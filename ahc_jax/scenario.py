@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
+import hashlib
 import math
 import os
 import tomllib
@@ -35,7 +36,7 @@ from .controllers.base import (
     leaf_names,
     transform_domain,
 )
-from .outputs import USER_MODULES, toml_value
+from .outputs import GAIN_FILES, USER_MODULES, toml_value
 
 
 class ScenarioError(ValueError):
@@ -134,30 +135,65 @@ def _gamma(section: str, v):
     return g
 
 
-def expand_tuned(table: dict, where: str) -> dict:
+#: [controller] ``tuned``: a shipped gain set's name, or a scenario file (``.toml``, e.g. the
+#: ``tuned.toml`` that ``ahc tune`` writes) whose [controller] is the set
+TUNED = "tuned"
+
+
+def expand_tuned(table: dict, where: str, base_dir: Path | None = None, chain=()) -> dict:
     """A controller table whose ``tuned = NAME`` names a gain set shipped in
-    ``ahc_jax/defaults/tuned.toml``: that set's controller table, with the table's other keys
+    ``ahc_jax/defaults/tuned.toml``, or ``tuned = FILE.toml`` a scenario file (relative to
+    ``base_dir``, the naming scenario's folder; its ``extends`` followed, its own ``tuned`` and
+    ``module`` read from its folder): that set's controller table, with the table's other keys
     on top (so a gain can still be overridden). The set's plant settings (e.g. the winch limit
     it was tuned under) are not applied: the scenario's [plant] stays the scenario's."""
-    if "tuned" not in table:
+    if TUNED not in table:
         return dict(table)
-    from .defaults import gain_sets
+    name = table[TUNED]
+    if _names_file("controller", TUNED, name):
+        base = _tuned_file(name, where, Path.cwd() if base_dir is None else base_dir, chain)
+    else:
+        from .defaults import gain_sets
 
-    name, sets = table["tuned"], gain_sets()
-    if not isinstance(name, str) or name not in sets:
-        raise ScenarioError(
-            f"{where} tuned = {name!r}: not a shipped gain set (use one of {', '.join(sets)})"
-        )
-    base = copy.deepcopy(sets[name]["controller"])  # the cached set stays as shipped
-    rest = {k: v for k, v in table.items() if k != "tuned"}
-    if rest.get("type", base["type"]) != base["type"]:
+        sets = gain_sets()
+        if not isinstance(name, str) or name not in sets:
+            raise ScenarioError(
+                f"{where} tuned = {name!r}: not a shipped gain set (use one of "
+                f"{', '.join(sets)}, or a scenario file FILE.toml, e.g. a tuned.toml of ahc tune)"
+            )
+        base = copy.deepcopy(sets[name]["controller"])  # the cached set stays as shipped
+    rest = {k: v for k, v in table.items() if k != TUNED}
+    if rest.get("type", base.get("type", "none")) != base.get("type", "none"):
         raise ScenarioError(
             f"{where} type = {rest['type']!r}: the gain set tuned = {name!r} is for "
-            f"type {base['type']!r} (set that type, or leave type out: the set gives it)"
+            f"type {base.get('type', 'none')!r} (set that type, or leave type out: the set gives it)"
         )
     overridden = {LEAF_ALIASES.get(k, k) for k in rest}  # `lambda = 2` overrides the set's lam
     overridden |= {SAME_SETTING[k] for k in rest if k in SAME_SETTING}
     return {k: v for k, v in base.items() if k not in overridden} | rest
+
+
+def _tuned_file(name: str, where: str, base_dir: Path, chain: tuple) -> dict:
+    """The [controller] of the scenario file ``name`` (``tuned = FILE.toml``), expanded (its
+    own ``tuned``) and with its relative paths read from ``base_dir``."""
+    outer, where = where, f"{where} tuned = {name!r}"
+    ident = str((base_dir / name).resolve())
+    if ident in chain:
+        loop = " -> ".join(Path(c).name for c in (*chain, ident))
+        raise ScenarioError(f"{where}: a cycle ({loop})")
+    if not Path(ident).is_file():
+        raise ScenarioError(f"{where}: no such file ({ident})")
+    try:
+        raw, here, _ = _load_raw(name, base_dir, ())
+    except ScenarioError as e:  # its TOML or its extends: named as the key that led there
+        raise ScenarioError(f"{where}: {e}") from None
+    table = raw.get("controller")
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}: the file has no [controller] section")
+    table = rebase({"controller": table}, here, base_dir)["controller"]
+    sha = hashlib.sha256(Path(ident).read_bytes()).hexdigest()
+    GAIN_FILES[ident] = {"sha256": sha, "controller": raw["controller"]}
+    return expand_tuned(table, outer, base_dir, (*chain, ident))
 
 
 def digest(sc: Scenario) -> str:
@@ -194,7 +230,7 @@ class Scenario:
     def section(self, s: str) -> dict:
         """A copy of section s; [controller] with a ``tuned`` gain set expanded."""
         d = dict(self.raw.get(s, {}))
-        return expand_tuned(d, "[controller]") if s == "controller" else d
+        return expand_tuned(d, "[controller]", self.base_dir) if s == "controller" else d
 
     @property
     def dtype(self):
@@ -272,8 +308,14 @@ def merge(base: dict, over: dict) -> dict:
 #: module that registers control laws of the user's own (:func:`import_module`)
 MODULE = "module"
 #: the (section, key)s that name a file, relative to the scenario's folder (a [controller]
-#: ``module`` only when it is a ``.py`` file, not a dotted module name)
-PATH_KEYS = (("wave", "path"), ("sweep", "scatter"), ("controller", MODULE))
+#: ``module`` only when it is a ``.py`` file, not a dotted module name; ``tuned`` only when it
+#: is a ``.toml`` file, not a shipped gain set's name)
+PATH_KEYS = (
+    ("wave", "path"),
+    ("sweep", "scatter"),
+    ("controller", MODULE),
+    ("controller", TUNED),
+)
 
 
 #: [controller] ``taps_delay_s``: the crane-tip delay [s] a law's FIR taps predict over (its
@@ -302,7 +344,7 @@ def _names_file(section: str, key: str, value) -> bool:
     """Whether ``value`` at ``[section] key`` names a file (:data:`PATH_KEYS`)."""
     if (section, key) not in PATH_KEYS or not isinstance(value, str):
         return False
-    return key != MODULE or value.endswith(".py")
+    return {MODULE: value.endswith(".py"), TUNED: value.endswith(".toml")}.get(key, True)
 
 
 def kept_module(table: dict) -> dict:
@@ -320,7 +362,8 @@ def _sweep_laws(raw: dict) -> list:
 
 def named_files(raw: dict) -> list[tuple[str, str]]:
     """(where, path) of each file ``raw`` names (:data:`PATH_KEYS`, and a [sweep] controllers
-    table's own ``module``), ``where`` e.g. "wave.path" or "sweep.controllers[1].module"."""
+    table's own ``module`` and ``tuned`` file), ``where`` e.g. "wave.path" or
+    "sweep.controllers[1].module"."""
     out = []
     for section, key in PATH_KEYS:
         table = raw.get(section)
@@ -329,7 +372,8 @@ def named_files(raw: dict) -> list[tuple[str, str]]:
     for i, law in enumerate(_sweep_laws(raw)):  # each table as a [controller] of its own
         if isinstance(law, dict):
             out += [
-                (f"sweep.controllers[{i}].{MODULE}", p) for _, p in named_files({"controller": law})
+                (f"sweep.controllers[{i}].{w.partition('.')[2]}", p)
+                for w, p in named_files({"controller": law})
             ]
     return out
 

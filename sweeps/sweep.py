@@ -173,7 +173,7 @@ def parse(sc: scn.Scenario) -> dict:
         if isinstance(c, str):
             c = dict(ctrl_section) if ctrl_section.get("type") == c else {"type": c}
         elif isinstance(c, dict):
-            c = scn.expand_tuned(c, "[sweep] controllers:")
+            c = scn.expand_tuned(c, "[sweep] controllers:", sc.base_dir)
             # a table's own module (else the scenario's [controller] one) registers its type
             scn.import_module(sc, c, f"[sweep] controllers[{i}]")
         if not isinstance(c, dict) or c.get("type") not in REGISTRY:

@@ -959,3 +959,66 @@ def test_a_sweep_controllers_table_imports_its_own_module_through_extends(tmp_pa
     err = capsys.readouterr().err.strip()
     assert err.startswith("ahc sweep: error: [sweep] controllers[0] module = '../A/gone.py'")
     assert len(err.splitlines()) == 1
+
+
+def test_tuned_names_a_gain_set_in_a_file(tmp_path, capsys):
+    """[controller] ``tuned = FILE.toml``: the [controller] of a scenario file (the tuned.toml
+    that ``ahc tune`` writes) as the gain set, the table's other keys on top, read from the
+    folder of the file that names it (also a [sweep] controllers table's, through ``extends``
+    from another folder); the file is in the digest and in meta (``gain_files``); a missing
+    file, one without [controller], a cycle, another type: one line naming the key (before,
+    only a shipped set's name was accepted)."""
+    (tmp_path / "A" / "run").mkdir(parents=True)
+    (tmp_path / "B").mkdir()
+    tuned = tmp_path / "A" / "run" / "tuned.toml"
+    tuned.write_text(
+        '# written by ahc tune\n[wave]\ntype = "jonswap"\n'
+        '[controller]\ntype = "smc"\noutput = "payload"\nlam = 2.5\nk = 0.2\n'
+    )
+    sc = scn.load(_toml(tmp_path / "A", '[controller]\ntuned = "run/tuned.toml"\nk = 0.7\n'))
+    assert sc.section("controller") == {"type": "smc", "output": "payload", "lam": 2.5, "k": 0.7}
+    # the file's own tuned (a shipped set) expanded under it
+    (tmp_path / "A" / "run" / "over.toml").write_text(
+        '[controller]\ntuned = "smc-payload-wiener-js9-delay"\nk = 0.4\n'
+    )
+    over = scn.load(_toml(tmp_path / "A", '[controller]\ntuned = "run/over.toml"\n', "o.toml"))
+    shipped = scn.expand_tuned({"tuned": "smc-payload-wiener-js9-delay"}, "")
+    assert over.section("controller") == shipped | {"k": 0.4}
+    # a sweep table, through extends from another folder
+    (tmp_path / "A" / "parent.toml").write_text(
+        '[wave]\ntype = "jonswap"\nhs = 3.0\ntp = 9.0\n[sensors]\ndelay = 0.5\n'
+        "[sim]\nt_final = 4.0\nt_eval_start = 2.0\n"
+        "[sweep]\nhs = [3.0]\ntp = [9.0]\ndelay = [0.5]\nn_members = 2\n"
+        'controllers = [{ name = "mine", tuned = "run/tuned.toml", lam = 3.0 }]\n'
+    )
+    child = tmp_path / "B" / "child.toml"
+    child.write_text('extends = "../A/parent.toml"\n')
+    csc = scn.load(str(child))
+    where = os.path.join("..", "A", "run", "tuned.toml")
+    assert csc.raw["sweep"]["controllers"][0]["tuned"] == where
+    from sweeps import sweep as sw
+
+    cfg = sw.parse(csc)
+    assert cfg["controllers"] == [
+        ("mine", {"type": "smc", "output": "payload", "k": 0.2, "lam": 3.0})
+    ]
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(child), "--out", str(out)]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["gain_files"][str(tuned.resolve())]["controller"]["lam"] == 2.5
+    before = scn.digest(csc)
+    tuned.write_text(tuned.read_text().replace("2.5", "2.6"))
+    assert scn.digest(csc) != before
+    (tmp_path / "A" / "run" / "self.toml").write_text('[controller]\ntuned = "self.toml"\n')
+    for text, needle in (
+        ('tuned = "run/gone.toml"', "tuned = 'run/gone.toml': no such file"),
+        ('tuned = "parent.toml"', "tuned = 'parent.toml': the file has no [controller] section"),
+        ('tuned = "run/self.toml"', "a cycle (self.toml -> self.toml)"),
+        ('tuned = "run/tuned.toml"\ntype = "pd"', "type = 'pd': the gain set tuned = "),
+    ):
+        bad = _toml(tmp_path / "A", f"[controller]\n{text}\n[sim]\nt_final = 1.0\n", "bad.toml")
+        capsys.readouterr()
+        assert cli.main(["simulate", bad, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("ahc simulate: error: [controller]") and needle in err, err
+        assert len(err.splitlines()) == 1
