@@ -1074,7 +1074,8 @@ def import_module(sc: Scenario, table: dict | None = None, where: str = "[contro
     import importlib.util
     import sys
 
-    name = (sc.raw.get("controller", {}) if table is None else table).get(MODULE)
+    # the expanded table: a gain set read from a file (tuned = FILE.toml) brings its module
+    name = (sc.section("controller") if table is None else table).get(MODULE)
     if name is None:
         return
     where = f"{where} {MODULE} = {toml_value(name)}"

@@ -1009,6 +1009,19 @@ def test_tuned_names_a_gain_set_in_a_file(tmp_path, capsys):
     before = scn.digest(csc)
     tuned.write_text(tuned.read_text().replace("2.5", "2.6"))
     assert scn.digest(csc) != before
+    # a law of the user's own: the file's module, read from the file's folder, is imported
+    (tmp_path / "A" / "run" / "law.py").write_text(
+        "from dataclasses import dataclass\nfrom typing import ClassVar\n"
+        "from ahc_jax.controllers import REGISTRY\n"
+        "from ahc_jax.controllers.basic import Feedforward\n\n\n"
+        "@dataclass(frozen=True)\nclass FileFF(Feedforward):\n"
+        '    name: ClassVar[str] = "file_ff"\n\n\nREGISTRY[FileFF.name] = FileFF\n'
+    )
+    (tmp_path / "A" / "run" / "own.toml").write_text(
+        '[controller]\ntype = "file_ff"\nmodule = "law.py"\n'
+    )
+    own = scn.load(_toml(tmp_path / "B", '[controller]\ntuned = "../A/run/own.toml"\n', "w.toml"))
+    assert scn.make_controller(own)[0].name == "file_ff"
     (tmp_path / "A" / "run" / "self.toml").write_text('[controller]\ntuned = "self.toml"\n')
     for text, needle in (
         ('tuned = "run/gone.toml"', "tuned = 'run/gone.toml': no such file"),
