@@ -150,7 +150,7 @@ def expand_tuned(table: dict, where: str, base_dir: Path | None = None, chain=()
     if TUNED not in table:
         return dict(table)
     name = table[TUNED]
-    if _names_file("controller", TUNED, name):
+    if names_gain_file(table):
         base = _tuned_file(name, where, Path.cwd() if base_dir is None else base_dir, chain)
     else:
         from .defaults import gain_sets
@@ -278,12 +278,17 @@ def _read(src: str, where: str) -> tuple[str, Path, str]:
 
 
 def _section_type(section: str, table: dict) -> str | None:
-    """The type a [wave] or [controller] table stands for (its default where it names none;
-    None for a controller that takes its type from a ``tuned`` gain set, or another section)."""
+    """The type a [wave] or [controller] table stands for (its default where it names none; a
+    shipped ``tuned`` gain set's own type; None for a gain set read from a file, which is
+    known only where its folder is, or another section)."""
     if section == "wave":
         return table.get("type", "regular")
     if section == "controller":
-        return table.get("type", None if "tuned" in table else "none")
+        if "type" in table or TUNED not in table:
+            return table.get("type", "none")
+        from .defaults import gain_sets
+
+        return gain_sets().get(str(table[TUNED]), {}).get("controller", {}).get("type")
     return None
 
 
@@ -291,13 +296,16 @@ def merge(base: dict, over: dict) -> dict:
     """``over``'s sections on top of ``base``'s, key by key (a key's value, an inline table
     too, replaces the base's whole). A [wave] or [controller] that names a ``type`` other than
     the base's replaces that section whole: the base's keys belong to the other type (a
-    [controller] ``module``, where types come from, is kept)."""
+    [controller] ``module``, where types come from, is kept). So does a [controller] that
+    names another ``tuned`` gain set: the base's gains would override the set's."""
     out = {s: dict(v) if isinstance(v, dict) else v for s, v in base.items()}
     for s, v in over.items():
         b = out.get(s)
         if not (isinstance(v, dict) and isinstance(b, dict)):
             out[s] = v
-        elif "type" in v and _section_type(s, b) not in (None, v["type"]):
+        elif ("type" in v and _section_type(s, b) not in (None, v["type"])) or (
+            s == "controller" and TUNED in v and v[TUNED] != b.get(TUNED)
+        ):
             out[s] = kept_module(b) | v
         else:
             out[s] = b | v
@@ -345,6 +353,11 @@ def _names_file(section: str, key: str, value) -> bool:
     if (section, key) not in PATH_KEYS or not isinstance(value, str):
         return False
     return {MODULE: value.endswith(".py"), TUNED: value.endswith(".toml")}.get(key, True)
+
+
+def names_gain_file(table: dict) -> bool:
+    """Whether the controller ``table`` takes its gain set from a file (``tuned = FILE.toml``)."""
+    return _names_file("controller", TUNED, table.get(TUNED))
 
 
 def kept_module(table: dict) -> dict:

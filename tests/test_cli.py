@@ -171,6 +171,18 @@ def test_extends_starts_a_scenario_from_another(tmp_path):
     child = _toml(tmp_path, f'extends = "{gs}"\n[controller]\ntype = "smc"\neta = 2.0\n', "c.toml")
     ctrl = scn.load(child).raw["controller"]
     assert ctrl == {"tuned": "smc-payload-wiener-js9-delay", "type": "smc", "eta": 2.0}
+    # ... and another type than the set's starts afresh too, as does naming a gain set over a
+    # table of gains (before, the parent's lam and k overrode the set's, silently)
+    child = _toml(tmp_path, f'extends = "{gs}"\n[controller]\ntype = "pd"\n', "c2.toml")
+    assert scn.load(child).section("controller") == {"type": "pd"}
+    harmonic = "smc-payload-harmonic-js9-delay"
+    sea = '[wave]\ntype = "jonswap"\n'
+    child = _toml(
+        tmp_path, f'extends = "base.toml"\n{sea}[controller]\ntuned = "{harmonic}"\n', "c3.toml"
+    )
+    assert scn.load(child).section("controller") == scn.expand_tuned({"tuned": harmonic}, "")
+    sets = ["wave.type=jonswap", f"controller.tuned={harmonic}"]
+    assert scn.load(tmp_path / "base.toml", sets).raw["controller"] == {"tuned": harmonic}
 
 
 @pytest.mark.parametrize(
@@ -977,6 +989,11 @@ def test_tuned_names_a_gain_set_in_a_file(tmp_path, capsys):
     )
     sc = scn.load(_toml(tmp_path / "A", '[controller]\ntuned = "run/tuned.toml"\nk = 0.7\n'))
     assert sc.section("controller") == {"type": "smc", "output": "payload", "lam": 2.5, "k": 0.7}
+    from optimize.report import tuned_scenario
+
+    # ahc tune's tuned.toml holds the set whole: it does not change with the file it came from
+    written = tuned_scenario(sc, {"lam": 2.0}, tmp_path / "t")["controller"]
+    assert written == {"type": "smc", "output": "payload", "lam": 2.0, "k": 0.7}
     # the file's own tuned (a shipped set) expanded under it
     (tmp_path / "A" / "run" / "over.toml").write_text(
         '[controller]\ntuned = "smc-payload-wiener-js9-delay"\nk = 0.4\n'
