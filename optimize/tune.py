@@ -487,7 +487,8 @@ def _checkpoint(ck_path: Path, resume: bool, digest: str, theta0, say) -> dict |
     ck = dict(np.load(ck_path, allow_pickle=False))
     if str(ck["digest"]) != digest:
         raise scn.ScenarioError(
-            f"--resume: {ck_path} was written for a different CONFIG (or --set); use another --out"
+            f"--resume: {ck_path} was written for a different CONFIG (or --set, or a file it "
+            "names: a wave record, a gain set's file, a law's module); use another --out"
         )
     if not np.array_equal(ck["thetas"][0], np.asarray(theta0)):
         # the same CONFIG, another start in θ: the tuner's coordinates (e.g. the FIR taps'
