@@ -116,6 +116,18 @@ def save_figure(fig, path: Path) -> None:
     _atomic_bytes(Path(path), buf.getvalue())
 
 
+def percent(fraction: float) -> str:
+    """A fraction as a percentage for a note, without the rounding that would hide what it
+    says: one decimal, but two significant digits below 0.1 % (a rope slack for 3 samples of
+    3.6e6 is "8.3e-05", not "0.0") and three decimals just under 100 %."""
+    v = 100 * float(fraction)
+    if 0 < v < 0.1:
+        return f"{v:.2g}"
+    if 99.9 < v < 100:
+        return f"{v:.3f}"
+    return f"{v:.1f}"
+
+
 def toml_value(v, literal: bool = True) -> str:
     """``v`` as TOML writes it (``true``, ``'text'``, ``[1.0, false]``, ``{ a = 1 }``): the
     values error messages quote back to a user. ``literal``: a string as a literal string

@@ -212,17 +212,17 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
     out = []
     if m["slack_fraction"] > 0:
         out.append(
-            f"the rope goes slack (tension <= 0) {100 * m['slack_fraction']:.1f} % of the time"
+            f"the rope goes slack (tension <= 0) {io.percent(m['slack_fraction'])} % of the time"
             + (" — the linear rope model lets it push" if scn.rope_model(sc) == "linear" else "")
         )
     if m.get("saturation_fraction", 0) > 0:
         out.append(
-            f"the command exceeds the winch limit {100 * m['saturation_fraction']:.1f} % "
+            f"the command exceeds the winch limit {io.percent(m['saturation_fraction'])} % "
             "of the time (the winch runs at its limit then)"
         )
     if m.get(STARTUP_SLACK, 0) > 0:
         out.append(
-            f"the rope goes slack {100 * m[STARTUP_SLACK]:.1f} % of the time before [sim] "
+            f"the rope goes slack {io.percent(m[STARTUP_SLACK])} % of the time before [sim] "
             f"t_eval_start = {scn.eval_start(sc):g} s, which the window's metrics do not "
             f"count ({STARTUP_SLACK}): {startup_cause(sc)}"
         )

@@ -149,7 +149,7 @@ def margins(obj, heldout_losses, theta, loss: float, fail_loss: float) -> tuple[
                 f"{tuned_is} {'has' if scalar else 'have'} little margin: "
                 f"{_moved(name, own, worst)} alone raises the held-out loss "
                 f"{worst['ratio']:.3g}x ({loss:.5g} -> {worst['heldout_loss']:.5g}"
-                + (f"; {100 * failed:.0f} % of the members diverge" if failed else "")
+                + (f"; {io.percent(failed)} % of the members diverge" if failed else "")
                 + ") (result.json: margins)"
             )
         best = min(near, key=lambda r: r["ratio"], default=None)

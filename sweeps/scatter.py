@@ -227,19 +227,19 @@ def summary(sc: Scatter, rows: list[dict]) -> list[str]:
         extra += "" if r["gamma"] == "dnv" else f", gamma {r['gamma']}"
         lines.append(
             f"[sweep] operability over '{sc.path}': {r['controller']}{extra}, delay "
-            f"{r['delay_s']:g} s: {100 * r['operability']:.1f} % of the time"
+            f"{r['delay_s']:g} s: {io.percent(r['operability'])} % of the time"
         )
     off = 1 - max(r["on_grid"] for r in rows)
     if off > 1e-12:
         lines.append(
-            f"  note: {100 * off:.1f} % of the scatter diagram's probability lies off the grid "
+            f"  note: {io.percent(off)} % of the scatter diagram's probability lies off the grid "
             "and counts as not operable, so these figures are lower bounds (operability.csv: "
             "on_grid)"
         )
     between = max(r["between_nodes"] for r in rows)
     if between > 1e-12:
         lines.append(
-            f"  note: {100 * between:.1f} % of the scatter diagram's probability lies between "
+            f"  note: {io.percent(between)} % of the scatter diagram's probability lies between "
             "the grid's nodes and passes only where every node around it passes "
             "(operability.csv: between_nodes; [sweep] scatter_match = 'exact' counts it as not "
             "operable instead)"
@@ -252,7 +252,7 @@ def summary(sc: Scatter, rows: list[dict]) -> list[str]:
     steep = max(r["breaking"] for r in rows)
     if steep > 0:
         lines.append(
-            f"  note: {100 * steep:.1f} % of the scatter diagram's probability is on sea states "
+            f"  note: {io.percent(steep)} % of the scatter diagram's probability is on sea states "
             "steeper than DNV-RP-C205's limit (operability.csv: breaking)"
         )
     return lines

@@ -709,7 +709,7 @@ def _worst_cells(rows, column: str, more=lambda i, r: "") -> str | None:
     if not hit:
         return None
     return "; ".join(
-        f"{c}: {r[column]:.0%} of the members at Hs {r['hs']:g} Tp {r['tp']:g} delay "
+        f"{c}: {io.percent(r[column])} % of the members at Hs {r['hs']:g} Tp {r['tp']:g} delay "
         f"{r['delay_s']:g} s{more(i, r)}"
         for c, (i, r) in sorted(hit.items())
     )

@@ -1052,3 +1052,13 @@ def test_tuned_names_a_gain_set_in_a_file(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert err.startswith("ahc simulate: error: [controller]") and needle in err, err
         assert len(err.splitlines()) == 1
+
+
+def test_percent_in_notes_keeps_what_rounding_would_hide():
+    """The notes' percentages (outputs.percent): a slack rope for a few samples of an hour's
+    run reads 8.3e-05 %, not 0.0 % (seen on a 3600 s run), and 99.97 % not 100.0 %."""
+    from ahc_jax import outputs as io
+
+    assert io.percent(3 / 3.6e6) == "8.3e-05"
+    assert io.percent(0.229) == "22.9" and io.percent(0.0) == "0.0" and io.percent(1.0) == "100.0"
+    assert io.percent(0.9997) == "99.970" and io.percent(0.001) == "0.1"

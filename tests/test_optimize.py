@@ -830,7 +830,7 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
         tn.tune(sc, moved, resume=True, progress=False)
     # ... and so is another scenario's (the same file run with another --set)
     raw = scn.with_settings(sc.raw, ["tune.seed=5"], tmp_path, tmp_path)
-    with pytest.raises(scn.ScenarioError, match=r"different CONFIG \(or --set\)"):
+    with pytest.raises(scn.ScenarioError, match=r"different CONFIG \(or --set, or a file it names"):
         tn.tune(scn.Scenario(sc.name, raw, sc.base_dir), tmp_path / "killed", True, False)
     resumed = tn.tune(sc, tmp_path / "killed", resume=True, progress=False)
     assert resumed["params"] == full["params"]
@@ -954,7 +954,7 @@ def test_margins_scale_each_parameter_alone_and_warn_of_an_edge():
     assert kd[3]["ratio"] == pytest.approx(1.25) and kd[1]["ratio"] == pytest.approx(1.0625)
     assert len(warnings) == 1 and warnings[0].startswith("the tuned kp = 2 has little margin")
     assert "(x1.28) alone raises the held-out loss 75x" in warnings[0]
-    assert "50 % of the members diverge" in warnings[0]
+    assert "50.0 % of the members diverge" in warnings[0]
     # a factor of e^±0.5 alone is not warned of, and FRAGILE is the threshold
     flat = lambda th, fail: jnp.stack([1.0 + (th[1] - jnp.log(0.5)) ** 2] * 2)  # noqa: E731
     assert rp.margins(obj, flat, theta, 1.0, 50.0)[1] == []

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from ahc_jax import cli
+from ahc_jax import outputs as io
 from ahc_jax import scenario as scn
 from ahc_jax import waves as wv
 from ahc_jax.outputs import toml_dumps
@@ -178,7 +179,7 @@ def test_a_loop_unstable_with_its_delay_is_noted_in_a_sweep(tmp_path, capsys):
     assert float(rows[0.5]["dl_amp_p95"]) > 10
     assert float(rows[0.0]["amplified_frac"]) == 0.0 and float(rows[0.0]["dl_amp_p95"]) < 0.1
     note = [ln for ln in capsys.readouterr().out.splitlines() if "uncontrolled" in ln]
-    assert len(note) == 1 and "smc: 100% of the members at Hs 2 Tp 8 delay 0.5 s" in note[0]
+    assert len(note) == 1 and "smc: 100.0 % of the members at Hs 2 Tp 8 delay 0.5 s" in note[0]
     # the member it names, run again with its trajectory (as `ahc simulate` would): the same rms
     # Δl as in the sweep, and simulate's note on a loop oscillating by itself
     worst = int(rows[0.5]["dl_amp_worst_member"])
@@ -313,7 +314,7 @@ def test_sweep_counts_the_start_ups_slack_rope(tmp_path, capsys):
     assert share > 0.5 and share == float(got["before"]["slack_prob"])
     assert np.isnan(float(got["before"]["startup_slack_prob"]))  # its window is the start-up
     note = [ln for ln in got["after"]["log"].splitlines() if "before [sim] t_eval_start" in ln]
-    assert len(note) == 1 and f"fir-blend: {share:.0%} of the members" in note[0]
+    assert len(note) == 1 and f"fir-blend: {io.percent(share)} % of the members" in note[0]
     assert "before [sim] t_eval_start" not in got["before"]["log"]
     assert float(got["ramped"]["startup_slack_prob"]) == 0.0
     assert "before [sim] t_eval_start" not in got["ramped"]["log"]
