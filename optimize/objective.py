@@ -43,11 +43,13 @@ SMOOTH = {
     "max_abs_rope_extension": "smooth_max_abs_rope_extension",
     "max_abs_payload_heave": "smooth_max_abs_payload_heave",
 }
+#: the metrics that count samples, with zero derivative almost everywhere, and their
+#: differentiable stand-ins (refused as a loss and by ``ahc sensitivity``)
+COUNTS = {"slack_fraction": "rms_slack_tension", "saturation_fraction": "rms_saturation_excess"}
 NOT_A_LOSS = {
     "compensation_efficiency": "it is maximised; minimise rms_payload_heave (η = 1 − rms z/rms w)",
     "min_tension": "it is maximised; penalise rms_slack_tension instead",
-    "slack_fraction": "a count has zero gradient; use rms_slack_tension",
-    "saturation_fraction": "a count has zero gradient; use rms_saturation_excess",
+    **{k: f"a count has zero gradient; use {v}" for k, v in COUNTS.items()},
 }
 
 

@@ -29,7 +29,7 @@ from ahc_jax import plant as pl
 from ahc_jax import rollout as ro
 from ahc_jax import scenario as scn
 from ahc_jax.progress import Progress
-from optimize.objective import SMOOTH, value_and_grad
+from optimize.objective import COUNTS, SMOOTH, value_and_grad
 
 from .engine import ensemble_inputs, member_keys, member_noise
 
@@ -71,7 +71,15 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     key = SMOOTH.get(metric, metric)
     if key not in mt.ALL_KEYS:
         raise scn.ScenarioError(
-            f"--metric {metric}: not a metric (use one of {', '.join(mt.METRIC_KEYS)})"
+            f"--metric {metric}: not a metric (use one of "
+            f"{', '.join(k for k in mt.METRIC_KEYS if k not in COUNTS)})"
+        )
+    count = key.removeprefix(mt.STARTUP)
+    if count in COUNTS:
+        stand_in = key.removesuffix(count) + COUNTS[count]
+        raise scn.ScenarioError(
+            f"--metric {metric}: a count of samples, whose derivative is zero almost "
+            f"everywhere; use {stand_in}, its differentiable stand-in"
         )
     if model not in ("fixed", "follows"):
         raise scn.ScenarioError(f"--model {model}: use 'fixed' or 'follows'")

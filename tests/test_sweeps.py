@@ -754,3 +754,19 @@ def test_rope_output_note_names_only_the_laws_that_hold_the_rope(tmp_path):
     labels = ["feedforward", "smc", "pd-payload"]
     assert sw.rope_output_laws(sc, sw.parse(sc), labels) == ["smc"]
     assert sw.rope_output_laws(sc, sw.parse(sc), ["feedforward"]) == []
+
+
+def test_sensitivity_refuses_a_count_metric():
+    """--metric slack_fraction / saturation_fraction: counts of samples, whose derivative is
+    zero almost everywhere, are one line naming their differentiable stand-in (before, every
+    elasticity was reported as +0, as if the count did not depend on any parameter)."""
+    sc = scn.load("thesis-w1", ["sim.t_final=1"])
+    for metric, stand_in in (
+        ("slack_fraction", "rms_slack_tension"),
+        ("saturation_fraction", "rms_saturation_excess"),
+    ):
+        with pytest.raises(scn.ScenarioError, match=f"--metric {metric}: a count.*use {stand_in}"):
+            sn.make_function(sc, metric)
+    with pytest.raises(scn.ScenarioError) as e:
+        sn.make_function(sc, "slack")
+    assert "slack_fraction" not in str(e.value) and "min_tension" in str(e.value)
