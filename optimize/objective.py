@@ -74,15 +74,17 @@ class LossSpec:
     def make(loss: str, weights: dict | None = None) -> LossSpec:
         terms: dict[str, float] = {}
         for name, w in [(loss, 1.0), *(weights or {}).items()]:
-            where = "loss" if name == loss and w == 1.0 and name not in terms else f"weights.{name}"
+            is_loss = name == loss and w == 1.0 and name not in terms
+            where = f"loss = {name!r}" if is_loss else f"weights.{name}"
             # startup_METRIC: the metric over the run before the window (t < t_eval_start)
             base = name.removeprefix(mt.STARTUP)
             if base in NOT_A_LOSS:
-                raise ValueError(f"[tune] {where} = '{name}': {NOT_A_LOSS[base]}")
+                raise ValueError(f"[tune] {where}: {NOT_A_LOSS[base]}")
             metric = SMOOTH.get(base, base)
             if metric not in mt.ALL_KEYS:
+                usable = [k for k in mt.METRIC_KEYS if k not in NOT_A_LOSS]
                 raise ValueError(
-                    f"[tune] {where} = '{name}': not a metric (use one of {', '.join(mt.METRIC_KEYS)}, "
+                    f"[tune] {where}: not a metric (use one of {', '.join(usable)}, "
                     "rms_slack_tension, rms_saturation_excess, max_winch_speed; prefixed "
                     "startup_ for the run before [sim] t_eval_start)"
                 )

@@ -179,8 +179,12 @@ def test_startup_metrics_are_those_of_the_run_before_the_window():
     assert not np.allclose(g_rev, g_plain, rtol=1e-3)
     with pytest.raises(ValueError, match="t_eval_start = 0 leaves none"):
         make_objective(base, None, loss, 2)
-    with pytest.raises(ValueError, match="'startup_slack_fraction': a count has zero gradient"):
+    # a weight's error names the weight, not "= its own name" as it had
+    with pytest.raises(ValueError, match=r"^\[tune\] weights.startup_slack_fraction: a count has"):
         LossSpec.make("rms_u", {"startup_slack_fraction": 1.0})
+    with pytest.raises(ValueError, match=r"^\[tune\] weights.status: not a metric") as e:
+        LossSpec.make("rms_u", {"status": 1.0})
+    assert "slack_fraction" not in str(e.value)  # the list names what a loss may use
 
 
 def test_objectives_of_different_scenarios_do_not_share_compiled_code():
