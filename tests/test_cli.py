@@ -73,6 +73,7 @@ BAD = [
     ("[wave]\nramp_s = 200.0\n", "[wave] ramp_s = 200: longer than sim.t_final = 100"),
     ('[controller]\ntype = "pd"\nkp = "fast"\n', "kp"),
     ('[controller]\ntype = "pid"\n', "type"),
+    ('[controller]\ntype = "smc+ngpc"\nswitching = "sign"\n', "switching = 'sign'"),
     ("[bogus]\nx = 1\n", "bogus"),
     (
         '[wave]\ntype = "record"\npath = "ok.csv"\n[sensors]\ndelay = 1.0\n'

@@ -131,6 +131,26 @@ def test_output_derivatives_match_the_plant_trajectory(ctrl):
     np.testing.assert_allclose(got, fd[: rho + 1], rtol=1e-4, atol=1e-6)
 
 
+def test_switching_with_no_boundary_layer_is_sgn():
+    """φ = 0 with sat or tanh switching is their limit, sgn, with a finite gradient (before,
+    s/0 made the run non-finite where s = 0, as it is at rest: ``status = nonfinite``)."""
+    from ahc_jax.controllers.model_based import switch
+
+    s = jnp.asarray([-2.0, 0.0, 3e-9])
+    for kind in ("sat", "tanh"):
+        np.testing.assert_array_equal(switch(s, jnp.asarray(0.0), kind), jnp.sign(s))
+        g = jax.grad(lambda p, k=kind: jnp.sum(switch(s, p, k)))(jnp.asarray(0.0))
+        assert np.isfinite(float(g))
+        np.testing.assert_allclose(
+            switch(s, jnp.asarray(0.5), kind)[0], -1.0 if kind == "sat" else np.tanh(-4.0)
+        )
+    from ahc_jax import scenario as scn
+
+    sc = scn.load("thesis-w2", ["controller.type=smc+ngpc", "controller.phi=0", "sim.t_final=2"])
+    res = ro.simulate(*scn.build(sc, record=False).args())
+    assert int(res.status) == 0 and np.isfinite(float(res.metrics["rms_rope_extension"]))
+
+
 def test_smc_gradients_nonzero_and_right():
     ctrl = SMC(switching="tanh")
     plant = pl.make_params()

@@ -99,13 +99,22 @@ def reaching(c, e, s, eta):
 
 
 def switch(s, phi, kind: str):
+    """sw(s/φ): sgn, sat or tanh; φ = 0 (a boundary layer of none) is their limit, sgn (before,
+    s/0 made the run non-finite at s = 0, where it starts at rest)."""
+    check_switching(kind)
     if kind == "sgn":
         return jnp.sign(s)
-    if kind == "sat":
-        return jnp.clip(s / phi, -1.0, 1.0)
-    if kind == "tanh":
-        return jnp.tanh(s / phi)
-    raise ValueError(f"controller.switching = {kind!r}: use one of {SWITCHING}")
+    layer = phi > 0
+    ratio = s / jnp.where(layer, phi, 1.0)  # (the double where: no 0/0 in the gradient)
+    smooth = jnp.clip(ratio, -1.0, 1.0) if kind == "sat" else jnp.tanh(ratio)
+    return jnp.where(layer, smooth, jnp.sign(s))
+
+
+def check_switching(kind) -> None:
+    """ValueError naming ``controller.switching`` unless it is one of :data:`SWITCHING`
+    (checked where the law is built, not when it is first traced)."""
+    if kind not in SWITCHING:
+        raise ValueError(f"controller.switching = {kind!r}: use one of {list(SWITCHING)}")
 
 
 PREDICTORS = ("none", "taylor", "harmonic", "wiener", "fir")
@@ -556,10 +565,7 @@ class SMC(ModelBased):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.switching not in SWITCHING:
-            raise ValueError(
-                f"controller.switching = {self.switching!r}: use one of {list(SWITCHING)}"
-            )
+        check_switching(self.switching)
 
     def default_params(self, plant, dt):
         d = plant.equivalent_mass.dtype
@@ -619,6 +625,10 @@ class SMCNGPC(ModelBased):
     order: int = 0
     name: ClassVar[str] = "smc+ngpc"
     Params: ClassVar = SMCNGPCParams
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_switching(self.switching)
 
     def default_params(self, plant, dt):
         d = plant.equivalent_mass.dtype
