@@ -74,6 +74,8 @@ BAD = [
     ('[controller]\ntype = "pd"\nkp = "fast"\n', "kp"),
     ('[controller]\ntype = "pid"\n', "type"),
     ('[controller]\ntype = "smc+ngpc"\nswitching = "sign"\n', "switching = 'sign'"),
+    ('[controller]\ntype = "ngpc"\norder = -1\n', "order = -1: must be an integer >= 0"),
+    ('[controller]\ntype = "smc+ngpc"\norder = 1.5\n', "order = 1.5: must be an integer >= 0"),
     ("[bogus]\nx = 1\n", "bogus"),
     (
         '[wave]\ntype = "record"\npath = "ok.csv"\n[sensors]\ndelay = 1.0\n'

@@ -595,6 +595,10 @@ class NGPC(ModelBased):
     name: ClassVar[str] = "ngpc"
     Params: ClassVar = NGPCParams
 
+    def __post_init__(self):
+        super().__post_init__()
+        check_integer("order", self.order, 0)  # (else an IndexError when first traced)
+
     def default_params(self, plant, dt):
         d = plant.equivalent_mass.dtype
         return NGPCParams(jnp.asarray(0.3, d), self.forget_default(d), self.taps_default(d))
@@ -629,6 +633,7 @@ class SMCNGPC(ModelBased):
     def __post_init__(self):
         super().__post_init__()
         check_switching(self.switching)
+        check_integer("order", self.order, 0)
 
     def default_params(self, plant, dt):
         d = plant.equivalent_mass.dtype
