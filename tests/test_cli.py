@@ -75,6 +75,10 @@ BAD = [
     ('[controller]\ntype = "pid"\n', "type"),
     ('[controller]\ntype = "smc+ngpc"\nswitching = "sign"\n', "switching = 'sign'"),
     ('[controller]\ntype = "ngpc"\norder = -1\n', "order = -1: must be an integer >= 0"),
+    (
+        '[controller]\ntype = "smc"\npredict = "harmonic"\nforget_s = 0.0\n',
+        "forget_s = 0.0: must be",
+    ),
     ('[controller]\ntype = "smc+ngpc"\norder = 1.5\n', "order = 1.5: must be an integer >= 0"),
     ("[bogus]\nx = 1\n", "bogus"),
     (

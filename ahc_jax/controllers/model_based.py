@@ -333,9 +333,13 @@ class ModelBased(Controller):
 
     def design_value(self, name, value, design: Design):
         """``taps = "wiener"`` (predict = "fir"): the optimal linear predictor of the crane-tip
-        rate over the crane channel's delay for the design sea state."""
+        rate over the crane channel's delay for the design sea state. ``forget_s`` must be
+        > 0: with no memory the seed of Σ w² is forgotten and ω̂² = −Σ wẅ / Σ w² is 0/0 at the
+        first reading (before, the run went non-finite)."""
         if name == "taps" and self.predict != "fir":
             raise ValueError("controller.taps: a setting of predict = 'fir' only")
+        if name == "forget_s":
+            check_positive("forget_s", value)
         if name != "taps" or not is_wiener(value):
             return value
         tau = self.crane_steps * design.dt + self.sample_s  # the newest tap is Δ older
