@@ -937,6 +937,27 @@ def test_a_controller_module_that_fails_is_one_line_naming_it(tmp_path):
     assert scn.digest(sc) != before
 
 
+def _feedforward_law(path, cls: str, name: str) -> None:
+    """A module of the user's own at ``path`` registering the feedforward law as ``name``."""
+    path.write_text(
+        "from dataclasses import dataclass\nfrom typing import ClassVar\n"
+        "from ahc_jax.controllers import REGISTRY\n"
+        "from ahc_jax.controllers.basic import Feedforward\n\n\n"
+        f"@dataclass(frozen=True)\nclass {cls}(Feedforward):\n"
+        f'    name: ClassVar[str] = "{name}"\n\n\nREGISTRY[{cls}.name] = {cls}\n'
+    )
+
+
+def _sweep_parent(folder, t_final: float, law: str) -> None:
+    """``folder``/parent.toml: a one-cell sweep of two members over the controller ``law``."""
+    (folder / "parent.toml").write_text(
+        '[wave]\ntype = "jonswap"\nhs = 3.0\ntp = 9.0\n[sensors]\ndelay = 0.5\n'
+        f"[sim]\nt_final = {t_final}\nt_eval_start = 2.0\n"
+        "[sweep]\nhs = [3.0]\ntp = [9.0]\ndelay = [0.5]\nn_members = 2\n"
+        f"controllers = [{law}]\n"
+    )
+
+
 def test_a_sweep_controllers_table_imports_its_own_module_through_extends(tmp_path, capsys):
     """A [sweep] controllers table with a module of its own: `ahc sweep` imports it before
     naming the table's type (before, only [controller] module was imported, and the table's
@@ -945,19 +966,8 @@ def test_a_sweep_controllers_table_imports_its_own_module_through_extends(tmp_pa
     naming the table."""
     (tmp_path / "A").mkdir()
     (tmp_path / "B").mkdir()
-    (tmp_path / "A" / "law.py").write_text(
-        "from dataclasses import dataclass\nfrom typing import ClassVar\n"
-        "from ahc_jax.controllers import REGISTRY\n"
-        "from ahc_jax.controllers.basic import Feedforward\n\n\n"
-        "@dataclass(frozen=True)\nclass SweepFF(Feedforward):\n"
-        '    name: ClassVar[str] = "sweep_ff"\n\n\nREGISTRY[SweepFF.name] = SweepFF\n'
-    )
-    (tmp_path / "A" / "parent.toml").write_text(
-        '[wave]\ntype = "jonswap"\nhs = 3.0\ntp = 9.0\n[sensors]\ndelay = 0.5\n'
-        "[sim]\nt_final = 6.0\nt_eval_start = 2.0\n"
-        "[sweep]\nhs = [3.0]\ntp = [9.0]\ndelay = [0.5]\nn_members = 2\n"
-        'controllers = [{ name = "mine", type = "sweep_ff", module = "law.py" }]\n'
-    )
+    _feedforward_law(tmp_path / "A" / "law.py", "SweepFF", "sweep_ff")
+    _sweep_parent(tmp_path / "A", 6.0, '{ name = "mine", type = "sweep_ff", module = "law.py" }')
     child = tmp_path / "B" / "child.toml"
     child.write_text('extends = "../A/parent.toml"\n')
     sc = scn.load(str(child))
@@ -1009,12 +1019,7 @@ def test_tuned_names_a_gain_set_in_a_file(tmp_path, capsys):
     shipped = scn.expand_tuned({"tuned": "smc-payload-wiener-js9-delay"}, "")
     assert over.section("controller") == shipped | {"k": 0.4}
     # a sweep table, through extends from another folder
-    (tmp_path / "A" / "parent.toml").write_text(
-        '[wave]\ntype = "jonswap"\nhs = 3.0\ntp = 9.0\n[sensors]\ndelay = 0.5\n'
-        "[sim]\nt_final = 4.0\nt_eval_start = 2.0\n"
-        "[sweep]\nhs = [3.0]\ntp = [9.0]\ndelay = [0.5]\nn_members = 2\n"
-        'controllers = [{ name = "mine", tuned = "run/tuned.toml", lam = 3.0 }]\n'
-    )
+    _sweep_parent(tmp_path / "A", 4.0, '{ name = "mine", tuned = "run/tuned.toml", lam = 3.0 }')
     child = tmp_path / "B" / "child.toml"
     child.write_text('extends = "../A/parent.toml"\n')
     csc = scn.load(str(child))
@@ -1034,13 +1039,7 @@ def test_tuned_names_a_gain_set_in_a_file(tmp_path, capsys):
     tuned.write_text(tuned.read_text().replace("2.5", "2.6"))
     assert scn.digest(csc) != before
     # a law of the user's own: the file's module, read from the file's folder, is imported
-    (tmp_path / "A" / "run" / "law.py").write_text(
-        "from dataclasses import dataclass\nfrom typing import ClassVar\n"
-        "from ahc_jax.controllers import REGISTRY\n"
-        "from ahc_jax.controllers.basic import Feedforward\n\n\n"
-        "@dataclass(frozen=True)\nclass FileFF(Feedforward):\n"
-        '    name: ClassVar[str] = "file_ff"\n\n\nREGISTRY[FileFF.name] = FileFF\n'
-    )
+    _feedforward_law(tmp_path / "A" / "run" / "law.py", "FileFF", "file_ff")
     (tmp_path / "A" / "run" / "own.toml").write_text(
         '[controller]\ntype = "file_ff"\nmodule = "law.py"\n'
     )
