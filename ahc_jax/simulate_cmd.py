@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -105,6 +106,7 @@ def write_run(
     held = scn.held_readings(sc, b.controller)
     if held:  # the delays the law read at, where they are not the sensors'
         m["held_readings"] = held
+    m.update(command_peak(arrays))
     m["notes"] = notes(sc, b.controller, m)
     io.write_npz(
         out / "trajectory.npz", **arrays, meta=np.asarray(json.dumps(io.to_jsonable(meta)))
@@ -112,6 +114,21 @@ def write_run(
     io.write_json(out / "metrics.json", {**m, "meta": meta})
     plot_run(out / "plot.png", arrays, reference, title or f"{sc.name}: {b.controller.name}")
     return m
+
+
+#: a command peak over this many times the second half's peak is called a start-up peak
+STARTUP_PEAK = 5.0
+
+
+def command_peak(arrays: dict) -> dict:
+    """When the command's peak |u| comes (``t_max_abs_u``) and its peak over the run's second
+    half (``late_max_abs_u``), from a run's :func:`trajectory_arrays`: a peak many times the
+    late one is the start-up's, which :func:`notes` says."""
+    t, u = arrays["t"], np.abs(arrays["u"])
+    if not (t.size and np.all(np.isfinite(u))):
+        return {}
+    late = t >= 0.5 * (t[0] + t[-1])
+    return {"t_max_abs_u": float(t[np.argmax(u)]), "late_max_abs_u": float(u[late].max())}
 
 
 def loop_metrics(b, arrays: dict, reference: dict, ctrl_params=None) -> dict:
@@ -225,6 +242,14 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             f"the rope goes slack {io.percent(m[STARTUP_SLACK])} % of the time before [sim] "
             f"t_eval_start = {scn.eval_start(sc):g} s, which the window's metrics do not "
             f"count ({STARTUP_SLACK}): {startup_cause(sc)}"
+        )
+    peak, late = m["max_abs_u"], m.get("late_max_abs_u", math.inf)
+    limited = math.isfinite(sc.section("plant").get("max_winch_speed", math.inf))
+    if m["status"] == "ok" and not limited and peak > STARTUP_PEAK * late:
+        out.append(
+            f"the command peaks at {peak:.3g} rad/s at t = {m['t_max_abs_u']:.3g} s, "
+            f"{peak / late:.3g}x its peak over the second half of the run ({late:.3g} rad/s): "
+            f"{startup_cause(sc)} ([plant] max_winch_speed would limit the winch; none is set)"
         )
     sea = sea_note(sc)
     if sea is not None:

@@ -1068,3 +1068,26 @@ def test_percent_in_notes_keeps_what_rounding_would_hide():
     assert io.percent(3 / 3.6e6) == "8.3e-05"
     assert io.percent(0.229) == "22.9" and io.percent(0.0) == "0.0" and io.percent(1.0) == "100.0"
     assert io.percent(0.9997) == "99.970" and io.percent(0.001) == "0.1"
+
+
+def test_a_start_up_command_peak_is_noted(tmp_path):
+    """A command that peaks at the first reading many times over its later peak, with no winch
+    limit, is noted with its time and cause (metrics.json: t_max_abs_u, late_max_abs_u; W1
+    with the 1 s delay: about 419 rad/s at t = 1 s against 2.7 rad/s later, which the metrics
+    showed without a word); the sea grown over a ramp, or a winch limit, has no such note."""
+    base = ["simulate", "thesis-w1", "--controller", "smc", "--set", "sensors.delay=1.0"]
+    base += ["--set", "controller.predict=harmonic", "--set", "controller.output=payload"]
+    base += ["--set", "sim.t_final=40"]
+
+    def run(*more):
+        out = tmp_path / str(len(list(tmp_path.iterdir())))
+        assert cli.main([*base, *more, "--out", str(out)]) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        return m, [n for n in m["notes"] if n.startswith("the command peaks")]
+
+    m, (note,) = run()
+    assert m["t_max_abs_u"] == pytest.approx(1.0, abs=2e-3)
+    assert m["max_abs_u"] > 20 * m["late_max_abs_u"] > 0
+    assert "at t = 1 s" in note and "[wave] ramp_s" in note
+    assert run("--set", "wave.ramp_s=20")[1] == []
+    assert run("--set", "plant.max_winch_speed=4.0")[1] == []
