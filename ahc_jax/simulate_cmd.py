@@ -243,7 +243,7 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             f"t_eval_start = {scn.eval_start(sc):g} s, which the window's metrics do not "
             f"count ({STARTUP_SLACK}): {startup_cause(sc)}"
         )
-    peak, late = m["max_abs_u"], m.get("late_max_abs_u", math.inf)
+    peak, late = m.get("max_abs_u", 0.0), m.get("late_max_abs_u", math.inf)
     limited = math.isfinite(sc.section("plant").get("max_winch_speed", math.inf))
     if m["status"] == "ok" and not limited and peak > STARTUP_PEAK * late:
         out.append(
