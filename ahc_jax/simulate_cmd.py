@@ -248,7 +248,12 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
     if m["status"] == "ok" and not limited and peak > STARTUP_PEAK * late:
         out.append(
             f"the command peaks at {peak:.3g} rad/s at t = {m['t_max_abs_u']:.3g} s, "
-            f"{peak / late:.3g}x its peak over the second half of the run ({late:.3g} rad/s): "
+            + (
+                f"{peak / late:.3g}x its peak over the second half of the run ({late:.3g} rad/s)"
+                if late > 0
+                else "while it is 0 over the second half of the run"
+            )
+            + ": "
             f"{startup_cause(sc)} ([plant] max_winch_speed would limit the winch; none is set)"
         )
     sea = sea_note(sc)

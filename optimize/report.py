@@ -390,9 +390,9 @@ def tuned_scenario(sc: scn.Scenario, params: dict, out: Path, controller=None) -
     ``out``: a relative file path (a wave record, a scatter diagram) made relative to ``out``,
     so that ``ahc simulate out/tuned.toml`` finds it from there; a gain set read from a file
     (``tuned = FILE.toml``) written out whole, so tuned.toml does not change with that file.
-    Tuned FIR taps get the delay
-    they predict over beside them (``taps_delay_s``, :func:`scenario.pinned_taps_delay`; of
-    ``controller``, the law built from ``sc``, built here when None)."""
+    Tuned FIR taps get the delay they predict over beside them (``taps_delay_s``,
+    :func:`scenario.pinned_taps_delay`; of ``controller``, the law built from ``sc``, built
+    here when None)."""
     raw = {k: dict(v) for k, v in sc.raw.items() if isinstance(v, dict) and k != "tune"}
     if scn.names_gain_file(raw.get("controller", {})):
         raw["controller"] = sc.section("controller")

@@ -74,12 +74,10 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
             f"--metric {metric}: not a metric (use one of "
             f"{', '.join(k for k in mt.METRIC_KEYS if k not in COUNTS)})"
         )
-    count = key.removeprefix(mt.STARTUP)
-    if count in COUNTS:
-        stand_in = key.removesuffix(count) + COUNTS[count]
+    if key in COUNTS:
         raise scn.ScenarioError(
             f"--metric {metric}: a count of samples, whose derivative is zero almost "
-            f"everywhere; use {stand_in}, its differentiable stand-in"
+            f"everywhere; use {COUNTS[key]}, its differentiable stand-in"
         )
     if model not in ("fixed", "follows"):
         raise scn.ScenarioError(f"--model {model}: use 'fixed' or 'follows'")
