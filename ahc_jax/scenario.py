@@ -1001,8 +1001,13 @@ def sea_state(sc: Scenario) -> wv.SeaState:
         gamma = None
     rao = w.get("rao")
     if rao is not None:
-        if not isinstance(rao, dict) or set(rao) - {"omega_n", "zeta"}:
+        if not isinstance(rao, dict):
             raise ScenarioError("[wave] rao: must be a table {omega_n = ..., zeta = ...}")
+        extra = sorted(set(rao) - {"omega_n", "zeta"})
+        if extra:
+            raise ScenarioError(
+                f"[wave] rao: unknown key {extra[0]!r} (a heave RAO has omega_n, zeta)"
+            )
         rao = (
             _num("wave", "rao.omega_n", rao.get("omega_n", 0.8), positive=True),
             _num("wave", "rao.zeta", rao.get("zeta", 0.2), positive=True),

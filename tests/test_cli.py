@@ -69,6 +69,7 @@ BAD = [
     ('[wave]\ntype = "record"\npath = "wide.csv"\n', "got 3 columns instead of 2"),
     ('[wave]\ntype = "record"\npath = "mm.csv"\n', "w = 1500 m at row 3"),
     ('[wave]\ntype = "tsunami"\n', "type"),
+    ('[wave]\ntype = "jonswap"\nrao = { omega_n = 0.8, zta = 0.2 }\n', "rao: unknown key 'zta'"),
     ("[wave]\nramp_s = -2.0\n", "[wave] ramp_s"),
     ("[wave]\nramp_s = 200.0\n", "[wave] ramp_s = 200: longer than sim.t_final = 100"),
     ('[controller]\ntype = "pd"\nkp = "fast"\n', "kp"),
