@@ -48,6 +48,23 @@ def out_of_memory(cmd: str, e: BaseException) -> str | None:
     return f"out of memory: the run asked{size}{has}; use {MEMORY_KNOBS[cmd]}"
 
 
+def _version_line() -> str:
+    """``ahc --version``: the versions :func:`ahc_jax.outputs.versions` records in outputs."""
+    from .outputs import versions
+
+    v = versions()
+    rest = ", ".join(f"{k} {v[k]}" for k in ("jax", "jaxlib", "optax", "numpy", "python"))
+    return f"ahc-jax {v['ahc-jax']} ({rest})"
+
+
+class _Version(argparse.Action):
+    """``--version``: :func:`_version_line` on one line (argparse's own action wraps it)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(_version_line())  # on stdout, as argparse's own --version
+        parser.exit(0)
+
+
 class _Parser(argparse.ArgumentParser):
     """Usage errors as one line, like every other bad input (SPEC §9)."""
 
@@ -113,6 +130,12 @@ def _builtin() -> str:
 
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="ahc", description="Active heave compensation simulator (JAX)")
+    p.add_argument(
+        "--version",
+        action=_Version,
+        nargs=0,
+        help="the package's version and those it runs on, as every output records them",
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("simulate", help="simulate one scenario (TOML file or built-in name)")

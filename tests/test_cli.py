@@ -1092,3 +1092,19 @@ def test_a_start_up_command_peak_is_noted(tmp_path):
     assert "at t = 1 s" in note and "[wave] ramp_s" in note
     assert run("--set", "wave.ramp_s=20")[1] == []
     assert run("--set", "plant.max_winch_speed=4.0")[1] == []
+
+
+def test_version_is_one_line_of_what_outputs_record(capsys):
+    """``ahc --version``: the package's version and those it runs on, on one stdout line, exit
+    0, the same versions every output's meta records."""
+    from ahc_jax import outputs as io
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--version"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    v = io.versions()
+    assert out == (
+        f"ahc-jax {v['ahc-jax']} (jax {v['jax']}, jaxlib {v['jaxlib']}, optax {v['optax']}, "
+        f"numpy {v['numpy']}, python {v['python']})\n"
+    )
