@@ -206,12 +206,35 @@ def digest(sc: Scenario) -> str:
     from .defaults import used_by
 
     sets = used_by(sc.raw)
+    # a gain file's own gain file or law, edited since, is another run too
+    behind = _behind_gain_files(sc)
+    named = named_files(sc.raw)
+    for at, table in behind.items():
+        named += [
+            (f"{at}.{TUNED}:{w.partition('.')[2]}", p)
+            for w, p in named_files({"controller": table})
+        ]
     files = {}
-    for where, path in named_files(sc.raw):
+    for where, path in named:
         if sc.file(path).is_file():
             files[where] = hashlib.sha256(sc.file(path).read_bytes()).hexdigest()
     what = [sc.raw, sets, files] if files else [sc.raw, sets] if sets else sc.raw
+    if behind:  # (the digests of scenarios without a gain file stay as they were)
+        what = [sc.raw, sets, files, behind]
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _behind_gain_files(sc: Scenario) -> dict[str, dict]:
+    """The controller tables of ``sc`` that name a gain file (``tuned = FILE.toml``), each as
+    it expands (with what the file's own gain file and ``module`` give, paths from ``sc``'s
+    folder), by where they stand."""
+    tables = [("controller", sc.raw.get("controller"))]
+    tables += [(f"sweep.controllers[{i}]", t) for i, t in enumerate(_sweep_laws(sc.raw))]
+    return {
+        where: expand_tuned(table, f"[{where}]", sc.base_dir)
+        for where, table in tables
+        if isinstance(table, dict) and names_gain_file(table)
+    }
 
 
 @dataclass

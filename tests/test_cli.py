@@ -1046,6 +1046,20 @@ def test_tuned_names_a_gain_set_in_a_file(tmp_path, capsys):
     )
     own = scn.load(_toml(tmp_path / "B", '[controller]\ntuned = "../A/run/own.toml"\n', "w.toml"))
     assert scn.make_controller(own)[0].name == "file_ff"
+    # what the file names in turn is in the digest too: its law, or its own gain file, edited
+    # since (before, the digest held only the named file's bytes: a resume took the old run)
+    before = scn.digest(own)
+    law = tmp_path / "A" / "run" / "law.py"
+    law.write_text(law.read_text() + "\n# edited\n")
+    assert scn.digest(own) != before
+    before = scn.digest(over)
+    inner = tmp_path / "A" / "run" / "inner.toml"
+    inner.write_text('[controller]\ntype = "smc"\nk = 0.3\n')
+    (tmp_path / "A" / "run" / "over.toml").write_text('[controller]\ntuned = "inner.toml"\n')
+    assert scn.digest(over) != before
+    before = scn.digest(over)
+    inner.write_text('[controller]\ntype = "smc"\nk = 0.35\n')
+    assert scn.digest(over) != before
     (tmp_path / "A" / "run" / "self.toml").write_text('[controller]\ntuned = "self.toml"\n')
     for text, needle in (
         ('tuned = "run/gone.toml"', "tuned = 'run/gone.toml': no such file"),
