@@ -72,7 +72,7 @@ def make_function(sc: scn.Scenario, metric: str, params=None, n_members=8, seed=
     if key not in mt.ALL_KEYS:
         raise scn.ScenarioError(
             f"--metric {metric}: not a metric (use one of "
-            f"{', '.join(k for k in mt.METRIC_KEYS if k not in COUNTS)})"
+            f"{', '.join(k for k in mt.ALL_KEYS if k not in COUNTS)})"
         )
     if key in COUNTS:
         raise scn.ScenarioError(
@@ -261,10 +261,16 @@ def main(args) -> int:
     out = Path(args.out)
     io.write_json(out / "sensitivity.json", {**res, "meta": io.meta(sc.raw, scenario=sc.name)})
     tornado(out / "tornado.png", res)
-    top = sorted(res["sensitivity"].items(), key=lambda kv: -abs(kv[1]["elasticity"] or 0))[:5]
+    # an elasticity d ln M / d ln p is undefined where M = 0 (e.g. max_winch_speed with no law)
+    top = [kv for kv in res["sensitivity"].items() if kv[1]["elasticity"] is not None]
+    top = sorted(top, key=lambda kv: -abs(kv[1]["elasticity"]))[:5]
     print(
-        f"[sensitivity] {args.metric} = {res['metric_value']:.5g}; largest elasticities: "
-        + ", ".join(f"{k} {v['elasticity']:+.3g}" for k, v in top)
+        f"[sensitivity] {args.metric} = {res['metric_value']:.5g}; "
+        + (
+            "largest elasticities: " + ", ".join(f"{k} {v['elasticity']:+.3g}" for k, v in top)
+            if top
+            else "elasticities undefined (the metric is 0), derivatives in sensitivity.json"
+        )
     )
     for w in res["warnings"]:
         print(f"[sensitivity] warning: {w}")

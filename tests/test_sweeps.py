@@ -770,3 +770,18 @@ def test_sensitivity_refuses_a_count_metric():
     with pytest.raises(scn.ScenarioError) as e:
         sn.make_function(sc, "slack")
     assert "slack_fraction" not in str(e.value) and "min_tension" in str(e.value)
+    # the list names every metric it takes, the extra ones too (before: SPEC §7's alone)
+    assert "max_winch_speed" in str(e.value) and "rms_slack_tension" in str(e.value)
+
+
+def test_sensitivity_of_a_zero_metric_says_its_elasticities_are_undefined(tmp_path, capsys):
+    """A metric that is 0 at the nominal point (max_winch_speed with no law) has no
+    elasticity d ln M / d ln p: the summary line says so (before: a TypeError traceback after
+    sensitivity.json was written)."""
+    out = tmp_path / "s"
+    args = ["sensitivity", "thesis-w1", "--metric", "max_winch_speed", "--params"]
+    args += ["winch_gain", "--n-members", "1", "--set", "sim.t_final=1", "--out", str(out)]
+    assert cli.main(args) == 0
+    assert "elasticities undefined (the metric is 0)" in capsys.readouterr().out
+    d = json.loads((out / "sensitivity.json").read_text())
+    assert d["sensitivity"]["winch_gain"]["elasticity"] is None and (out / "tornado.png").exists()
