@@ -131,8 +131,16 @@ def _list(sw, key, default, positive=True):
     if not isinstance(v, list) or not v:
         raise scn.ScenarioError(f"[sweep] {key} = {io.toml_value(v)}: must be a non-empty list")
     if key == "gamma":
-        return [scn._gamma("sweep", g) for g in v]
-    return [scn._num("sweep", key, x, positive=positive, nonneg=not positive) for x in v]
+        got = [scn._gamma("sweep", g) for g in v]
+    else:
+        got = [scn._num("sweep", key, x, positive=positive, nonneg=not positive) for x in v]
+    # a value given twice would run its cells twice and draw them over each other
+    twice = sorted({io.toml_value(x) for x in got if got.count(x) > 1})
+    if twice:
+        raise scn.ScenarioError(
+            f"[sweep] {key} = {io.toml_value(v)}: {', '.join(twice)} repeats; give each value once"
+        )
+    return got
 
 
 def parse(sc: scn.Scenario) -> dict:
@@ -191,7 +199,9 @@ def parse(sc: scn.Scenario) -> dict:
         ctrls.append((label, c))
     labels = [lab for lab, _ in ctrls]
     if len(set(labels)) != len(labels):
-        raise scn.ScenarioError(f"[sweep] controllers: labels {labels} repeat; give tables a name")
+        raise scn.ScenarioError(
+            f"[sweep] controllers: labels {labels} repeat; give each table its own name"
+        )
     cfg["controllers"] = ctrls
     sets = []
     for i, ps in enumerate(sw.get("plant_sets", [{"name": "nominal"}])):

@@ -366,6 +366,15 @@ def test_sweep_counts_the_start_ups_slack_rope(tmp_path, capsys):
         ({**SWEEP, "controllers": []}, JS, "[sweep] controllers = []: must be a non-empty list"),
         ({**SWEEP, "controllers": "smc"}, JS, "[sweep] controllers = 'smc': must be a non-empty"),
         ({**SWEEP, "plant_sets": []}, JS, "[sweep] plant_sets = []: must be a non-empty list"),
+        # a value given twice ran its cells twice (and drew them over each other)
+        ({**SWEEP, "hs": [1.0, 2.0, 1.0]}, JS, "[sweep] hs = [1.0, 2.0, 1.0]: 1.0 repeats"),
+        ({**SWEEP, "delay": [1, 1.0]}, JS, "[sweep] delay = [1, 1.0]: 1.0 repeats"),
+        ({**SWEEP, "gamma": ["dnv", "dnv"]}, JS, "[sweep] gamma = ['dnv', 'dnv']: 'dnv' repeats"),
+        (
+            {**SWEEP, "controllers": ["pd", {"type": "pd"}]},
+            JS,
+            "[sweep] controllers: labels ['pd', 'pd'] repeat; give each table its own name",
+        ),
     ],
 )
 def test_bad_sweep_input_one_line(tmp_path, capsys, sweep, wave, needle):
