@@ -192,12 +192,14 @@ def run(out: Path, progress=print) -> list[dict]:
     out = Path(out)
     rows = []
     refs = {}
+    scenarios = {}  # each case's scenario as run (a tuned set's gains written out), for meta.json
     t0 = time.perf_counter()
     for i, (name, wave, delay, ctrl, thesis, fig) in enumerate(CASES):
         plant, source = None, None
         if isinstance(ctrl, str):  # a tuned gain set
             ctrl, plant, source = tuned(ctrl)
         sc = _scenario(wave, delay, ctrl, plant)
+        scenarios[name] = sc.raw
         key = str(wave)
         if key not in refs:  # the uncontrolled run on the same wave, for the figures
             refs[key] = simc.trajectory_arrays(
@@ -290,7 +292,10 @@ def run(out: Path, progress=print) -> list[dict]:
     write_table(out, rows)
     io.write_json(
         out / "meta.json",
-        io.meta({"cases": [c[0] for c in CASES]}, wall_s=time.perf_counter() - t0),
+        io.meta(
+            {"cases": [c[0] for c in CASES], "scenarios": scenarios},
+            wall_s=time.perf_counter() - t0,
+        ),
     )
     return rows
 

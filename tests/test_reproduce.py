@@ -85,4 +85,9 @@ def test_reproduce_writes_each_case_and_the_table(tmp_path, short_cases, capsys)
     assert len(md) == 2 + len(rows)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["config"]["cases"] == [c[0] for c in short_cases]
+    # and each case's scenario as run: a shipped set's gains written out, as its metrics.json
+    for name in meta["config"]["cases"]:
+        m = json.loads((out / name / "metrics.json").read_text())
+        assert meta["config"]["scenarios"][name] == m["meta"]["config"]
+    assert "lam" in meta["config"]["scenarios"]["smc-tuned-w1-delay"]["controller"]
     assert "jax" in meta["versions"] and meta["wall_s"] > 0
