@@ -88,9 +88,12 @@ def make_param_map(controller, params, names=None, bounds=None) -> ParamMap:
     Raises ValueError naming ``[tune] params`` / ``[tune] bounds`` for unknown leaves.
     """
     tunable = controller.tunable()
+    given = list(names or ())
     names = tuple(leaf_name(n, params._fields) for n in names) if names else tunable
     if len(set(names)) != len(names):
-        raise ValueError(f"[tune] params: {list(names)} names a parameter twice")
+        leaf = next(n for n in names if names.count(n) > 1)
+        both = " and ".join(repr(g) for g, n in zip(given, names, strict=True) if n == leaf)
+        raise ValueError(f"[tune] params = {given}: '{leaf}' is named twice, as {both}")
     bounds = leaf_names(bounds or {}, params._fields, "[tune] bounds")
     for n in names:
         if n not in params._fields:

@@ -643,8 +643,13 @@ def test_lambda_names_the_sliding_gain_as_spec_spells_it():
     assert float(b.ctrl_params.lam) == 3.0
     pm = make_param_map(b.controller, b.ctrl_params, ["k", "lambda"], {"lambda": [0.5, 9.0]})
     assert pm.names == ("k", "lam") and pm.kinds[1] == ("bounded", 0.5, 9.0)
-    with pytest.raises(ValueError, match=r"\[tune\] params: \['lam', 'lam'\] names a param"):
-        make_param_map(b.controller, b.ctrl_params, ["lam", "lambda"])
+    # (the line names what was written, not the leaf twice: "['lam', 'lam'] names a parameter
+    # twice" before)
+    twice = (
+        r"\[tune\] params = \['k', 'lam', 'lambda'\]: 'lam' is named twice, as 'lam' and 'lambda'"
+    )
+    with pytest.raises(ValueError, match=twice):
+        make_param_map(b.controller, b.ctrl_params, ["k", "lam", "lambda"])
     with pytest.raises(scn.ScenarioError, match="'lam' is given twice, as 'lam' and 'lambda'"):
         scn.build(_sc({"type": "smc", "lam": 2.0, "lambda": 3.0}), record=False)
     with pytest.raises(scn.ScenarioError, match="unknown key 'lambda'"):  # PD has no λ
