@@ -656,6 +656,9 @@ def tune(
         f"{f' ([tune] gradient_cost; timed {timed:.2f})' if c.gradient_cost else ''}; "
         f"held-out loss at start {loop.heldout[0][2]:.5g}"
     )
+    same = deterministic_note(sc, c, obj.mix)
+    if same is not None:
+        say(f"[tune] note: {same}")
 
     @jax.jit
     def update(theta, opt_state, g, scale):
@@ -731,6 +734,28 @@ def tune(
         out, sc, c, obj, result, loop.hist, loop.heldout, params_init, params_final
     )
     return result
+
+
+def deterministic_note(sc: scn.Scenario, c: TuneConfig, mix: int = 1) -> str | None:
+    """What the ensembles are when nothing in the objective is random (a regular wave or a
+    record, no sensor noise, no ``[tune] plant_spread``): every member of a (plant, delay) of
+    the mixes is the same run, so the training members repeat it and the held-out set is it
+    again. None when a member draws anything (``mix``: the mixes' cycle,
+    :attr:`Objective.mix`)."""
+    typ = sc.section("wave").get("type", "regular")
+    noisy = any(float(v) > 0 for k, v in sc.section("sensors").items() if k.startswith("noise_"))
+    if typ not in ("regular", "record") or noisy or c.plant_spread:
+        return None
+    which = "run" if mix == 1 else f"{mix} runs (one per plant and delay of the mixes)"
+    n = max(c.n_members, c.heldout_members)
+    cheaper = (
+        f"; n_members = heldout_members = {mix} give the same losses for less" if n > mix else ""
+    )
+    return (
+        f"[wave] type = {typ!r} and nothing else drawn (no sensor noise, no [tune] "
+        f"plant_spread): every ensemble is the same {which}, so the held-out loss is the "
+        f"training loss, not a figure on unseen seas{cheaper}"
+    )
 
 
 def _breaking_seas(sc, c: TuneConfig) -> list[str]:
@@ -829,6 +854,7 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         "margins": margins,
         **({"plant_margins": plant_margins} if f.plant_margins else {}),
         "warnings": warnings + margin_warnings + _breaking_seas(sc, c),
+        "notes": [n for n in [deterministic_note(sc, c, obj.mix)] if n is not None],
     }
     for mix in report.MIXES:
         if getattr(c, mix):

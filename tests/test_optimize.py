@@ -1062,6 +1062,26 @@ def test_bfgs_tune_descends_on_its_fixed_ensemble_and_resumes_exactly(tmp_path):
     assert [r[2] for r in resumed["heldout_curve"]] == [r[2] for r in full["heldout_curve"]]
 
 
+def test_a_tune_with_nothing_random_says_its_heldout_loss_is_the_training_loss(tmp_path):
+    """On a regular wave with no sensor noise or plant spread every member is the same run:
+    the held-out loss after each step is that step's training loss, and the tuner says so
+    (before: a "held-out" figure with nothing held out). A sea, or sensor noise, draws."""
+    wave = {"type": "regular", "amplitudes": [0.5], "omegas": [0.7], "phases": [0.0]}
+    tune = {**TUNE, "steps": 3, "eval_every": 1}
+    sc = _sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune, wave=wave)
+    res = tn.tune(sc, tmp_path, progress=False)
+    hist = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose([r[2] for r in res["heldout_curve"][:3]], hist[:, 1], rtol=1e-12)
+    (note,) = res["notes"]
+    assert "[wave] type = 'regular' and nothing else drawn" in note
+    assert "n_members = heldout_members = 1 give the same losses" in note
+    c = tn.TuneConfig.from_scenario(sc)
+    noisy = sc.with_overrides(sensors={"delay": 0.0, "noise_payload": 0.01})
+    assert tn.deterministic_note(noisy, c) is None
+    assert tn.deterministic_note(_sc(PD_POOR, tune=tune), c) is None  # JONSWAP
+    assert "the same 2 runs (one per plant" in tn.deterministic_note(sc, c, mix=2)
+
+
 def test_bfgs_run_ends_where_its_line_search_fails(tmp_path, monkeypatch):
     """A line search that finds no decrease ends a BFGS run: that step is recorded, the
     held-out loss is evaluated there and the result says where it stopped."""
@@ -1077,6 +1097,7 @@ def test_bfgs_run_ends_where_its_line_search_fails(tmp_path, monkeypatch):
     tune |= {"baseline": "nelder-mead", "gradient_cost": 3.0}
     res = tn.tune(_sc(PD_POOR, t_final=2.0, delay=0.0, tune=tune), tmp_path, progress=False)
     assert res["converged_at_step"] == 3 and res["steps_done"] == 3 and len(calls) == 3
+    assert res["notes"] == []  # a JONSWAP sea: every member draws its own
     # Nelder-Mead on that short budget (the 3 steps' 36 rollouts) got below the gradient's
     # final, so the early stop is not reported as a short budget; its final parameters did
     # better than the gradient's by more than 10 %, which is (baseline.toml has them)
