@@ -837,6 +837,19 @@ def eval_start(sc: Scenario) -> float:
     return _num("sim", "t_eval_start", sc.section("sim").get("t_eval_start", 0.0), nonneg=True)
 
 
+def nothing_drawn(sc: Scenario) -> str | None:
+    """What makes every member of an ensemble of ``sc`` the same run (a regular wave or a
+    record, with no sensor noise), as a note's opening; None when each member draws its own
+    (an irregular sea's phases, sensor noise)."""
+    typ = sc.section("wave").get("type", "regular")
+    sens = sc.section("sensors")
+    if typ not in ("regular", "record") or any(
+        float(sens.get(f"noise_{g}", 0.0)) > 0 for g in dl.GROUPS
+    ):
+        return None
+    return f"[wave] type = {typ!r} and no sensor noise: nothing is drawn"
+
+
 def has_startup(sc: Scenario) -> bool:
     """Whether the window starts after t = 0, leaving a start-up whose metrics are counted
     apart (``build(startup=has_startup(sc))``, ``metrics.STARTUP_SLACK``)."""

@@ -737,14 +737,13 @@ def tune(
 
 
 def deterministic_note(sc: scn.Scenario, c: TuneConfig, mix: int = 1) -> str | None:
-    """What the ensembles are when nothing in the objective is random (a regular wave or a
-    record, no sensor noise, no ``[tune] plant_spread``): every member of a (plant, delay) of
-    the mixes is the same run, so the training members repeat it and the held-out set is it
-    again. None when a member draws anything (``mix``: the mixes' cycle,
+    """What the ensembles are when nothing in the objective is random
+    (:func:`ahc_jax.scenario.nothing_drawn`, and no ``[tune] plant_spread``): every member of a
+    (plant, delay) of the mixes is the same run, so the training members repeat it and the
+    held-out set is it again. None when a member draws anything (``mix``: the mixes' cycle,
     :attr:`Objective.mix`)."""
-    typ = sc.section("wave").get("type", "regular")
-    noisy = any(float(v) > 0 for k, v in sc.section("sensors").items() if k.startswith("noise_"))
-    if typ not in ("regular", "record") or noisy or c.plant_spread:
+    why = scn.nothing_drawn(sc)
+    if why is None or c.plant_spread:
         return None
     which = "run" if mix == 1 else f"{mix} runs (one per plant and delay of the mixes)"
     n = max(c.n_members, c.heldout_members)
@@ -752,9 +751,8 @@ def deterministic_note(sc: scn.Scenario, c: TuneConfig, mix: int = 1) -> str | N
         f"; n_members = heldout_members = {mix} give the same losses for less" if n > mix else ""
     )
     return (
-        f"[wave] type = {typ!r} and nothing else drawn (no sensor noise, no [tune] "
-        f"plant_spread): every ensemble is the same {which}, so the held-out loss is the "
-        f"training loss, not a figure on unseen seas{cheaper}"
+        f"{why} (nor a [tune] plant_spread): every ensemble is the same {which}, so the held-out "
+        f"loss is the training loss, not a figure on unseen seas{cheaper}"
     )
 
 

@@ -153,6 +153,11 @@ def sensitivity(
     Measured on 4096 members of 100 s (``--params winch_gain``): in one call 45.6 s and
     824 MB peak resident memory, in chunks of 1024 44.2 s and 575 MB, of 256 53.7 s and
     558 MB; the figures equal to 15 digits."""
+    notes, asked = [], n_members
+    why = scn.nothing_drawn(sc)
+    if why is not None and n_members > 1:  # the mean of n copies of one run is that run's
+        n_members = 1
+        notes.append(f"{why}: the {asked} members would be one run {asked} times; run once")
     f, names, nominal, b, members = make_function(sc, metric, params, n_members, seed, model)
     dtype = b.plant.equivalent_mass.dtype
     s0 = jnp.ones(len(names), dtype)
@@ -185,6 +190,7 @@ def sensitivity(
         "slack_fraction": slack,
         "warnings": failure_warnings(failed, n_members) + slack_warnings(sc, slack),
         "n_members": n_members,
+        **({"n_members_asked": asked, "notes": notes} if notes else {}),
         "chunk": chunk,
         "seed": seed,
         "controller_model": model,
@@ -272,6 +278,8 @@ def main(args) -> int:
             else "elasticities undefined (the metric is 0), derivatives in sensitivity.json"
         )
     )
+    for note in res.get("notes", ()):
+        print(f"[sensitivity] note: {note}")
     for w in res["warnings"]:
         print(f"[sensitivity] warning: {w}")
     print(f"[sensitivity] wrote {out}/sensitivity.json, tornado.png")

@@ -540,7 +540,17 @@ def test_sensitivity_cli_and_bad_param(tmp_path, capsys):
     assert d["failed_fraction"] == 0 and d["slack_fraction"] == pytest.approx(0.38, abs=0.01)
     assert len(d["warnings"]) == 1 and "the linear rope model lets it push" in d["warnings"][0]
     assert (out / "tornado.png").exists()
+    assert "notes" not in d and "n_members_asked" not in d
+    # W1 draws nothing: 4 members would be one run 4 times, so it runs once and says so
+    # (before: 4 identical runs)
     capsys.readouterr()
+    assert cli.main([*args[:-4], "--n-members", "4", "--out", str(tmp_path / "s4")]) == 0
+    d4 = json.loads((tmp_path / "s4" / "sensitivity.json").read_text())
+    assert (d4["n_members"], d4["n_members_asked"]) == (1, 4)
+    assert d4["sensitivity"] == d["sensitivity"] and d4["metric_value"] == d["metric_value"]
+    (note,) = d4["notes"]
+    assert "[wave] type = 'regular' and no sensor noise: nothing is drawn: the 4 members" in note
+    assert f"[sensitivity] note: {note}" in capsys.readouterr().out
     assert cli.main(["sensitivity", "thesis-w1", "--params", "mass", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert "--params: 'mass' is not a plant parameter" in err and "\n" not in err
