@@ -797,7 +797,7 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
             nodes = f" (its table at node_dt = {h:g} s covers {span:.4g} s)" if node_dt else ""
             raise ScenarioError(
                 f"[wave] path = '{path}': record lasts {t[-1] - t[0]:.4g} s{nodes}, "
-                f"shorter than sim.t_final = {sc.t_final}"
+                f"shorter than the run reads: sim.t_final + sim.dt = {sc.t_final + sc.dt:.6g} s"
             )
         table = jax.tree.map(lambda a: a.astype(dtype), table)
         if n_members:

@@ -171,6 +171,17 @@ def test_a_bad_record_is_refused_naming_its_row(tmp_path):
     sc = scn.Scenario("rec", {"wave": {"type": "record"}}, base_dir=tmp_path)
     with pytest.raises(scn.ScenarioError, match=r"^\[wave\] path: required for type"):
         scn.make_wave(sc, check_only=True)
+    # a record as long as t_final: the line states what the run reads (it read "lasts 1 s,
+    # shorter than sim.t_final = 1.0")
+    np.savetxt(
+        tmp_path / "h.csv", np.c_[t * 10, np.sin(t)], delimiter=",", header="t,w", comments=""
+    )
+    raw = {"wave": {"type": "record", "path": "h.csv"}, "sim": {"t_final": 0.9, "dt": 0.01}}
+    sc = scn.Scenario("rec", raw, base_dir=tmp_path)
+    need = r"lasts 9 s, shorter than the run reads: sim.t_final \+ sim.dt = 9.01 s$"
+    with pytest.raises(scn.ScenarioError, match=need):
+        scn.make_wave(scn.Scenario("rec", {**raw, "sim": {"t_final": 9.0, "dt": 0.01}}, tmp_path))
+    assert scn.make_wave(sc) is not None
 
 
 def test_prediction_bound_behaviour():
