@@ -578,6 +578,13 @@ def validate(sc: Scenario) -> None:
     t_final = _num("sim", "t_final", sim.get("t_final", 100.0), positive=True)
     if t_final < dt:
         raise ScenarioError(f"[sim] t_final = {t_final}: shorter than one step dt = {dt}")
+    n_steps = round(t_final / dt)
+    if abs(n_steps * dt - t_final) > 1e-9 * t_final:
+        # it ran round(t_final / dt) steps, so a run of another length than the one asked for
+        raise ScenarioError(
+            f"[sim] t_final = {t_final:g}: not a whole number of steps of dt = {dt:g} "
+            f"({t_final / dt:.6g}); use e.g. {n_steps * dt:.6g}"
+        )
     t0 = eval_start(sc)
     if t0 >= t_final:
         raise ScenarioError(

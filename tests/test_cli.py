@@ -513,6 +513,11 @@ def test_gains_outside_their_domain_are_refused(table, needle):
             "[controller] unknown key 'kpp' (did you mean 'kp'?) for type = 'pd'",
         ),
         (["sweep", "thesis-w1", "--set", "sim.dt=-1"], "[sim] dt = -1.0: must be > 0"),
+        # it ran round(t_final / dt) steps: 1667 of 3 ms, 5.001 s
+        (
+            ["simulate", "thesis-w1", "--set", "sim.t_final=5", "--set", "sim.dt=0.003"],
+            "[sim] t_final = 5: not a whole number of steps of dt = 0.003 (1666.67); use e.g. 5.001",
+        ),
         (
             ["sensitivity", "thesis-w1", "--set", "sim.dt.x=1"],
             "--set 'sim.dt.x=1': [sim] dt = 0.001 is not a table",
