@@ -154,6 +154,13 @@ class Objective:
         ensemble's size (and each device's share of it) is a multiple of it."""
         return self.n_seas * self.n_plants * max(1, len(self.delays))
 
+    @property
+    def truncate_every_s(self) -> float:
+        """The seconds between the gradient's cuts ([tune] truncate_s rounded to whole blocks
+        of the delay line's layout; 0: not cut)."""
+        spec = self.built.spec
+        return spec.truncate_blocks * spec.layout.block * self.sc.dt
+
     def mix_index(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(sea state, plant, true delay) of each of n members: m mod S, (m div S) mod P
         (:func:`scenario.mixture_index`) and (m div S·P) mod D."""

@@ -659,6 +659,9 @@ def tune(
     same = deterministic_note(sc, c, obj.mix)
     if same is not None:
         say(f"[tune] note: {same}")
+    cut = truncation_note(sc, c, obj.truncate_every_s)
+    if cut is not None:
+        say(f"[tune] note: {cut}")
 
     @jax.jit
     def update(theta, opt_state, g, scale):
@@ -754,6 +757,24 @@ def deterministic_note(sc: scn.Scenario, c: TuneConfig, mix: int = 1) -> str | N
         f"{why} (nor a [tune] plant_spread): every ensemble is the same {which}, so the held-out "
         f"loss is the training loss, not a figure on unseen seas{cheaper}"
     )
+
+
+def truncation_note(sc: scn.Scenario, c: TuneConfig, every_s: float) -> str | None:
+    """What ``[tune] truncate_s`` became where whole blocks make it another length (``every_s``,
+    :attr:`Objective.truncate_every_s`), or where it cuts nothing within the run; None else."""
+    if c.truncate_s <= 0:
+        return None
+    if every_s >= sc.t_final:
+        return (
+            f"[tune] truncate_s = {c.truncate_s:g}: the gradient is cut every {every_s:g} s, "
+            f"not within the run (t_final = {sc.t_final:g}): it is the whole loss's"
+        )
+    if abs(every_s - c.truncate_s) > 1e-9 * c.truncate_s:
+        return (
+            f"[tune] truncate_s = {c.truncate_s:g}: the gradient is cut every {every_s:g} s "
+            "(whole blocks of the delay line)"
+        )
+    return None
 
 
 def _breaking_seas(sc, c: TuneConfig) -> list[str]:
@@ -852,7 +873,15 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         "margins": margins,
         **({"plant_margins": plant_margins} if f.plant_margins else {}),
         "warnings": warnings + margin_warnings + _breaking_seas(sc, c),
-        "notes": [n for n in [deterministic_note(sc, c, obj.mix)] if n is not None],
+        "truncate_every_s": obj.truncate_every_s,
+        "notes": [
+            n
+            for n in (
+                deterministic_note(sc, c, obj.mix),
+                truncation_note(sc, c, obj.truncate_every_s),
+            )
+            if n is not None
+        ],
     }
     for mix in report.MIXES:
         if getattr(c, mix):

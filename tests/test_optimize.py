@@ -452,11 +452,25 @@ def test_truncation_limits_the_gradient_horizon():
     loss = LossSpec.make("rms_rope_extension")
     key = jax.random.key(0)
     grads = {}
+    notes = {}
     for trunc in (0.0, 100.0, 0.5):
-        obj = make_objective(_sc(FIR4, t_final=3.0), None, loss, 2, truncate_s=trunc)
+        sc = _sc(FIR4, t_final=3.0, tune={"truncate_s": trunc})
+        obj = make_objective(sc, None, loss, 2, truncate_s=trunc)
         theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
         grads[trunc] = np.asarray(jax.jit(value_and_grad(obj))(theta, key, 10.0)[1])
+        c = tn.TuneConfig.from_scenario(sc)
+        notes[trunc] = tn.truncation_note(sc, c, obj.truncate_every_s)
     np.testing.assert_allclose(grads[100.0], grads[0.0], rtol=1e-10)  # window longer than run
+    # ahc tune says what truncate_s became: cut at whole 0.3 s blocks of the delay line (0.6 s
+    # for 0.5), or not within the run (the whole loss's gradient, as just checked)
+    assert notes[0.0] is None
+    assert (
+        notes[0.5]
+        == "[tune] truncate_s = 0.5: the gradient is cut every 0.6 s (whole blocks of the delay line)"
+    )
+    assert (
+        "cut every 99.9 s, not within the run (t_final = 3): it is the whole loss's" in notes[100.0]
+    )
     assert np.all(np.isfinite(grads[0.5]))
     assert not np.allclose(grads[0.5], grads[0.0], rtol=1e-3)
 
