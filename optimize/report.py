@@ -470,7 +470,9 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
     h = np.asarray(hist) if hist else np.zeros((0, 6))
     ho = np.asarray(heldout)
     fig, axs = plt.subplots(1, 2, figsize=(11, 4))
-    axs[0].plot(h[:, 0] + 1, h[:, 1], lw=0.8, label=f"training ({result['training_ensemble']})")
+    # history row k holds the loss at step k's start, θ_k: where the held-out curve's step k
+    # is (it was drawn one step later; on a wave with nothing drawn the two are the same values)
+    axs[0].plot(h[:, 0], h[:, 1], lw=0.8, label=f"training ({result['training_ensemble']})")
     axs[0].plot(ho[:, 0], ho[:, 2], "o-", label="held-out")
     if "selected" in result:
         va = np.asarray(result["validation_curve"])
