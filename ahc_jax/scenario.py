@@ -845,16 +845,16 @@ def eval_start(sc: Scenario) -> float:
 
 
 def nothing_drawn(sc: Scenario) -> str | None:
-    """What makes every member of an ensemble of ``sc`` the same run (a regular wave or a
-    record, with no sensor noise), as a note's opening; None when each member draws its own
-    (an irregular sea's phases, sensor noise)."""
+    """Why every member of an ensemble of ``sc`` is the same run (a regular wave or a record,
+    with no sensor noise), as a note's opening; None when each member draws its own (an
+    irregular sea's phases, sensor noise)."""
     typ = sc.section("wave").get("type", "regular")
     sens = sc.section("sensors")
     if typ not in ("regular", "record") or any(
         float(sens.get(f"noise_{g}", 0.0)) > 0 for g in dl.GROUPS
     ):
         return None
-    return f"[wave] type = {typ!r} and no sensor noise: nothing is drawn"
+    return f"[wave] type = {typ!r} and no sensor noise"
 
 
 def has_startup(sc: Scenario) -> bool:

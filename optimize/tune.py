@@ -754,8 +754,8 @@ def deterministic_note(sc: scn.Scenario, c: TuneConfig, mix: int = 1) -> str | N
         f"; n_members = heldout_members = {mix} give the same losses for less" if n > mix else ""
     )
     return (
-        f"{why} (nor a [tune] plant_spread): every ensemble is the same {which}, so the held-out "
-        f"loss is the training loss, not a figure on unseen seas{cheaper}"
+        f"{why} or [tune] plant_spread: nothing is drawn, so every ensemble is the same {which} "
+        f"and the held-out loss is the training loss, not a figure on unseen seas{cheaper}"
     )
 
 

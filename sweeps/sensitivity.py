@@ -157,7 +157,10 @@ def sensitivity(
     why = scn.nothing_drawn(sc)
     if why is not None and n_members > 1:  # the mean of n copies of one run is that run's
         n_members = 1
-        notes.append(f"{why}: the {asked} members would be one run {asked} times; run once")
+        notes.append(
+            f"{why}: nothing is drawn, so the {asked} members would be one run {asked} times; "
+            "run once"
+        )
     f, names, nominal, b, members = make_function(sc, metric, params, n_members, seed, model)
     dtype = b.plant.equivalent_mass.dtype
     s0 = jnp.ones(len(names), dtype)

@@ -1087,7 +1087,8 @@ def test_a_tune_with_nothing_random_says_its_heldout_loss_is_the_training_loss(t
     hist = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
     np.testing.assert_allclose([r[2] for r in res["heldout_curve"][:3]], hist[:, 1], rtol=1e-12)
     (note,) = res["notes"]
-    assert "[wave] type = 'regular' and no sensor noise: nothing is drawn (nor a [tune] " in note
+    why = "[wave] type = 'regular' and no sensor noise or [tune] plant_spread: nothing is drawn"
+    assert note.startswith(why + ", so every ensemble is the same run and the held-out loss is")
     assert "n_members = heldout_members = 1 give the same losses" in note
     c = tn.TuneConfig.from_scenario(sc)
     noisy = sc.with_overrides(sensors={"delay": 0.0, "noise_payload": 0.01})

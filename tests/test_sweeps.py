@@ -549,7 +549,8 @@ def test_sensitivity_cli_and_bad_param(tmp_path, capsys):
     assert (d4["n_members"], d4["n_members_asked"]) == (1, 4)
     assert d4["sensitivity"] == d["sensitivity"] and d4["metric_value"] == d["metric_value"]
     (note,) = d4["notes"]
-    assert "[wave] type = 'regular' and no sensor noise: nothing is drawn: the 4 members" in note
+    why = "[wave] type = 'regular' and no sensor noise: nothing is drawn"
+    assert note == why + ", so the 4 members would be one run 4 times; run once"
     assert f"[sensitivity] note: {note}" in capsys.readouterr().out
     assert cli.main(["sensitivity", "thesis-w1", "--params", "mass", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
