@@ -73,7 +73,8 @@ def with_aux(layout: DelayLayout, aux_steps: int) -> DelayLayout:
 
 
 def with_block(layout: DelayLayout, block: int) -> DelayLayout:
-    """The layout advanced in blocks of ``block`` steps (a divisor of its block), the rings
+    """The layout advanced in blocks of ``block`` steps (at most its block: the engine's
+    cache-sized split, a divisor of it, or a truncation window shorter than it), the rings
     resized to the fewest whole blocks that hold each delay (a shorter block, a shorter ring)."""
     history = _rows(max(layout.steps), block)
     return DelayLayout(

@@ -29,6 +29,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jax.sharding import PartitionSpec as P
 
+from ahc_jax import delay as dl
 from ahc_jax import metrics as mt
 from ahc_jax import plant as pl
 from ahc_jax import rollout as ro
@@ -407,9 +408,16 @@ def delay_lines(sc: scn.Scenario, ctrl, loss: LossSpec, variants, where: str) ->
 
 
 def _truncated(spec: ro.SimSpec, dt: float, truncate_s: float) -> ro.SimSpec:
-    """``spec`` with its gradient cut every ``truncate_s`` (whole blocks; 0: not cut)."""
+    """``spec`` with its gradient cut every ``truncate_s`` (whole blocks; 0: not cut). A window
+    shorter than the delay line's block shortens the block to it, so that it is cut where
+    asked (the block is the shortest delay's steps, at most 1000: without a delay, or at a
+    coarse dt, it was the whole run and nothing was cut); a longer one is rounded to whole
+    blocks (:attr:`Objective.truncate_every_s` says to what)."""
     if truncate_s <= 0:
         return spec
+    steps = max(1, int(round(truncate_s / dt)))
+    if steps < spec.layout.block:  # the values do not depend on the block (tests)
+        spec = dataclasses.replace(spec, layout=dl.with_block(spec.layout, steps))
     blocks = max(1, int(round(truncate_s / (dt * spec.layout.block))))
     return dataclasses.replace(spec, truncate_blocks=blocks)
 

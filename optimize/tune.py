@@ -772,7 +772,7 @@ def truncation_note(sc: scn.Scenario, c: TuneConfig, every_s: float) -> str | No
     if abs(every_s - c.truncate_s) > 1e-9 * c.truncate_s:
         return (
             f"[tune] truncate_s = {c.truncate_s:g}: the gradient is cut every {every_s:g} s "
-            "(whole blocks of the delay line)"
+            "(rounded to whole steps and delay-line blocks)"
         )
     return None
 

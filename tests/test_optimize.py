@@ -464,15 +464,35 @@ def test_truncation_limits_the_gradient_horizon():
     # ahc tune says what truncate_s became: cut at whole 0.3 s blocks of the delay line (0.6 s
     # for 0.5), or not within the run (the whole loss's gradient, as just checked)
     assert notes[0.0] is None
-    assert (
-        notes[0.5]
-        == "[tune] truncate_s = 0.5: the gradient is cut every 0.6 s (whole blocks of the delay line)"
-    )
+    cut = "[tune] truncate_s = 0.5: the gradient is cut every 0.6 s"
+    assert notes[0.5] == cut + " (rounded to whole steps and delay-line blocks)"
     assert (
         "cut every 99.9 s, not within the run (t_final = 3): it is the whole loss's" in notes[100.0]
     )
     assert np.all(np.isfinite(grads[0.5]))
     assert not np.allclose(grads[0.5], grads[0.0], rtol=1e-3)
+
+
+def test_a_truncation_window_shorter_than_a_block_is_cut_where_asked():
+    """A window shorter than the delay line's block (the shortest delay's steps, at most
+    1000) shortens the block to it: cut every 0.25 s under the 0.3 s delay, every 0.5 s with
+    no delay (it was rounded to 1 block: 0.3 s, and 1 s). The values do not move (the loss
+    as the untruncated objective's), the gradient does."""
+    loss = LossSpec.make("rms_rope_extension")
+    key = jax.random.key(0)
+    for delay, window, old in ((0.3, 0.25, 0.3), (0.0, 0.5, 1.0)):
+        sc = _sc(FIR4, t_final=2.0, delay=delay)
+        out = {}
+        for trunc in (0.0, window, old):
+            obj = make_objective(sc, None, loss, 2, truncate_s=trunc)
+            theta = jnp.asarray(obj.param_map.to_theta(obj.built.ctrl_params))
+            (v, _), g = jax.jit(value_and_grad(obj, "reverse"))(theta, key, 10.0)
+            out[trunc] = (float(v), np.asarray(g), obj.truncate_every_s)
+        assert out[window][2] == pytest.approx(window) and out[old][2] == pytest.approx(old)
+        assert out[window][0] == pytest.approx(out[0.0][0], rel=1e-12)
+        assert np.all(np.isfinite(out[window][1]))
+        for other in (0.0, old):  # cut more often than either
+            assert not np.allclose(out[window][1], out[other][1], rtol=1e-3), (delay, other)
 
 
 def test_cache_sized_blocks_change_nothing():
