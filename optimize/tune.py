@@ -656,12 +656,8 @@ def tune(
         f"{f' ([tune] gradient_cost; timed {timed:.2f})' if c.gradient_cost else ''}; "
         f"held-out loss at start {loop.heldout[0][2]:.5g}"
     )
-    same = deterministic_note(sc, c, obj.mix)
-    if same is not None:
-        say(f"[tune] note: {same}")
-    cut = truncation_note(sc, c, obj.truncate_every_s)
-    if cut is not None:
-        say(f"[tune] note: {cut}")
+    for note in run_notes(sc, c, obj):
+        say(f"[tune] note: {note}")
 
     @jax.jit
     def update(theta, opt_state, g, scale):
@@ -737,6 +733,13 @@ def tune(
         out, sc, c, obj, result, loop.hist, loop.heldout, params_init, params_final
     )
     return result
+
+
+def run_notes(sc: scn.Scenario, c: TuneConfig, obj: Objective) -> list[str]:
+    """result.json's ``notes``, printed at the start: :func:`deterministic_note` and
+    :func:`truncation_note` where they apply."""
+    notes = (deterministic_note(sc, c, obj.mix), truncation_note(sc, c, obj.truncate_every_s))
+    return [n for n in notes if n is not None]
 
 
 def deterministic_note(sc: scn.Scenario, c: TuneConfig, mix: int = 1) -> str | None:
@@ -874,14 +877,7 @@ def _result(sc, f: _Fixed, loop: _Loop, state: dict, mode: str, timed: float, wa
         **({"plant_margins": plant_margins} if f.plant_margins else {}),
         "warnings": warnings + margin_warnings + _breaking_seas(sc, c),
         "truncate_every_s": obj.truncate_every_s,
-        "notes": [
-            n
-            for n in (
-                deterministic_note(sc, c, obj.mix),
-                truncation_note(sc, c, obj.truncate_every_s),
-            )
-            if n is not None
-        ],
+        "notes": run_notes(sc, c, obj),
     }
     for mix in report.MIXES:
         if getattr(c, mix):
