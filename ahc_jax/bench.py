@@ -14,6 +14,7 @@ import functools
 import json
 import os
 import platform
+import sys
 import time
 
 import jax
@@ -316,12 +317,15 @@ def run(
     grad_members=256,
     grad_t_final=100.0,
     devices=2,
-    progress=print,
+    progress=None,
     rounds=3,
 ):
     """The bench's figures (see the module docstring). The forward passes (one device, all
     devices) and the two NumPy baselines are called in turn, ``rounds`` times, each keeping
-    its fastest call (:func:`fastest_in_turn`)."""
+    its fastest call (:func:`fastest_in_turn`). ``progress`` takes each stage's line (default:
+    printed to stderr, so that stdout holds the figures alone, ``--json``'s one document)."""
+    if progress is None:
+        progress = functools.partial(print, file=sys.stderr)
     dt_np = np.float64 if dtype == "float64" else np.float32
     jdtype = jnp.float64 if dtype == "float64" else jnp.float32
     n_dev = len(jax.devices())

@@ -585,8 +585,10 @@ def test_record_memory_check():
 
 
 def test_bench_json_contract_and_devices_agree():
-    """`ahc bench --json`: the issue's keys on the last line; with the members split over every
-    host device (one per core, as the command line sets up) the results are those of one."""
+    """`ahc bench --json`: stdout is one JSON document with the issue's keys (the stage lines
+    go to stderr, so `ahc bench --json > b.json` or `| jq` reads it); with the members split
+    over every host device (one per core, as the command line sets up) the results are those
+    of one."""
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     proc = subprocess.run(
         [sys.executable, "-m", "ahc_jax.cli", "bench", "--json", "--n-traj", "8"]
@@ -597,7 +599,8 @@ def test_bench_json_contract_and_devices_agree():
         env=env,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = json.loads(proc.stdout)
+    assert "[bench] JAX forward" in proc.stderr
     keys = ["traj_steps_per_s", "compile_s", "run_s", "n_traj", "n_steps", "dtype", "device"]
     for k in keys + ["baseline_numpy_traj_steps_per_s", "traj_steps_per_s_all_devices", "versions"]:
         assert k in out, k
