@@ -499,7 +499,7 @@ def main(args) -> int:
         devices=args.devices,
     )
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps(io.to_jsonable(out)))  # strict JSON: a NaN figure is null
     else:
         for k, v in out.items():
             print(f"{k:>34}: {v}")
