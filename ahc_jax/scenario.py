@@ -783,6 +783,15 @@ def make_wave(sc: Scenario, key=None, check_only: bool = False, n_members: int |
             with warnings.catch_warnings():  # an empty file: its warning, then an IndexError
                 warnings.simplefilter("ignore", UserWarning)
                 data = np.genfromtxt(p, delimiter=",", names=True)
+            missing = [c for c in ("t", "w") if c not in (data.dtype.names or ())]
+            if missing:
+                with open(p, errors="replace") as fh:
+                    first = fh.readline().strip()
+                first = first if len(first) <= 60 else first[:57] + "..."
+                raise ValueError(
+                    f"no column named {' or '.join(missing)}: the first line, {first!r}, "
+                    "must be a header naming them, such as t,w"
+                )
             t, x = np.asarray(data["t"], float), np.asarray(data["w"], float)
         except (ValueError, KeyError, IndexError, OSError) as e:
             why = " ".join(str(e).split()) if not isinstance(e, IndexError) else "empty file"

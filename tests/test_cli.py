@@ -68,6 +68,10 @@ BAD = [
     ('[wave]\ntype = "record"\npath = "empty.csv"\n', "path = 'empty.csv': cannot read"),
     ('[wave]\ntype = "record"\npath = "wide.csv"\n', "got 3 columns instead of 2"),
     ('[wave]\ntype = "record"\npath = "mm.csv"\n', "w = 1500 m at row 3"),
+    (
+        '[wave]\ntype = "record"\npath = "nohdr.csv"\n',
+        "no column named t or w: the first line, '0,0', must be a header naming them",
+    ),
     ('[wave]\ntype = "tsunami"\n', "type"),
     ('[wave]\ntype = "jonswap"\nrao = { omega_n = 0.8, zta = 0.2 }\n', "rao: unknown key 'zta'"),
     ("[wave]\nramp_s = -2.0\n", "[wave] ramp_s"),
@@ -113,6 +117,7 @@ def test_bad_input_one_line_naming_the_key(tmp_path, text, key):
     (tmp_path / "empty.csv").write_text("")  # numpy: a warning, then an IndexError
     (tmp_path / "wide.csv").write_text("t,w\n0,0\n1,1,5\n2,0\n3,1\n")  # numpy: two lines
     (tmp_path / "mm.csv").write_text("t,w\n0,0\n1,-800\n2,1500\n3,100\n")  # in mm
+    (tmp_path / "nohdr.csv").write_text("0,0\n1,1\n2,0\n3,1\n4,0\n")  # no header line
     out = tmp_path / "out"
     out.mkdir()
     (out / "metrics.json").write_text("precious")
