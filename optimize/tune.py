@@ -245,15 +245,16 @@ class TuneConfig:
                 f"[tune] optimizer = 'bfgs' needs the loss's own gradient, and truncate_s = "
                 f"{c.truncate_s:g} cuts it: set truncate_s = 0 or use optimizer = 'adam'"
             )
+        # an empty list is none, as if the key were omitted: how a config that extends another
+        # drops the other's list (as baseline = "none" drops its baseline)
+        for k in ("plant_margins", "sea_states", "plants", "delays"):
+            if t.get(k) == []:
+                t = {key: v for key, v in t.items() if key != k}
         if "plant_margins" in t:
             names = t["plant_margins"]
-            if (
-                not isinstance(names, list)
-                or not names
-                or not all(isinstance(n, str) for n in names)
-            ):
+            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
                 raise scn.ScenarioError(
-                    f"[tune] plant_margins = {io.toml_value(names)}: must be a non-empty list of plant "
+                    f"[tune] plant_margins = {io.toml_value(names)}: must be a list of plant "
                     "parameter names, e.g. ['winch_gain', 'equivalent_mass']"
                 )
             for n in names:
