@@ -481,9 +481,14 @@ def _checkpoint(ck_path: Path, resume: bool, digest: str, theta0, say) -> dict |
             say(f"[tune] --resume: no checkpoint in {out}; starting from step 0")
         return None
     if not resume:
+        if (out / "result.json").exists():  # written once the run has ended
+            raise scn.ScenarioError(
+                f"--out {out}: holds a finished run (result.json and its checkpoint); --resume "
+                "writes its outputs again from the checkpoint, or choose another --out"
+            )
         raise scn.ScenarioError(
-            f"--out {out}: holds a checkpoint of an earlier run; pass --resume to continue it "
-            "or choose another --out"
+            f"--out {out}: holds the checkpoint of an unfinished run; pass --resume to continue "
+            "it or choose another --out"
         )
     ck = dict(np.load(ck_path, allow_pickle=False))
     if str(ck["digest"]) != digest:

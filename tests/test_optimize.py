@@ -876,8 +876,10 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     # a run killed after 3 steps, resumed, ends exactly where the uninterrupted run ended
     with pytest.raises(KeyboardInterrupt):
         tn.tune(sc, tmp_path / "killed", progress=False, _stop_after=3)
-    with pytest.raises(scn.ScenarioError, match="--resume"):
+    with pytest.raises(scn.ScenarioError, match="checkpoint of an unfinished run; pass --resume"):
         tn.tune(sc, tmp_path / "killed", progress=False)  # would clobber the checkpoint
+    with pytest.raises(scn.ScenarioError, match="holds a finished run .*--resume writes its"):
+        tn.tune(sc, tmp_path / "full", progress=False)
     # a checkpoint whose θ is in other coordinates than CONFIG's now is refused, not resumed
     ck = tmp_path / "killed" / "checkpoint.npz"
     moved = tmp_path / "moved"
