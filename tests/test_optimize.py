@@ -362,17 +362,14 @@ def test_a_plant_spread_draws_each_members_plant_from_its_key():
 
 def test_an_empty_list_in_tune_is_none_so_a_variant_can_drop_its_parents():
     """[tune] plant_margins, sea_states, plants or delays = []: none, as if omitted (the way a
-    config extending another drops the other's list); a value that is not a list is refused."""
+    config extending another drops the other's list; a value that is not a list is refused, in
+    test_bad_tune_input_one_line)."""
     parent = {**TUNE, "plant_margins": ["winch_gain"], "plants": [{"winch_gain": 0.9}]}
     c = tn.TuneConfig.from_scenario(_sc(SMC, t_final=2.0, tune=parent))
     assert c.plant_margins == ["winch_gain"] and c.plants == [{"winch_gain": 0.9}]
     empty = {k: [] for k in ("plant_margins", "sea_states", "plants", "delays")}
     c = tn.TuneConfig.from_scenario(_sc(SMC, t_final=2.0, tune={**parent, **empty}))
     assert (c.plant_margins, c.sea_states, c.plants, c.delays) == (None, None, None, None)
-    with pytest.raises(scn.ScenarioError, match=r"\[tune\] plant_margins = 'winch_gain': must"):
-        tn.TuneConfig.from_scenario(
-            _sc(SMC, t_final=2.0, tune={**TUNE, "plant_margins": "winch_gain"})
-        )
 
 
 def test_plant_margins_run_every_heldout_member_on_every_scaled_plant():
@@ -1602,7 +1599,7 @@ def test_a_baseline_ending_lower_is_warned_of():
         ({"plant_margins": ["winch_speed"]}, "[tune] plant_margins: 'winch_speed' is not a plant"),
         (
             {"plant_margins": "winch_gain"},
-            "[tune] plant_margins = 'winch_gain': must be a non-empty",
+            "[tune] plant_margins = 'winch_gain': must be a list of plant parameter names",
         ),
     ],
 )
