@@ -1262,6 +1262,17 @@ def make_controller(sc: Scenario, override: str | None = None):
         static["crane_delay_steps"] = int(round(tau / sc.dt))
     if "control_every" in static_names:
         static["control_every"] = control_every(sc)
+        every, steps = static["control_every"], static.get("delay_steps", 0)
+        if "delay_steps" not in c and steps % every:  # derived above: name where it came from
+            src = (
+                f"[controller] {DESIGN_DELAY} = {toml_value(design_delay)}"
+                if design_delay is not None
+                else f"[sensors]: the rope and winch readings' delay, {steps * sc.dt:g} s,"
+            )
+            raise ScenarioError(
+                f"{src} is what predict = {static['predict']!r} compensates, and must be a "
+                f"whole number of [sim] control_period = {every * sc.dt:g} s ({every} steps)"
+            )
     u_max = sc.section("plant").get("max_winch_speed")
     if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
         static["u_limit"] = float(u_max)  # the controller knows its actuator's limit

@@ -104,6 +104,12 @@ BAD = [
     ("[sim]\nt_final = 1e9\n", "t_final"),  # a record that cannot fit in memory
     ("[sim]\nt_final = 20.0\nt_eval_start = 5.0\nt_eval_end = 5.0\n", "t_eval_end"),
     ("[sim]\nblock = 7.5\n", "block"),
+    (
+        '[sensors]\ndelay = 0.015\n[controller]\ntype = "smc"\npredict = "harmonic"\n'
+        "[sim]\ncontrol_period = 0.01\n",
+        "[sensors]: the rope and winch readings' delay, 0.015 s, is what predict = 'harmonic' "
+        "compensates, and must be a whole number of [sim] control_period = 0.01 s",
+    ),
     ("[model]\nwinch_speed = 1.0\n", "[model] winch_speed"),
     ("[model]\nequivalent_mass = -1.0\n", "[model] equivalent_mass"),
     ('extends = "base.toml"\n', "extends = 'base.toml' (in s.toml)"),

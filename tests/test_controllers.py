@@ -368,7 +368,10 @@ def test_slower_control_period_keeps_delay_compensation():
     t, dl = np.asarray(r.traj.t), np.asarray(r.traj.x[:, 0])
     assert int(r.status) == 0
     assert np.max(np.abs(dl[t >= 10.0])) < 5e-3
-    with pytest.raises(scn.ScenarioError, match="delay_steps = 1000"):
+    # the 1 s delay is not a whole number of 3 ms periods: named as the [sensors] delay
+    with pytest.raises(
+        scn.ScenarioError, match=r"readings' delay, 1 s, .* control_period = 0\.003 s"
+    ):
         built(0.003)
 
 
