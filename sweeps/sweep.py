@@ -255,8 +255,19 @@ def parse(sc: scn.Scenario) -> dict:
         scatter.check_grid(cfg["scatter"], cfg["hs"], cfg["tp"], cfg["gamma"])
     # every cell must be a valid scenario: check them all before anything runs
     for cell in cells(cfg):
-        cell_scenario(sc, cfg, cell)
+        try:
+            cell_scenario(sc, cfg, cell)
+        except scn.ScenarioError as e:  # named by its cell: a grid value may be the cause
+            raise scn.ScenarioError(f"[sweep] the cell {_cell_name(cfg, cell)}: {e}") from None
     return cfg
+
+
+def _cell_name(cfg, cell) -> str:
+    """A cell as its grid values, e.g. ``Hs 2 Tp 8 delay 1 s, smc+ngpc``."""
+    label = cfg["controllers"][cell["controller"]][0]
+    plants = cfg["plant_sets"]
+    on = f" on {plants[cell['plant_set']][0]}" if len(plants) > 1 else ""
+    return f"Hs {cell['hs']:g} Tp {cell['tp']:g} delay {cell['delay_s']:g} s, {label}{on}"
 
 
 def cells(cfg) -> list[dict]:

@@ -385,6 +385,22 @@ def test_bad_sweep_input_one_line(tmp_path, capsys, sweep, wave, needle):
     assert not (tmp_path / "o" / "cells.csv").exists()
 
 
+def test_a_cell_that_cannot_run_is_named_by_its_grid_values(tmp_path, capsys):
+    """A cell whose grid value makes its scenario invalid (here a swept delay that is not a
+    whole number of control periods) is refused before anything runs, named by its cell."""
+    cfg = _write(tmp_path, {**SWEEP, "delay": [1.0, 0.015], "controllers": [SMC_HARMONIC]})
+    rc = cli.main(["sweep", str(cfg), "--out", str(tmp_path / "o"), "--set", PERIOD])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err, err
+    assert err.startswith("ahc sweep: error: [sweep] the cell Hs 2 Tp 8 delay 0.015 s, smc: ")
+    assert "must be a whole number of [sim] control_period = 0.01 s" in err
+    assert not (tmp_path / "o" / "cells.csv").exists()
+
+
+SMC_HARMONIC = {"name": "smc", "type": "smc", "output": "payload", "predict": "harmonic"}
+PERIOD = "sim.control_period=0.01"
+
+
 SHARD_SCRIPT = textwrap.dedent(
     """
     import json, sys
