@@ -267,7 +267,9 @@ def _cell_name(cfg, cell) -> str:
     label = cfg["controllers"][cell["controller"]][0]
     plants = cfg["plant_sets"]
     on = f" on {plants[cell['plant_set']][0]}" if len(plants) > 1 else ""
-    return f"Hs {cell['hs']:g} Tp {cell['tp']:g} delay {cell['delay_s']:g} s, {label}{on}"
+    gamma = f" gamma {cell['gamma']}" if len(cfg["gamma"]) > 1 else ""
+    sea = f"Hs {cell['hs']:g} Tp {cell['tp']:g}{gamma}"
+    return f"{sea} delay {cell['delay_s']:g} s, {label}{on}"
 
 
 def cells(cfg) -> list[dict]:
