@@ -469,12 +469,15 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         return u_cmd, cs_new, fs
 
     def limited(u_cmd, u_prev):
-        """The applied input: the command within the actuator's limits."""
+        """The applied input: the command within the actuator's limits. The rate limit acts
+        on each update of the held input, |Δu| ≤ rate_max · control period (a slew limiter
+        on the sampled command; every step without a control period). Per step instead, a
+        10 ms period moved the input at a tenth of rate_max: between updates it is held."""
         u = u_cmd
         if spec.limits:
             u = jnp.clip(u, -sensors.u_max, sensors.u_max)
         if spec.limits and spec.rate_limited:
-            du_lim = sensors.rate_max * dt
+            du_lim = sensors.rate_max * (dt * spec.control_every)
             u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
         return u
 

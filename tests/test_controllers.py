@@ -437,6 +437,44 @@ def test_a_control_period_scans_period_by_period(monkeypatch):
     assert any(float(np.max(np.abs(g))) > 0 for g in jax.tree.leaves(ga))
 
 
+def test_a_rate_limit_under_a_control_period_moves_the_input_at_its_rate(monkeypatch):
+    """[sensors] rate_limit with [sim] control_period = 10 ms: each update moves the held input
+    by at most rate_limit × 10 ms, so over 1 s it can move by rate_limit (the crane-tip
+    feedforward asks for more on this sea, so the limit binds). Before, the limit was applied
+    per step to a held input, which moved it at a tenth of the rate (0.05 in 1 s for 0.5 /s).
+    The same step by step and period by period (FIR: a law with a crane-tip filter)."""
+    from ahc_jax import scenario as scn
+
+    rate, period = 0.5, 0.01
+    for law, modes in (("feedforward", (False,)), ("fir", (True, False))):
+        raw = {
+            "wave": {"type": "jonswap", "hs": 3.0, "tp": 9.0, "rao": {}},
+            "sensors": {"delay": 0.2, "rate_limit": rate},
+            "controller": {"type": law},
+            "sim": {"t_final": 20.0, "control_period": period},
+        }
+        sc = scn.Scenario("rate", raw)
+        scn.validate(sc)
+        us = []
+        for by_period in modes:
+            monkeypatch.setattr(ro, "_BY_PERIOD", by_period)
+            b = scn.build(sc, record=True)
+            args = (b.plant, b.ctrl_params, b.wave, b.sensors, b.window, b.key)
+            res = ro.simulate(b.controller, b.spec, *args)
+            assert int(res.status) == 0
+            us.append(np.asarray(res.traj.u))
+        u = us[0]
+        for other in us[1:]:
+            np.testing.assert_allclose(other, u, rtol=1e-12, atol=1e-15)
+        steps = int(round(period / 1e-3))
+        held = u.reshape(-1, steps)
+        assert np.array_equal(held, np.repeat(held[:, :1], steps, axis=1)), law  # held
+        jumps = np.abs(np.diff(held[:, 0]))
+        assert jumps.max() <= rate * period * (1 + 1e-9), law
+        moved = np.abs(u[1000:] - u[:-1000]).max()  # over 1 s
+        assert 0.99 * rate <= moved <= rate * (1 + 1e-9), (law, moved)
+
+
 def _fir_scenario(controller, t_final=20.0, period=None):
     from ahc_jax import scenario as scn
 
