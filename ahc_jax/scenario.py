@@ -1276,6 +1276,9 @@ def make_controller(sc: Scenario, override: str | None = None):
     u_max = sc.section("plant").get("max_winch_speed")
     if "u_limit" in static_names and "u_limit" not in c and u_max is not None:
         static["u_limit"] = float(u_max)  # the controller knows its actuator's limit
+    rate = sc.section("sensors").get("rate_limit")
+    if "rate_limit" in static_names and "rate_limit" not in c and rate is not None:
+        static["rate_limit"] = float(rate)  # ... and its slew limit
     ctrl = _controller_call(lambda: cls(**static).designed(dsg))
     if design_delay is not None and design_delay > 0 and not ctrl.compensated_delays(sc.dt):
         what = f"predict = {ctrl.predict!r}" if hasattr(ctrl, "predict") else f"type = {typ!r}"

@@ -107,6 +107,8 @@ def write_run(
     if held:  # the delays the law read at, where they are not the sensors'
         m["held_readings"] = held
     m.update(command_peak(arrays))
+    if m["status"] == "nonfinite":
+        m.update(first_nonfinite(arrays))
     m["notes"] = notes(sc, b.controller, m)
     io.write_npz(
         out / "trajectory.npz", **arrays, meta=np.asarray(json.dumps(io.to_jsonable(meta)))
@@ -129,6 +131,21 @@ def command_peak(arrays: dict) -> dict:
         return {}
     late = t >= 0.5 * (t[0] + t[-1])
     return {"t_max_abs_u": float(t[np.argmax(u)]), "late_max_abs_u": float(u[late].max())}
+
+
+def first_nonfinite(arrays: dict) -> dict:
+    """Where a run that went non-finite first did, from its :func:`trajectory_arrays` (the
+    engine checks the state once per block, so ``t_fail`` is the failed block's start):
+    ``t_first_nonfinite`` and ``first_nonfinite`` ("u": the command, with the plant's state
+    still finite, i.e. the control law ran away; "x": the plant's state). {} if none is."""
+    t, u, x = arrays["t"], arrays["u"], arrays["x"]
+    bad_u, bad_x = ~np.isfinite(u), ~np.all(np.isfinite(x), axis=-1)
+    if not (bad_u.any() or bad_x.any()):
+        return {}
+    k_u = int(np.argmax(bad_u)) if bad_u.any() else len(t)
+    k_x = int(np.argmax(bad_x)) if bad_x.any() else len(t)
+    k, what = (k_u, "u") if k_u < k_x else (k_x, "x")
+    return {"t_first_nonfinite": float(t[k]), "first_nonfinite": what}
 
 
 def loop_metrics(b, arrays: dict, reference: dict, ctrl_params=None) -> dict:
@@ -299,9 +316,18 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
             "first reading)"
         )
     if m["status"] != "ok":
-        out.append(
+        line = (
             f"run failed ({m['status']}) at t = {m['t_fail']:.3f} s; metrics cover the part before"
         )
+        if m.get("first_nonfinite") == "u":
+            line += (
+                f" (the block from there is checked as a whole: the command went non-finite at "
+                f"{m['t_first_nonfinite']:.3f} s with the plant's state finite, so the control "
+                "law ran away, not the plant)"
+            )
+        elif m.get("first_nonfinite") == "x":
+            line += f" (the plant's state went non-finite at {m['t_first_nonfinite']:.3f} s)"
+        out.append(line)
     return out
 
 

@@ -1127,6 +1127,33 @@ def test_a_start_up_command_peak_is_noted(tmp_path):
     assert run("--set", "plant.max_winch_speed=4.0")[1] == []
 
 
+def test_a_rate_limited_winch_drives_the_smith_model_and_a_runaway_command_is_named(tmp_path):
+    """[sensors] rate_limit reaches a model-based law (its internal model is driven by the
+    command slewed as the winch is): SMC with the harmonic predictor, 1 s delay, JONSWAP, a
+    5 /s rate limit runs. Told the winch slews freely ([controller] rate_limit = 1e9, how it was
+    before), the model runs ahead of the winch and the command goes non-finite at 15.25 s with
+    the plant's state finite: the note names that instant and says the law ran away, where
+    t_fail is only the failed block's start (metrics.json: first_nonfinite, t_first_nonfinite)."""
+    base = ["simulate", "jonswap-hs3-tp9", "--controller", "smc", "--set", "sim.t_final=20"]
+    base += ["--set", "controller.predict=harmonic", "--set", "controller.output=payload"]
+    base += ["--set", "sensors.rate_limit=5.0"]
+
+    def run(*more):
+        out = tmp_path / str(len(list(tmp_path.iterdir())))
+        assert cli.main([*base, *more, "--out", str(out)]) == 0
+        return json.loads((out / "metrics.json").read_text())
+
+    b = scn.build(scn.load("jonswap-hs3-tp9", ["controller.type=smc", *base[5::2]]))
+    assert b.controller.compensating and b.controller.rate_limit == 5.0
+    assert run()["status"] == "ok"
+    m = run("--set", "controller.rate_limit=1e9")
+    assert m["status"] == "nonfinite" and m["first_nonfinite"] == "u"
+    assert m["t_fail"] < m["t_first_nonfinite"] < m["t_fail"] + 1.0
+    (note,) = [n for n in m["notes"] if n.startswith("run failed")]
+    assert f"the command went non-finite at {m['t_first_nonfinite']:.3f} s" in note
+    assert "the control law ran away, not the plant" in note
+
+
 def test_version_is_one_line_of_what_outputs_record(capsys):
     """``ahc --version``: the package's version and those it runs on, on one stdout line, exit
     0, the same versions every output's meta records."""

@@ -127,6 +127,8 @@ class ModelState(NamedTuple):
     x_model: pl.State  # internal model's state now (delay compensation; four scalars, so
     # that under vmap no [n, 4] array is stacked, transposed and sliced per step)
     transition: jax.Array  # [4, 4] how a plant–model mismatch evolves over the delay (Φ(τ))
+    u_applied: jax.Array  # the input the model was last driven by (what the winch delivers:
+    # the command within u_limit and, update to update, within rate_limit)
 
 
 class CraneFilterState(NamedTuple):
@@ -203,6 +205,9 @@ class ModelBased(Controller):
     # internal model is driven by the command clipped to it, what the plant really gets (the
     # engine applies the plant's limit; the command itself is returned unclipped, so that the
     # saturation metrics see it)
+    rate_limit: float = math.inf  # |du/dt| the winch follows (set from [sensors] rate_limit):
+    # the internal model is driven by the command slewed to it as the engine slews the plant's
+    # (unslewed, the model ran ahead of a rate-limited winch and the command ran away)
     control_every: int = 1  # simulation steps per controller update ([sim] control_period / dt):
     # the internal model, the jerk difference and the forgetting advance by that period
     design_fields: ClassVar = ("wiener", "basis", "start")
@@ -222,6 +227,7 @@ class ModelBased(Controller):
         check_integer("delay_steps", self.delay_steps, 0)
         check_integer("crane_delay_steps", self.crane_delay_steps, -1)
         check_positive("u_limit", self.u_limit)
+        check_positive("rate_limit", self.rate_limit)
         if self.compensating and self.delay_steps % self.control_every:
             raise ValueError(
                 f"controller.delay_steps = {self.delay_steps}: the compensated delay must be a "
@@ -279,7 +285,8 @@ class ModelBased(Controller):
         return super().hold_reason(group)
 
     def init(self, params, plant, dt):
-        return ModelState(pl.rest_state(plant.equivalent_mass.dtype), self._transition(plant, dt))
+        dtype = plant.equivalent_mass.dtype
+        return ModelState(pl.rest_state(dtype), self._transition(plant, dt), jnp.zeros((), dtype))
 
     def crane_init(self, params, plant, dt):
         z = jnp.zeros_like(plant.equivalent_mass)
@@ -489,17 +496,20 @@ class ModelBased(Controller):
             # their penalties) see it
             lim = self.u_limit
             u = jnp.clip(u_cmd, -lim, lim) if math.isfinite(lim) else u_cmd
+            h = self.period(dt)
+            if math.isfinite(self.rate_limit):  # as the engine's rollout.limited slews it
+                du = self.rate_limit * h
+                u = state.u_applied + jnp.clip(u - state.u_applied, -du, du)
             # advance the internal model to the next call (one control period) with the
             # predicted crane tip (its rate and acceleration carried over by the predicted jerk)
             _, wd, wdd, jerk = crane
-            h = self.period(dt)
             wave3 = tuple(
                 (wd + wdd * s + 0.5 * jerk * s * s, wdd + jerk * s) for s in (0, h / 2, h)
             )
             x_next = pl.rk4_step(plant, state.x_model, u, wave3, h)
         else:
-            x_next = state.x_model
-        return u_cmd, state._replace(x_model=x_next)
+            x_next, u = state.x_model, state.u_applied
+        return u_cmd, state._replace(x_model=x_next, u_applied=u)
 
     @staticmethod
     def forget_default(dtype):
