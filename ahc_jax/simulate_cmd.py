@@ -107,6 +107,7 @@ def write_run(
     if held:  # the delays the law read at, where they are not the sensors'
         m["held_readings"] = held
     m.update(command_peak(arrays))
+    m.update(rate_limit_use(sc, arrays))
     if m["status"] == "nonfinite":
         m.update(first_nonfinite(arrays))
     m["notes"] = notes(sc, b.controller, m)
@@ -131,6 +132,19 @@ def command_peak(arrays: dict) -> dict:
         return {}
     late = t >= 0.5 * (t[0] + t[-1])
     return {"t_max_abs_u": float(t[np.argmax(u)]), "late_max_abs_u": float(u[late].max())}
+
+
+def rate_limit_use(sc: scn.Scenario, arrays: dict) -> dict:
+    """``rate_limited_fraction``: the share of the control updates at which [sensors]
+    rate_limit held the input back (|Δu| at rate_limit × control_period), from a run's
+    :func:`trajectory_arrays`; {} without a rate limit."""
+    rate = float(sc.section("sensors").get("rate_limit", math.inf))
+    u = arrays["u"]
+    if not (math.isfinite(rate) and u.size > 1 and np.all(np.isfinite(u))):
+        return {}
+    every = scn.control_every(sc)
+    du = np.abs(np.diff(u[::every]))
+    return {"rate_limited_fraction": float(np.mean(du >= rate * every * sc.dt * (1 - 1e-9)))}
 
 
 def first_nonfinite(arrays: dict) -> dict:
@@ -253,6 +267,11 @@ def notes(sc: scn.Scenario, controller, m: dict) -> list[str]:
         out.append(
             f"the command exceeds the winch limit {io.percent(m['saturation_fraction'])} % "
             "of the time (the winch runs at its limit then)"
+        )
+    if m.get("rate_limited_fraction", 0) > 0:
+        out.append(
+            f"[sensors] rate_limit holds the command back at {io.percent(m['rate_limited_fraction'])} "
+            "% of the control updates (the winch slews at its limit then)"
         )
     if m.get(STARTUP_SLACK, 0) > 0:
         out.append(

@@ -1130,7 +1130,7 @@ def test_a_start_up_command_peak_is_noted(tmp_path):
 def test_a_rate_limited_winch_drives_the_smith_model_and_a_runaway_command_is_named(tmp_path):
     """[sensors] rate_limit reaches a model-based law (its internal model is driven by the
     command slewed as the winch is): SMC with the harmonic predictor, 1 s delay, JONSWAP, a
-    5 /s rate limit runs. Told the winch slews freely ([controller] rate_limit = 1e9, how it was
+    5 /s rate limit runs, and the note says how often the limit held the command back. Told the winch slews freely ([controller] rate_limit = 1e9, how it was
     before), the model runs ahead of the winch and the command goes non-finite at 15.25 s with
     the plant's state finite: the note names that instant and says the law ran away, where
     t_fail is only the failed block's start (metrics.json: first_nonfinite, t_first_nonfinite)."""
@@ -1145,7 +1145,10 @@ def test_a_rate_limited_winch_drives_the_smith_model_and_a_runaway_command_is_na
 
     b = scn.build(scn.load("jonswap-hs3-tp9", ["controller.type=smc", *base[5::2]]))
     assert b.controller.compensating and b.controller.rate_limit == 5.0
-    assert run()["status"] == "ok"
+    m = run()
+    assert m["status"] == "ok" and 0.5 < m["rate_limited_fraction"] <= 1.0  # the limit binds
+    pct = f"{100 * m['rate_limited_fraction']:.1f} % of the control updates"
+    assert any(n.startswith("[sensors] rate_limit holds") and pct in n for n in m["notes"])
     m = run("--set", "controller.rate_limit=1e9")
     assert m["status"] == "nonfinite" and m["first_nonfinite"] == "u"
     assert m["t_fail"] < m["t_first_nonfinite"] < m["t_fail"] + 1.0
