@@ -397,9 +397,25 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     prefilter = filtering and spec.prefilter and lay.delayed[dl.GROUPS.index("crane")]
     aux0 = tuple(jnp.full((Ha,) + mshape, v, dtype) for v in controller.aux(cstate0))
     keep_prev = not all(lay.delayed) and spec.needs_prev
-    # inner carry (member-leading): plant state, controller state, held input, previous reading
+    # With a control period the carry holds the held command beside the applied input: between
+    # updates the saturation metrics see the command (not the input within the limits, which
+    # counted a 10 ms period's saturation at one step in ten) and the input stays put
+    holds_command = spec.control_every > 1
+
+    def held_slot(u, u_cmd):
+        """The carry's input slot: the applied input (and the held command)."""
+        return (u, u_cmd) if holds_command else u
+
+    def applied(slot):
+        return slot[0] if holds_command else slot
+
+    def command(slot):
+        return slot[1] if holds_command else slot
+
+    # inner carry (member-leading): plant state, controller state, held input (and command), previous reading
     # (and the crane filter's state when it runs in the step)
-    inner0 = jax.tree.map(members, (x0, cstate0, zero)) + (s0 if keep_prev else (),)
+    inner0 = jax.tree.map(members, (x0, cstate0, held_slot(zero, zero)))
+    inner0 = inner0 + (s0 if keep_prev else (),)
     inner0 = inner0 + (() if prefilter else jax.tree.map(members, fstate0),)
     # outer carry adds: the filter's state (per block), history, metric accumulators (a set
     # per window), failure code, first failed step
@@ -496,18 +512,22 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
 
     def step(c, xs, consts, k):
         """One step of one member (the controller updates where k is a sample)."""
-        x, cs, u_prev, s_prev, fs, ph, acc = c
+        x, cs, held_u, s_prev, fs, ph, acc = c
+        u_prev, cmd_prev = applied(held_u), command(held_u)
         sample = sampled(k)
         crane = crane_in_step(ph, xs[0], consts)
         pp = plant_in(consts)
         u_cmd, cs_new, fs_new = control(c, xs, k, crane, pp)
-        u_cmd = _held(sample, u_cmd, u_prev)
+        u_cmd = _held(sample, u_cmd, cmd_prev)
         cs_new = _held(sample, cs_new, cs)
-        p, (s_now, u) = advance(
-            (x, u_prev, s_prev, ph, acc), k, crane, limited(u_cmd, u_prev), u_cmd, pp
-        )
+        u_new = _held(sample, limited(u_cmd, u_prev), u_prev)
+        p, (s_now, u) = advance((x, u_prev, s_prev, ph, acc), k, crane, u_new, u_cmd, pp)
         x, u, s_prev, ph, acc = p
-        return (x, cs_new, u, s_prev, fs_new, ph, acc), (s_now, u, controller.aux(cs))
+        return (x, cs_new, held_slot(u, u_cmd), s_prev, fs_new, ph, acc), (
+            s_now,
+            u,
+            controller.aux(cs),
+        )
 
     def steps(c, xs):
         *per_member, k = xs
@@ -519,29 +539,29 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         # (the phasor's rotation to the step's end is dead code here, removed by XLA)
         crane = crane_in_step(c[5], xs[0], consts)
         u_cmd, cs_new, fs_new = control(c, xs, k, crane, plant_in(consts))
-        return limited(u_cmd, c[2]), u_cmd, cs_new, fs_new
+        return limited(u_cmd, applied(c[2])), u_cmd, cs_new, fs_new
 
-    def held_step(p, xs, consts, u, u_cmd, k, first):
-        """A step of the period under the held input (its command counts at the first step;
-        after it the command is the held input, as in :func:`step`)."""
+    def held_step(p, xs, consts, u, u_cmd, k):
+        """A step of the period under the held input and command (as in :func:`step`)."""
         crane = crane_in_step(p[3], xs[0], consts)
-        return advance(p, k, crane, u, jnp.where(first, u_cmd, u), plant_in(consts))
+        return advance(p, k, crane, u, u_cmd, plant_in(consts))
 
     def period(c, xs):
         """One control period of m steps (leaves [m, ...]): the controller once, at its first
         step, then the plant's m steps under the held input; the controller's and the
         filter's states are not carried through them."""
         *per_member, k = xs
-        x, cs, u_prev, s_prev, _, ph, acc = c
+        x, cs, held_u, s_prev, _, ph, acc = c
+        u_prev = applied(held_u)
         first = jax.tree.map(lambda a: a[0], tuple(per_member))
         u, u_cmd, cs_new, fs_new = each(
             lambda c_, x_, m_: sampled_step(c_, x_, m_, k[0]), c, first, consts
         )
 
         def held(p, xs_j):
-            *pm, k_j, j = xs_j
+            *pm, k_j = xs_j
             return each(
-                lambda p_, x_, m_, u_, uc_: held_step(p_, x_, m_, u_, uc_, k_j, j == 0),
+                lambda p_, x_, m_, u_, uc_: held_step(p_, x_, m_, u_, uc_, k_j),
                 p,
                 tuple(pm),
                 consts,
@@ -550,7 +570,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
             )
 
         (x, u, s_prev, ph, acc), (s, u_rows) = jax.lax.scan(
-            held, (x, u_prev, s_prev, ph, acc), (*per_member, k, jnp.arange(m_ctrl))
+            held, (x, u_prev, s_prev, ph, acc), (*per_member, k)
         )
         # the controller's own delayed signals: the state before the update, then the held one
         aux_rows: tuple = ()
@@ -560,7 +580,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
                 jnp.concatenate([a[None], jnp.broadcast_to(b, (m_ctrl - 1,) + b.shape)])
                 for a, b in zip(old, new, strict=True)
             )
-        return (x, cs_new, u, s_prev, fs_new, ph, acc), (s, u_rows, aux_rows)
+        return (x, cs_new, held_slot(u, u_cmd), s_prev, fs_new, ph, acc), (s, u_rows, aux_rows)
 
     def scan_steps(c, xs):
         """The block's steps: step by step, or period by period when the controller updates

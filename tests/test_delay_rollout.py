@@ -360,6 +360,31 @@ def test_actuator_limit_is_honoured():
     assert float(res.metrics["saturation_fraction"]) > 0
 
 
+def test_saturation_under_a_control_period_counts_the_held_command():
+    """With [sim] control_period = 10 ms the command is held for the period, and the saturation
+    metrics count it at every step it is held (they counted it at one step in ten: 4.4 % for
+    44 % on a run of SMC under a 1 rad/s winch limit). Open loop u = 2 sin t, limit 1 rad/s:
+    against NumPy on the sampled command, and the applied input is the clipped, held one."""
+    from ahc_jax import scenario as scn
+
+    raw = {
+        "plant": {"preset": "thesis", "max_winch_speed": 1.0},
+        "controller": {"type": "open_loop", "amplitudes": [2.0], "omegas": [1.0], "phases": [0.0]},
+        "sim": {"t_final": 20.0, "control_period": 0.01},
+    }
+    b = scn.build(scn.Scenario("held", raw), record=True)
+    r = ro.simulate(b.controller, b.spec, b.plant, b.ctrl_params, b.wave, b.sensors, b.window, None)
+    n = b.spec.n_steps
+    t_held = (np.arange(n) // 10) * 10 * 1e-3  # each step's last update
+    cmd = 2.0 * np.sin(t_held)
+    np.testing.assert_allclose(np.asarray(r.traj.u), np.clip(cmd, -1.0, 1.0), atol=1e-12)
+    excess = np.maximum(np.abs(cmd) - 1.0, 0.0)
+    assert float(r.metrics["saturation_fraction"]) == pytest.approx(np.mean(excess > 0), abs=1e-12)
+    rms = np.sqrt(np.mean(excess**2))
+    assert float(r.metrics["rms_saturation_excess"]) == pytest.approx(rms, rel=1e-9)
+    assert 0.3 < np.mean(excess > 0) < 0.8
+
+
 def test_metrics_of_a_failed_run_cover_the_steps_before_it():
     """SMC on W1 with the 1 s delay and no prediction blows up in its second block, and the
     frozen tail holds inf/NaN: the metrics are those of the steps before the failed block
