@@ -412,8 +412,8 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
     def command(slot):
         return slot[1] if holds_command else slot
 
-    # inner carry (member-leading): plant state, controller state, held input (and command), previous reading
-    # (and the crane filter's state when it runs in the step)
+    # inner carry (member-leading): plant state, controller state, held input (and command),
+    # previous reading (and the crane filter's state when it runs in the step)
     inner0 = jax.tree.map(members, (x0, cstate0, held_slot(zero, zero)))
     inner0 = inner0 + (s0 if keep_prev else (),)
     inner0 = inner0 + (() if prefilter else jax.tree.map(members, fstate0),)
