@@ -106,10 +106,7 @@ def write_run(
     held = scn.held_readings(sc, b.controller)
     if held:  # the delays the law read at, where they are not the sensors'
         m["held_readings"] = held
-    m.update(command_peak(arrays))
-    m.update(rate_limit_use(sc, arrays))
-    if m["status"] == "nonfinite":
-        m.update(first_nonfinite(arrays))
+    m.update(trajectory_facts(sc, arrays, m["status"]))
     m["notes"] = notes(sc, b.controller, m)
     io.write_npz(
         out / "trajectory.npz", **arrays, meta=np.asarray(json.dumps(io.to_jsonable(meta)))
@@ -132,6 +129,16 @@ def command_peak(arrays: dict) -> dict:
         return {}
     late = t >= 0.5 * (t[0] + t[-1])
     return {"t_max_abs_u": float(t[np.argmax(u)]), "late_max_abs_u": float(u[late].max())}
+
+
+def trajectory_facts(sc: scn.Scenario, arrays: dict, status: str) -> dict:
+    """What a run's recorded trajectory (:func:`trajectory_arrays`) adds to its metrics for
+    :func:`notes`: :func:`command_peak`, :func:`rate_limit_use`, and for a run that went
+    non-finite :func:`first_nonfinite` (`ahc simulate`, and the tuned run of `ahc tune`)."""
+    out = {**command_peak(arrays), **rate_limit_use(sc, arrays)}
+    if status == "nonfinite":
+        out.update(first_nonfinite(arrays))
+    return out
 
 
 def rate_limit_use(sc: scn.Scenario, arrays: dict) -> dict:

@@ -33,6 +33,11 @@ TUNED_RUN_KEYS = (
     STARTUP_SLACK,
     "saturation_fraction",
     "max_abs_u",
+    "t_max_abs_u",
+    "late_max_abs_u",
+    "rate_limited_fraction",
+    "first_nonfinite",
+    "t_first_nonfinite",
 ) + osc.KEYS
 
 #: the held-out loss ending this much above its best evaluation is reported (between
@@ -421,10 +426,11 @@ def write_outputs(out, sc, c, obj, result, hist, heldout, params_init, params_fi
         for label, p in (("before", params_init), ("after", params_final))
     }
     m = simc.metrics_dict(runs["after"])
+    arrays = simc.trajectory_arrays(runs["after"])
+    m.update(simc.trajectory_facts(sc, arrays, m["status"]))
     if m["status"] == "ok":  # against the uncontrolled plant on the same member (oscillation.py)
         b0 = scn.build(sc, "none", record=True, n_members=None, key=jax.random.key(c.heldout_seed))
         ref = simc.ro.simulate(*b0.args()[:4], wave, b0.sensors, b0.window, keys[0])
-        arrays = simc.trajectory_arrays(runs["after"])
         m.update(simc.loop_metrics(b, arrays, simc.trajectory_arrays(ref), params_final))
     result["tuned_heldout_member0"] = {
         "metrics": {k: m[k] for k in TUNED_RUN_KEYS if k in m},

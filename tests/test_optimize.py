@@ -898,6 +898,8 @@ def test_tune_lowers_heldout_loss_and_resumes_exactly(tmp_path):
     # the tuned parameters' run on held-out member 0, with `ahc simulate`'s notes
     tuned = full["tuned_heldout_member0"]
     assert tuned["metrics"]["status"] == "ok" and isinstance(tuned["notes"], list)
+    # ... with what its trajectory adds, as `ahc simulate` has it (simc.trajectory_facts)
+    assert 0 <= tuned["metrics"]["t_max_abs_u"] <= 4.0 and "late_max_abs_u" in tuned["metrics"]
     # ... compared with the uncontrolled plant on the same member (oscillation.py)
     assert tuned["metrics"]["uncontrolled_rms_rope_extension"] > 0
     assert tuned["metrics"]["rope_extension_amplification"] >= 0
