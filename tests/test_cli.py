@@ -1104,6 +1104,13 @@ def test_percent_in_notes_keeps_what_rounding_would_hide():
     assert io.percent(0.9997) == "99.970" and io.percent(0.001) == "0.1"
 
 
+def _simulated(tmp_path, *argv):
+    """metrics.json of `ahc ARGV --out` a fresh folder of tmp_path."""
+    out = tmp_path / str(len(list(tmp_path.iterdir())))
+    assert cli.main([*argv, "--out", str(out)]) == 0
+    return json.loads((out / "metrics.json").read_text())
+
+
 def test_a_start_up_command_peak_is_noted(tmp_path):
     """A command that peaks at the first reading many times over its later peak, with no winch
     limit, is noted with its time and cause (metrics.json: t_max_abs_u, late_max_abs_u; W1
@@ -1114,9 +1121,7 @@ def test_a_start_up_command_peak_is_noted(tmp_path):
     base += ["--set", "sim.t_final=40"]
 
     def run(*more):
-        out = tmp_path / str(len(list(tmp_path.iterdir())))
-        assert cli.main([*base, *more, "--out", str(out)]) == 0
-        m = json.loads((out / "metrics.json").read_text())
+        m = _simulated(tmp_path, *base, *more)
         return m, [n for n in m["notes"] if n.startswith("the command peaks")]
 
     m, (note,) = run()
@@ -1130,18 +1135,17 @@ def test_a_start_up_command_peak_is_noted(tmp_path):
 def test_a_rate_limited_winch_drives_the_smith_model_and_a_runaway_command_is_named(tmp_path):
     """[sensors] rate_limit reaches a model-based law (its internal model is driven by the
     command slewed as the winch is): SMC with the harmonic predictor, 1 s delay, JONSWAP, a
-    5 /s rate limit runs, and the note says how often the limit held the command back. Told the winch slews freely ([controller] rate_limit = 1e9, how it was
-    before), the model runs ahead of the winch and the command goes non-finite at 15.25 s with
-    the plant's state finite: the note names that instant and says the law ran away, where
-    t_fail is only the failed block's start (metrics.json: first_nonfinite, t_first_nonfinite)."""
+    5 /s rate limit runs, and the note says how often the limit held the command back. Told
+    the winch slews freely ([controller] rate_limit = 1e9, how it was before), the model runs
+    ahead of the winch and the command goes non-finite at 15.25 s with the plant's state
+    finite: the note names that instant and says the law ran away, where t_fail is only the
+    failed block's start (metrics.json: first_nonfinite, t_first_nonfinite)."""
     base = ["simulate", "jonswap-hs3-tp9", "--controller", "smc", "--set", "sim.t_final=20"]
     base += ["--set", "controller.predict=harmonic", "--set", "controller.output=payload"]
     base += ["--set", "sensors.rate_limit=5.0"]
 
     def run(*more):
-        out = tmp_path / str(len(list(tmp_path.iterdir())))
-        assert cli.main([*base, *more, "--out", str(out)]) == 0
-        return json.loads((out / "metrics.json").read_text())
+        return _simulated(tmp_path, *base, *more)
 
     b = scn.build(scn.load("jonswap-hs3-tp9", ["controller.type=smc", *base[5::2]]))
     assert b.controller.compensating and b.controller.rate_limit == 5.0
