@@ -206,6 +206,13 @@ class State(NamedTuple):
     psid: jax.Array  # ψ̇ [rad/s]
 
 
+def slewed(u, u_prev, du_max):
+    """The winch input moved from ``u_prev`` towards ``u`` by at most ``du_max`` (a rate limit
+    over one update). The engine applies it to the plant (``rollout.limited``), and a
+    model-based law to its internal model, so that the two get the same input."""
+    return u_prev + jnp.clip(u - u_prev, -du_max, du_max)
+
+
 def rest_state(dtype=jnp.float64) -> State:
     z = jnp.zeros((), dtype)
     return State(z, z, z, z)

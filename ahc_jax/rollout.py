@@ -493,8 +493,7 @@ def _run(controller, spec, plant, ctrl_params, waves, sensors, win, keys, model,
         if spec.limits:
             u = jnp.clip(u, -sensors.u_max, sensors.u_max)
         if spec.limits and spec.rate_limited:
-            du_lim = sensors.rate_max * (dt * spec.control_every)
-            u = u_prev + jnp.clip(u - u_prev, -du_lim, du_lim)
+            u = pl.slewed(u, u_prev, sensors.rate_max * (dt * spec.control_every))
         return u
 
     def advance(p, k, crane, u, u_cmd, pp):

@@ -497,9 +497,8 @@ class ModelBased(Controller):
             lim = self.u_limit
             u = jnp.clip(u_cmd, -lim, lim) if math.isfinite(lim) else u_cmd
             h = self.period(dt)
-            if math.isfinite(self.rate_limit):  # as the engine's rollout.limited slews it
-                du = self.rate_limit * h
-                u = state.u_applied + jnp.clip(u - state.u_applied, -du, du)
+            if math.isfinite(self.rate_limit):  # as the engine slews the plant's input
+                u = pl.slewed(u, state.u_applied, self.rate_limit * h)
             # advance the internal model to the next call (one control period) with the
             # predicted crane tip (its rate and acceleration carried over by the predicted jerk)
             _, wd, wdd, jerk = crane
